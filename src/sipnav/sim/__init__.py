@@ -1,0 +1,31 @@
+"""The embedded simulator: virtual chests, convex-probe B-mode images, A-SEE lasers and contact force."""
+
+from .bmode import BModeSettings, BModeSimulator
+from .chest import Chest, SpeckleField, speckle_field
+from .probe import ConvexProbe, ImageGeometry, ScanConverter
+from .sensors import OUT_OF_RANGE, ForceModel, LaserModel
+from .subject import Subject, SubjectError, default_subjects_path, get_subject, load_subjects
+from .world import DEFAULT_T_BASE_CHEST, Frame, UltrasoundWorld, WorldConfig
+
+__all__ = [
+    "BModeSettings",
+    "BModeSimulator",
+    "Chest",
+    "ConvexProbe",
+    "DEFAULT_T_BASE_CHEST",
+    "ForceModel",
+    "Frame",
+    "ImageGeometry",
+    "LaserModel",
+    "OUT_OF_RANGE",
+    "ScanConverter",
+    "SpeckleField",
+    "Subject",
+    "SubjectError",
+    "UltrasoundWorld",
+    "WorldConfig",
+    "default_subjects_path",
+    "get_subject",
+    "load_subjects",
+    "speckle_field",
+]
