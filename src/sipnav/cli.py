@@ -90,6 +90,17 @@ def cmd_bench_sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench_control(args: argparse.Namespace) -> int:
+    from .bench import bench_control
+
+    result = bench_control(n_steps=args.steps)
+    for k, v in result.items():
+        if k != "step_us":
+            print(f"{k}: {v}")
+    print(json.dumps(result))
+    return 0
+
+
 # --- parser ------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sipnav", description=__doc__.splitlines()[0])
@@ -117,6 +128,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, default=300)
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_bench_sim)
+    p = bench.add_parser("control", help="one 1 kHz servo step (kinematics, laws, fusion, pseudo-inverse)")
+    p.add_argument("--steps", type=int, default=20000)
+    p.set_defaults(func=cmd_bench_control)
     return parser
 
 

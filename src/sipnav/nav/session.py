@@ -1,0 +1,175 @@
+"""Closed-loop simulation: world + simulated Panda + servo controller, in simulated time.
+
+Physics / task / environment split: :class:`~sipnav.sim.UltrasoundWorld` is the
+physics of the body and sensors, :class:`~sipnav.robot.SimulatedRobot` the
+arm; :class:`ClosedLoop` is the environment that steps them at the base rate
+(1 kHz) and samples the sensors at whole multiples of it: force every step,
+lasers every ``laser_every`` steps, images every ``image_every`` steps
+(33 ms, 30.3 Hz), features delivered ``perception_latency_steps`` later.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable, Mapping
+
+import numpy as np
+
+from ..perception.afm import AnatomicalFeatureMap
+from ..robot.panda import PandaKinematics
+from ..robot.sim_robot import SimulatedRobot
+from ..servo.controller import JointVelocityCommand, ServoController, StopCommand
+from ..servo.types import Stamped
+from ..sim.world import Frame, UltrasoundWorld
+
+__all__ = ["ClosedLoop", "LoopTrace", "FeatureSource"]
+
+#: Turns a frame into per-class centroids ``{class: (n, 2)}`` in probe-frame mm.
+FeatureSource = Callable[[Frame], Mapping[str, np.ndarray]]
+
+
+@dataclass
+class LoopTrace:
+    """Time series recorded by a :class:`ClosedLoop` (at the image rate and per step).
+
+    Per step: ``t``, ``T_base_probe`` (N, 4, 4), ``force_n``, ``q``, ``twist``.
+    Per frame: ``frame_t`` and the frames themselves when kept.
+    """
+
+    t: list[float] = field(default_factory=list)
+    T_base_probe: list[np.ndarray] = field(default_factory=list)
+    force_n: list[float] = field(default_factory=list)
+    true_force_n: list[float] = field(default_factory=list)
+    q: list[np.ndarray] = field(default_factory=list)
+    twist: list[np.ndarray] = field(default_factory=list)
+    lasers: list[np.ndarray] = field(default_factory=list)
+    frames: list[Frame] = field(default_factory=list)
+    features: list[dict] = field(default_factory=list)
+    stops: list[tuple[float, str]] = field(default_factory=list)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {
+            "t": np.asarray(self.t),
+            "T_base_probe": np.asarray(self.T_base_probe),
+            "force_n": np.asarray(self.force_n),
+            "true_force_n": np.asarray(self.true_force_n),
+            "q": np.asarray(self.q),
+            "twist": np.asarray(self.twist),
+        }
+
+
+class ClosedLoop:
+    """Steps world, robot and controller together.
+
+    Parameters
+    ----------
+    world, kinematics, robot, controller: the parts.
+    features: frame -> centroids per class (LUS-Net or an oracle); None runs
+        without images (IBVS must then be disabled in the controller).
+    template: the anatomical feature map's template (needed with ``features``).
+    image_every, laser_every: sensor periods in base steps.
+    perception_latency_steps: delay from image capture to features.
+    keep_frames: keep every frame in the trace (memory!).
+    record_every: record per-step series every this many steps.
+    """
+
+    def __init__(
+        self,
+        world: UltrasoundWorld,
+        kinematics: PandaKinematics,
+        robot: SimulatedRobot,
+        controller: ServoController,
+        features: FeatureSource | None = None,
+        template: AnatomicalFeatureMap | None = None,
+        image_every: int = 33,
+        laser_every: int = 20,
+        perception_latency_steps: int = 10,
+        keep_frames: bool = False,
+        record_every: int = 10,
+    ) -> None:
+        for name, v in (("image_every", image_every), ("laser_every", laser_every), ("record_every", record_every)):
+            if not isinstance(v, int) or v < 1:
+                raise ValueError(f"ClosedLoop: {name}={v!r} must be a whole number of base steps >= 1")
+        if not isinstance(perception_latency_steps, int) or not 0 <= perception_latency_steps < image_every:
+            raise ValueError(
+                f"ClosedLoop: perception_latency_steps={perception_latency_steps!r} must be an integer in [0, image_every)"
+            )
+        if features is not None and template is None:
+            raise ValueError("ClosedLoop: a feature source needs a template feature map")
+        self.world, self.kin, self.robot, self.controller = world, kinematics, robot, controller
+        self.features_fn, self.template = features, template
+        self.image_every, self.laser_every = image_every, laser_every
+        self.latency = perception_latency_steps
+        self.keep_frames, self.record_every = keep_frames, record_every
+        self.trace = LoopTrace()
+        self._step = 0
+        self._lasers: Stamped | None = None
+        self._features: Stamped | None = None
+        self._pending: tuple[int, Stamped] | None = None
+
+    @property
+    def t(self) -> float:
+        return self.robot.t
+
+    def step(self) -> JointVelocityCommand | StopCommand:
+        world, k = self.world, self._step
+        t = self.robot.t
+        state = self.robot.read_state()
+        T = self.kin.probe_pose(state.q)
+        force = Stamped(t, world.contact_force(T, t))
+        if k % self.laser_every == 0:
+            self._lasers = Stamped(t, world.laser_distances(T, t))
+        if self.features_fn is not None and k % self.image_every == 0:
+            frame = world.render(T, t)
+            centroids = self.features_fn(frame)
+            feats = self.template.features(centroids)
+            self._pending = (k + self.latency, Stamped(t, feats))
+            self.trace.features.append(feats)
+            if self.keep_frames:
+                self.trace.frames.append(frame)
+        if self._pending is not None and k >= self._pending[0]:
+            self._features = self._pending[1]
+            self._pending = None
+        cmd = self.controller.step(t, state, self._lasers, force, self._features)
+        if isinstance(cmd, StopCommand):
+            if cmd.latched:
+                self.robot.stop(cmd.reason)
+            else:
+                self.robot.command_joint_velocity(np.zeros(self.kin.nq))
+            if not self.trace.stops or self.trace.stops[-1][1] != cmd.reason:
+                self.trace.stops.append((t, cmd.reason))
+            twist = np.zeros(6)
+        else:
+            self.robot.command_joint_velocity(cmd.dq)
+            twist = cmd.twist_probe
+        if k % self.record_every == 0:
+            tr = self.trace
+            tr.t.append(t)
+            tr.T_base_probe.append(T)
+            tr.force_n.append(float(force.value))
+            tr.true_force_n.append(world.true_force(T, t))
+            tr.q.append(state.q)
+            tr.twist.append(twist)
+            tr.lasers.append(np.asarray(self._lasers.value) if self._lasers else np.full(4, np.nan))
+        self.robot.step()
+        self._step += 1
+        return cmd
+
+    def run(self, duration: float, stop_on_stop: bool = True) -> LoopTrace:
+        """Run ``duration`` [s]; returns the trace. Ends early on a latched stop if asked."""
+        n = int(round(duration / self.robot.dt))
+        for _ in range(n):
+            cmd = self.step()
+            if stop_on_stop and isinstance(cmd, StopCommand) and cmd.latched:
+                break
+        return self.trace
+
+
+def oracle_centroids(frame: Frame, min_area_px: int = 30) -> dict[str, np.ndarray]:
+    """Ground-truth centroids from the simulator's instance masks (ORACLE ablation only)."""
+    from ..perception.instances import centroids_mm, instances_from_labels
+
+    return {
+        "pl": centroids_mm(instances_from_labels(frame.pl_instances, min_area_px), frame.geometry),
+        "rs": centroids_mm(instances_from_labels(frame.rs_instances, min_area_px), frame.geometry),
+    }

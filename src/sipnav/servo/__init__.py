@@ -1,0 +1,32 @@
+"""Control laws of the servo loop (paper Eq. 1 and 6-12), each a small object."""
+
+from .controller import JointVelocityCommand, ServoController, StopCommand
+from .force import ForceGains, ForceRegulation
+from .fusion import FusionLimits, dls_pinv, fuse_twists, joint_velocity, limit_twist, paper_eq11, probe_twist_to_base
+from .ibvs import IBVS, IBVSGains, interaction_matrix_paper, interaction_matrix_point
+from .normal import NormalGains, NormalPositioning
+from .types import LawOutput, Stamped, check_fresh
+
+__all__ = [
+    "FusionLimits",
+    "ForceGains",
+    "ForceRegulation",
+    "IBVS",
+    "IBVSGains",
+    "JointVelocityCommand",
+    "LawOutput",
+    "NormalGains",
+    "NormalPositioning",
+    "ServoController",
+    "Stamped",
+    "StopCommand",
+    "check_fresh",
+    "dls_pinv",
+    "fuse_twists",
+    "interaction_matrix_paper",
+    "interaction_matrix_point",
+    "joint_velocity",
+    "limit_twist",
+    "paper_eq11",
+    "probe_twist_to_base",
+]

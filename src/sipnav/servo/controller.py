@@ -1,0 +1,121 @@
+"""The 1 kHz servo step: laws -> fusion -> base frame -> joint velocities, or a stop."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..robot.interface import RobotState
+from ..robot.panda import PandaKinematics
+from .force import ForceRegulation
+from .fusion import FusionLimits, fuse_twists, joint_velocity, limit_twist, probe_twist_to_base
+from .ibvs import IBVS
+from .normal import NormalPositioning
+from .types import LawOutput, Stamped
+
+__all__ = ["ServoController", "JointVelocityCommand", "StopCommand"]
+
+
+@dataclass(frozen=True)
+class JointVelocityCommand:
+    """A motion command, produced only from fresh, finite inputs.
+
+    Attributes
+    ----------
+    dq: ``(7,)`` joint velocities [rad/s].
+    twist_probe: ``(6,)`` fused, speed-limited probe-frame twist it realises.
+    laws: the individual law outputs (for logging).
+    """
+
+    dq: np.ndarray
+    twist_probe: np.ndarray
+    laws: dict[str, LawOutput] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class StopCommand:
+    """No motion: some input was missing, stale or bad.
+
+    Attributes
+    ----------
+    reason: which input and why.
+    latched: True for faults (non-finite or malformed data): the arm must be
+        stopped and stay stopped. False for data that is merely missing or
+        stale (e.g. before the first image): the arm holds still with zero
+        velocity and servoing resumes when fresh data arrive.
+    """
+
+    reason: str
+    latched: bool = False
+
+
+class ServoController:
+    """Combines A-SEE normal positioning, force regulation and IBVS.
+
+    Any enabled law whose input is invalid makes the step return a
+    :class:`StopCommand`, never a motion. A law set to ``None`` is disabled and
+    contributes nothing.
+
+    Parameters
+    ----------
+    kinematics: robot model (probe pose and Jacobian).
+    normal, force, ibvs: the laws (``None`` disables one).
+    limits: speed limits, damping and the owner of the axial velocity.
+    max_state_age_s: joint states older than this are stale.
+    """
+
+    def __init__(
+        self,
+        kinematics: PandaKinematics,
+        normal: NormalPositioning | None = None,
+        force: ForceRegulation | None = None,
+        ibvs: IBVS | None = None,
+        limits: FusionLimits | None = None,
+        max_state_age_s: float = 0.002,
+    ) -> None:
+        self.kin = kinematics
+        self.normal = normal
+        self.force = force
+        self.ibvs = ibvs
+        self.limits = limits or FusionLimits()
+        self.max_state_age_s = max_state_age_s
+
+    def reset(self) -> None:
+        for law in (self.normal, self.force, self.ibvs):
+            if law is not None:
+                law.reset()
+
+    def step(
+        self,
+        now: float,
+        state: RobotState | None,
+        lasers: Stamped | None = None,
+        force: Stamped | None = None,
+        features: Stamped | None = None,
+    ) -> JointVelocityCommand | StopCommand:
+        """One control step at time ``now`` [s]."""
+        if state is None:
+            return StopCommand("robot state: missing")
+        if not math.isfinite(float(state.q.sum() + state.dq.sum()) + state.t):
+            return StopCommand("robot state: non-finite joints", latched=True)
+        if now - state.t > self.max_state_age_s:
+            return StopCommand(f"robot state: stale ({(now - state.t) * 1e3:.1f} ms old)")
+        zero = LawOutput()
+        laws = {
+            "normal": self.normal.update(lasers, now) if self.normal else zero,
+            "force": self.force.update(force, now) if self.force else zero,
+            "ibvs": self.ibvs.update(features, now) if self.ibvs else zero,
+        }
+        for name, out in laws.items():
+            if not out.valid:
+                return StopCommand(f"{name}: {out.reason}", latched=out.fault)
+        twist_p = limit_twist(fuse_twists(laws["normal"], laws["ibvs"], laws["force"], self.limits.axial_owner), self.limits)
+        if state.q.shape != (self.kin.nq,):
+            return StopCommand(f"robot state: expected {self.kin.nq} joints, got shape {state.q.shape}", latched=True)
+        T, J = self.kin.pose_and_jacobian_unchecked(state.q)
+        dq = joint_velocity(J, probe_twist_to_base(T, twist_p), self.kin.dq_max, self.limits)
+        if not math.isfinite(float(dq.sum())):
+            return StopCommand("joint velocity: non-finite (singular Jacobian)", latched=True)
+        return JointVelocityCommand(dq=dq, twist_probe=twist_p, laws=laws)

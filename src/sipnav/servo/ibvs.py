@@ -1,0 +1,161 @@
+"""Image-based visual servoing on anatomical point features (paper Eq. 6-8)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from types import MappingProxyType
+from typing import Mapping
+
+import numpy as np
+
+from .types import LawOutput, Stamped, check_fresh
+
+__all__ = ["IBVS", "IBVSGains", "interaction_matrix_point", "interaction_matrix_paper", "DOF_INDEX"]
+
+#: Twist component indices by name.
+DOF_INDEX = MappingProxyType({"vx": 0, "vy": 1, "vz": 2, "wx": 3, "wy": 4, "wz": 5})
+
+
+def interaction_matrix_point(p: np.ndarray) -> np.ndarray:
+    """Textbook interaction matrix ``(3, 6)`` of a 3-D point ``p`` [m] seen from the probe.
+
+    A point fixed in the tissue, expressed in the probe frame, moves as
+    ``dp/dt = -v - w x p = [-I, [p]x] @ [v; w]`` under the probe twist ``[v; w]``
+    (probe frame, about the probe origin).
+    """
+    x, y, z = (float(c) for c in p)
+    return np.array(
+        [[-1.0, 0.0, 0.0, 0.0, -z, y], [0.0, -1.0, 0.0, z, 0.0, -x], [0.0, 0.0, -1.0, -y, x, 0.0]]
+    )
+
+
+def interaction_matrix_paper(e: np.ndarray) -> np.ndarray:
+    """The paper's Eq. (6) matrix ``L_m (3, 6)``: the textbook form with the error ``e`` in place of ``p``."""
+    return interaction_matrix_point(e)
+
+
+@dataclass(frozen=True)
+class IBVSGains:
+    """Parameters of Eq. (7)-(8).
+
+    Attributes
+    ----------
+    lam: control gain lambda [1/s].
+    weights: per-class weights gamma (PL > RS: the pleural line is the primary clue).
+    dofs: controlled twist components (the paper's in-plane ones).
+    interaction: ``"point"`` (textbook, point coordinates) or ``"paper"`` (Eq. 6 with ``e``).
+    stop_threshold_m: the in-plane adjustment terminates when the weighted error
+        ``||sum_i gamma_i e_i||`` falls below this.
+    rearm_factor: once terminated, resume when the weighted error exceeds
+        ``rearm_factor * stop_threshold_m``; ``None`` latches (the paper's behaviour).
+    max_age_s: features older than this are stale (an image period is 33 ms).
+    """
+
+    lam: float = 1.6
+    weights: Mapping[str, float] = field(default_factory=lambda: {"pl": 0.7, "rs": 0.3})
+    dofs: tuple[str, ...] = ("vx", "vz", "wy")
+    interaction: str = "point"
+    stop_threshold_m: float = 0.0003
+    rearm_factor: float | None = 4.0
+    max_age_s: float = 0.1
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.lam) and self.lam > 0):
+            raise ValueError(f"IBVSGains: lam={self.lam!r} must be > 0")
+        if self.interaction not in ("point", "paper"):
+            raise ValueError(f"IBVSGains: interaction={self.interaction!r}, expected 'point' or 'paper'")
+        bad = [d for d in self.dofs if d not in DOF_INDEX]
+        if bad or not self.dofs:
+            raise ValueError(f"IBVSGains: dofs={self.dofs!r}, expected names from {list(DOF_INDEX)}")
+        for k, v in self.weights.items():
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"IBVSGains: weights[{k!r}]={v!r} must be >= 0")
+        if not self.stop_threshold_m >= 0:
+            raise ValueError(f"IBVSGains: stop_threshold_m={self.stop_threshold_m!r} must be >= 0")
+        if self.rearm_factor is not None and not self.rearm_factor > 1:
+            raise ValueError(f"IBVSGains: rearm_factor={self.rearm_factor!r} must be > 1 or None")
+
+
+class IBVS:
+    """Point-feature IBVS over the anatomy classes of the feature map.
+
+    For each class ``i`` with current point ``p_i`` and desired (template)
+    point ``p_i*`` in the probe frame, the textbook form uses ``e = p - p*`` and
+    ``L = L_point(p)``; then ``[v_i; w_i] = -lam * L^+ e`` gives
+    ``de/dt = -lam * e`` on the controlled rows. The paper's form (Eq. 7) points
+    the error the other way, ``e' = p* - p``, and evaluates ``L_m`` at ``e'``:
+    ``[v_i; w_i] = +lam * L_m(e')^+ e'``, which decays as well for small errors.
+    Only the image-plane rows (x, z) and the chosen DOFs are used. The class
+    twists are summed with the weights gamma (Eq. 8).
+    """
+
+    ROWS = (0, 2)  # image plane: probe x and z
+
+    def __init__(self, gains: IBVSGains | None = None) -> None:
+        self.gains = gains or IBVSGains()
+        self._cols = np.array([DOF_INDEX[d] for d in self.gains.dofs])
+        self._rows = np.array(self.ROWS)
+        self._rows_ix = self._rows[:, None]
+        self.terminated = False
+
+    def reset(self) -> None:
+        self.terminated = False
+
+    def class_twist(self, p: np.ndarray, p_star: np.ndarray) -> np.ndarray:
+        """Eq. (7) for one class: ``(6,)`` probe-frame twist."""
+        g = self.gains
+        if g.interaction == "point":
+            e, at, sign = p - p_star, p, -1.0
+        else:
+            e, at, sign = p_star - p, p_star - p, 1.0
+        L = interaction_matrix_point(at)[self._rows_ix, self._cols]  # (2, k)
+        # Moore-Penrose inverse of a full-row-rank L: L^T (L L^T)^-1, the 2 x 2 inverse in closed form.
+        (a, b), (c, d) = L @ L.T
+        ex, ez = e[self._rows]
+        det = a * d - b * c
+        y = np.array([d * ex - b * ez, a * ez - c * ex]) / det
+        sol = sign * g.lam * (L.T @ y)
+        twist = np.zeros(6)
+        twist[self._cols] = sol
+        return twist
+
+    def weighted_error(self, features: Mapping[str, tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+        """``sum_i gamma_i (p_i - p_i*)`` ``(3,)`` [m] over the classes present."""
+        out = np.zeros(3)
+        for name, (p, p_star) in features.items():
+            out += self.gains.weights.get(name, 0.0) * (np.asarray(p) - np.asarray(p_star))
+        return out
+
+    def update(self, features: Stamped | None, now: float) -> LawOutput:
+        """Twist from stamped features ``{class: (p (3,), p* (3,))}`` [m, probe frame]."""
+        g = self.gains
+        if features is None:
+            return LawOutput.invalid("features: missing")
+        if not isinstance(features.value, Mapping):
+            return LawOutput.invalid("features: expected a mapping {class: (p, p_star)}", fault=True)
+        bad = check_fresh("features", Stamped(features.t, 0.0), now, g.max_age_s)
+        if bad is not None:
+            return bad
+        feats = {}
+        for name, pair in features.value.items():
+            p, p_star = (np.asarray(x, dtype=float) for x in pair)
+            if p.shape != (3,) or p_star.shape != (3,) or not math.isfinite(float(p.sum() + p_star.sum())):
+                return LawOutput.invalid(f"features: class {name!r} has a non-finite or malformed point", fault=True)
+            if g.weights.get(name, 0.0) > 0:
+                feats[name] = (p, p_star)
+        if not feats:
+            return LawOutput.invalid("features: no anatomy detected")
+        err = float(np.linalg.norm(self.weighted_error(feats)[self._rows]))
+        if self.terminated:
+            if g.rearm_factor is not None and err > g.rearm_factor * g.stop_threshold_m:
+                self.terminated = False
+            else:
+                return LawOutput(np.zeros(6), True, "converged")
+        elif err < g.stop_threshold_m:
+            self.terminated = True
+            return LawOutput(np.zeros(6), True, "converged")
+        twist = np.zeros(6)
+        for name, (p, p_star) in feats.items():
+            twist += g.weights[name] * self.class_twist(p, p_star)
+        return LawOutput(twist)

@@ -1,0 +1,93 @@
+"""A-SEE probe normal positioning (paper Eq. 1)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .types import LawOutput, Stamped, check_fresh
+
+__all__ = ["NormalPositioning", "NormalGains"]
+
+
+@dataclass(frozen=True)
+class NormalGains:
+    """PD gains of Eq. (1) and the derivative filter.
+
+    Attributes
+    ----------
+    kp: proportional gain [rad/s per m of laser difference].
+    kd: derivative gain [rad per m].
+    error_tau_s: first-order filter on the laser differences (the readings
+        are quantised to 1 mm and noisy).
+    derivative_tau_s: first-order filter on their derivative.
+    max_age_s: readings older than this are stale.
+    """
+
+    kp: float = 60.0
+    kd: float = 1.0
+    error_tau_s: float = 0.05
+    derivative_tau_s: float = 0.05
+    max_age_s: float = 0.05
+
+    def __post_init__(self) -> None:
+        for key in ("kp", "kd", "error_tau_s", "derivative_tau_s", "max_age_s"):
+            v = getattr(self, key)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"NormalGains: {key}={v!r} must be a finite number >= 0")
+
+
+class NormalPositioning:
+    """PD control of the paired laser differences (Eq. 1)::
+
+        [w_x]   [Kp Kd 0  0 ] [ e13      ]
+        [w_y] = [0  0  Kp Kd] [ d/dt e13 ]
+                              [ e24      ]
+                              [ d/dt e24 ]
+
+    with ``e13 = d3 - d1`` and ``e24 = d4 - d2``. The paper's ``w_yz`` is the
+    rotation about the probe's x axis (out-of-plane) and ``w_xz`` about its y
+    axis (in-plane). With the layout of :class:`sipnav.end_effector.ASeeLayout`
+    (S1 -y, S3 +y, S2 +x, S4 -x) both gains are positive. ``update`` returns a
+    probe-frame twist with only ``wx``, ``wy`` set. Invalid lasers (out of range,
+    NaN, stale) return an invalid output and reset the derivative.
+    """
+
+    def __init__(self, gains: NormalGains | None = None) -> None:
+        self.gains = gains or NormalGains()
+        self.reset()
+
+    def reset(self) -> None:
+        self._prev: tuple[float, np.ndarray] | None = None
+        self._de = np.zeros(2)
+
+    def errors(self, d: np.ndarray) -> np.ndarray:
+        """``[e13, e24]`` [m] from readings ``d: (4,)``."""
+        return np.array([d[2] - d[0], d[3] - d[1]])
+
+    def update(self, lasers: Stamped | None, now: float) -> LawOutput:
+        """Angular velocity command from a stamped ``(4,)`` laser reading [m]."""
+        bad = check_fresh("lasers", lasers, now, self.gains.max_age_s)
+        if bad is not None:
+            self.reset()
+            return bad
+        d = np.asarray(lasers.value, dtype=float)
+        if d.shape != (4,):
+            self.reset()
+            return LawOutput.invalid(f"lasers: expected 4 readings, got shape {d.shape}", fault=True)
+        g = self.gains
+        if self._prev is None:
+            self._prev = (lasers.t, self.errors(d))
+        elif lasers.t > self._prev[0]:
+            t_prev, e_prev = self._prev
+            dt = lasers.t - t_prev
+            e_new = e_prev + dt / (g.error_tau_s + dt) * (self.errors(d) - e_prev)
+            self._de = self._de + dt / (g.derivative_tau_s + dt) * ((e_new - e_prev) / dt - self._de)
+            self._prev = (lasers.t, e_new)
+        e = self._prev[1]
+        w = g.kp * e + g.kd * self._de
+        twist = np.zeros(6)
+        twist[3], twist[4] = w[0], w[1]
+        return LawOutput(twist)

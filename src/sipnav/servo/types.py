@@ -1,0 +1,69 @@
+"""Small types shared by the control laws: stamped measurements and law outputs."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["LawOutput", "Stamped", "check_fresh"]
+
+
+@dataclass(frozen=True)
+class Stamped:
+    """A measurement with the time it was taken.
+
+    Attributes
+    ----------
+    t: acquisition time [s].
+    value: the measurement (float or array).
+    """
+
+    t: float
+    value: object
+
+
+@dataclass(frozen=True)
+class LawOutput:
+    """Result of one control-law update.
+
+    Attributes
+    ----------
+    twist: ``(6,)`` probe-frame twist ``[vx, vy, vz, wx, wy, wz]`` [m/s, rad/s]
+        (zeros when not ``valid``).
+    valid: False when the inputs were missing, stale or bad; no motion command
+        may then be produced from this law.
+    reason: why it is invalid, or a status note.
+    fault: True when the input was present but bad (non-finite, malformed):
+        a sensor fault, as opposed to data that is merely missing or stale.
+    """
+
+    twist: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    valid: bool = True
+    reason: str = ""
+    fault: bool = False
+
+    @staticmethod
+    def invalid(reason: str, fault: bool = False) -> "LawOutput":
+        return LawOutput(np.zeros(6), False, reason, fault)
+
+
+def check_fresh(name: str, m: Stamped | None, now: float, max_age: float) -> LawOutput | None:
+    """``None`` if ``m`` is present, finite and not older than ``max_age`` [s]; else an invalid output."""
+    if m is None:
+        return LawOutput.invalid(f"{name}: missing")
+    if not math.isfinite(m.t):
+        return LawOutput.invalid(f"{name}: time stamp {m.t!r} is not finite", fault=True)
+    age = now - m.t
+    if age > max_age:
+        return LawOutput.invalid(f"{name}: stale ({age * 1e3:.1f} ms old, limit {max_age * 1e3:.1f} ms)")
+    if age < -1e-9:
+        return LawOutput.invalid(f"{name}: time stamp {m.t:.4f} s is in the future (now {now:.4f} s)", fault=True)
+    try:
+        v = np.asarray(m.value, dtype=float)
+    except (TypeError, ValueError):
+        return LawOutput.invalid(f"{name}: value {m.value!r} is not numeric", fault=True)
+    if not math.isfinite(float(v.sum())):  # NaN and +-inf propagate through the sum
+        return LawOutput.invalid(f"{name}: non-finite value {v!r}", fault=True)
+    return None

@@ -1,0 +1,118 @@
+"""Panda kinematics, the twist -> joint-velocity mapping and the simulated arm."""
+
+import numpy as np
+import pinocchio as pin
+import pytest
+from scipy.spatial.transform import Rotation
+
+from sipnav.robot import PANDA_READY_Q, PandaKinematics, SimulatedRobot
+from sipnav.servo import FusionLimits, joint_velocity, paper_eq11, probe_twist_to_base
+
+
+@pytest.fixture(scope="module")
+def kin():
+    return PandaKinematics()
+
+
+@pytest.fixture(scope="module")
+def q_sip(kin, world):
+    return kin.inverse_kinematics(world.sip_pose())
+
+
+def test_jacobian_matches_finite_differences(kin):
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        q = np.clip(PANDA_READY_Q + rng.uniform(-0.4, 0.4, 7), kin.q_min + 0.1, kin.q_max - 0.1)
+        J = kin.jacobian(q)
+        h = 1e-6
+        Jfd = np.zeros((6, 7))
+        for i in range(7):
+            dq = np.zeros(7)
+            dq[i] = h
+            Tp, Tm = kin.probe_pose(q + dq), kin.probe_pose(q - dq)
+            Jfd[:3, i] = (Tp[:3, 3] - Tm[:3, 3]) / (2 * h)
+            Jfd[3:, i] = Rotation.from_matrix(Tp[:3, :3] @ Tm[:3, :3].T).as_rotvec() / (2 * h)
+        assert np.abs(J - Jfd).max() <= 1e-6
+
+
+def test_probe_frame_is_the_mounted_tool(kin):
+    T_flange, T_probe = kin.fk(PANDA_READY_Q)
+    np.testing.assert_allclose(T_probe, T_flange @ kin.end_effector.T_flange_probe, atol=1e-12)
+    # ready pose: probe beam points down, array along base x
+    np.testing.assert_allclose(T_probe[:3, 2], [0, 0, -1], atol=1e-9)
+    np.testing.assert_allclose(T_probe[:3, 0], [1, 0, 0], atol=1e-9)
+
+
+def test_inverse_kinematics_reaches_the_sip(kin, world, q_sip):
+    np.testing.assert_allclose(kin.probe_pose(q_sip), world.sip_pose(), atol=1e-6)
+    with pytest.raises(ValueError, match="not reached"):
+        far = world.sip_pose().copy()
+        far[:3, 3] += [2.0, 0, 0]  # 2 m away: out of reach
+        kin.inverse_kinematics(far, max_iter=50)
+
+
+def _realised_body_twist(kin, robot, twist_p, limits, steps=300):
+    """Drive the simulated arm with a constant probe-frame twist; return the twist it realises."""
+    for _ in range(steps):
+        q = robot.read_state().q
+        T, J = kin.pose_and_jacobian(q)
+        robot.command_joint_velocity(joint_velocity(J, probe_twist_to_base(T, twist_p), kin.dq_max, limits))
+        robot.step()
+    q0 = robot.read_state().q
+    robot.step()
+    q1 = robot.read_state().q
+    T0, T1 = kin.probe_pose(q0), kin.probe_pose(q1)
+    return pin.log6(pin.SE3(T0).actInv(pin.SE3(T1))).vector / robot.dt
+
+
+def test_commanded_probe_twist_is_realised_by_the_simulated_robot(kin, q_sip):
+    twist = np.array([0.01, -0.004, 0.006, 0.08, -0.05, 0.06])
+    limits = FusionLimits()
+    robot = SimulatedRobot(kin, q_sip)
+    got = _realised_body_twist(kin, robot, twist, limits)
+    assert np.linalg.norm(got - twist) <= 0.01 * np.linalg.norm(twist)
+
+
+def test_paper_eq11_as_printed_does_not_realise_the_twist(kin, q_sip):
+    """The [p]-block form of Eq. 11 belongs to another reference point: it fails the same check."""
+    twist = np.array([0.0, 0.0, 0.0, 0.1, 0.0, 0.0])
+    T, J = kin.pose_and_jacobian(q_sip)
+    dq = np.linalg.pinv(J) @ paper_eq11(T, twist)
+    body = pin.log6(pin.SE3(T).actInv(pin.SE3(kin.probe_pose(q_sip + dq * 1e-4)))).vector / 1e-4
+    assert np.linalg.norm(body - twist) > 0.1 * np.linalg.norm(twist)
+
+
+def test_simulated_robot_respects_limits(kin):
+    robot = SimulatedRobot(kin, PANDA_READY_Q)
+    robot.command_joint_velocity(np.full(7, 10.0))
+    prev = robot.read_state().dq
+    for _ in range(3000):
+        robot.step()
+        s = robot.read_state()
+        assert np.all(np.abs(s.dq) <= kin.dq_max + 1e-12)
+        free = (s.q > kin.q_min + 1e-9) & (s.q < kin.q_max - 1e-9)  # a joint landing on its limit stops there
+        assert np.all((np.abs(s.dq - prev) / robot.dt)[free] <= kin.ddq_max[free] + 1e-6)
+        assert np.all(s.q >= kin.q_min - 1e-12) and np.all(s.q <= kin.q_max + 1e-12)
+        prev = s.dq
+    assert np.any(np.isclose(robot.read_state().q, kin.q_max))  # some joint ran into its limit and stayed
+
+
+def test_first_order_lag(kin):
+    robot = SimulatedRobot(kin, PANDA_READY_Q, lag_s=0.01)
+    cmd = np.full(7, 0.05)
+    robot.command_joint_velocity(cmd)
+    robot.run(0.01)
+    frac = robot.read_state().dq[0] / cmd[0]
+    assert 0.55 < frac < 0.7  # 1 - e^-1 = 0.63 after one time constant
+
+
+def test_robot_refuses_bad_commands_and_latches_stop(kin):
+    robot = SimulatedRobot(kin, PANDA_READY_Q)
+    with pytest.raises(ValueError, match="finite"):
+        robot.command_joint_velocity(np.array([np.nan] * 7))
+    with pytest.raises(ValueError, match="q0"):
+        SimulatedRobot(kin, kin.q_max + 0.1)
+    robot.stop("test")
+    robot.command_joint_velocity(np.full(7, 0.1))
+    robot.run(0.2)
+    np.testing.assert_allclose(robot.read_state().q, PANDA_READY_Q)
