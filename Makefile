@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml constraints.txt
 venv: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/sipnav sim render --subject human1 --out results/sweep
+	$(BIN)/sipnav demo --out results/demo
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -n 2 tests

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from sipnav.frames import make_T, rot_x, rot_y
-from sipnav.nav import ClosedLoop, oracle_centroids
+from sipnav.nav import ClosedLoop, OraclePerception
 from sipnav.perception import AnatomicalFeatureMap
 from sipnav.robot import PandaKinematics, SimulatedRobot
 from sipnav.servo import IBVS, ForceRegulation, NormalPositioning, ServoController, Stamped, StopCommand
@@ -51,10 +51,11 @@ def test_in_plane_ibvs_on_ground_truth_features(world, kin):
     """ORACLE features (simulator masks) from a d_rib/2 offset back to the SIP."""
     off = world.subject.rib_spacing_mm / 2
     T0 = world.surface_pose(off, 0.0, world.indentation_for_force(3.5, off))
-    template = AnatomicalFeatureMap(oracle_centroids(world.render(world.sip_pose())))
+    oracle = OraclePerception()
+    template = AnatomicalFeatureMap(oracle(world.render(world.sip_pose())).centroids)
     robot = SimulatedRobot(kin, kin.inverse_kinematics(T0))
     ctl = ServoController(kin, normal=NormalPositioning(), force=ForceRegulation(), ibvs=IBVS())
-    tr = ClosedLoop(world, kin, robot, ctl, features=oracle_centroids, template=template).run(4.0)
+    tr = ClosedLoop(world, kin, robot, ctl, features=oracle, template=template).run(4.0)
     u = [world.probe_in_chest(T)[1][0] for T in tr.T_base_probe]
     assert u[0] == pytest.approx(off, abs=0.5)
     assert abs(u[-1]) < 1.0

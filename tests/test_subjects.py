@@ -9,6 +9,7 @@ def test_packaged_subjects_span_the_paper():
     subjects = load_subjects()
     humans = [s for n, s in subjects.items() if n.startswith("human")]
     assert "phantom" in subjects and len(humans) == 5
+    assert len([n for n in subjects if n.startswith("train")]) == 4  # LUS-Net training subjects
     assert min(s.bmi for s in humans) == pytest.approx(22.7) and max(s.bmi for s in humans) == pytest.approx(26.8)
     spacings = sorted(s.rib_spacing_mm for s in humans)
     assert spacings[0] == 28.0 and spacings[-1] == 35.0

@@ -8,7 +8,7 @@ import tracemalloc
 
 import numpy as np
 
-__all__ = ["bench_control", "bench_sim", "single_core"]
+__all__ = ["bench_control", "bench_seg", "bench_sim", "single_core"]
 
 
 def single_core() -> None:
@@ -103,3 +103,34 @@ def bench_control(n_steps: int = 20000, seed: int = 0) -> dict[str, float]:
         "step_us_p95": round(float(np.percentile(times, 95)) * 1e6, 1),
         "step_us": round(float(np.median(times)) * 1e6, 1),
     }
+
+
+def bench_seg(n_frames: int = 100, weights: str | None = None) -> dict[str, float]:
+    """LUS-Net milliseconds per 256x256 frame on 2 threads, PyTorch and ONNX Runtime.
+
+    Frames are simulated B-mode images; timing covers the network call on a
+    prepared (1, 1, 256, 256) batch. ``ms_per_frame`` is the faster backend,
+    the one the navigator uses.
+    """
+    from .lusnet.infer import Segmenter
+    from .sim import UltrasoundWorld, get_subject
+
+    if n_frames < 10:
+        raise ValueError(f"n_frames={n_frames!r} must be >= 10")
+    world = UltrasoundWorld(get_subject("human1"))
+    T = world.sip_pose()
+    batch = world.render(T).image.astype(np.float32)[None, None] / 255.0
+    out: dict[str, float] = {}
+    for backend in ("torch", "onnx"):
+        seg = Segmenter(weights, backend=backend, threads=2)
+        for _ in range(5):
+            seg.logits(batch)
+        times = []
+        for _ in range(n_frames):
+            t0 = time.perf_counter()
+            seg.logits(batch)
+            times.append(time.perf_counter() - t0)
+        out[f"{backend}_ms"] = round(float(np.median(times)) * 1e3, 2)
+    out["backend"] = min(("torch", "onnx"), key=lambda b: out[f"{b}_ms"])
+    out["ms_per_frame"] = out[f"{out['backend']}_ms"]
+    return out

@@ -12,6 +12,8 @@ import logging
 import sys
 from pathlib import Path
 
+import numpy as np
+
 log = logging.getLogger("sipnav")
 
 
@@ -78,6 +80,225 @@ def cmd_sim_compare_real(args: argparse.Namespace) -> int:
     return 0
 
 
+# --- LUS-Net ----------------------------------------------------------------------------
+def _names(text: str) -> list[str]:
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    if not names:
+        raise CliError(f"expected a comma-separated list of subject names, got {text!r}")
+    return names
+
+
+def cmd_dataset_generate(args: argparse.Namespace) -> int:
+    from .lusnet.generate import generate_dataset
+    from .sim import SubjectError, load_subjects
+
+    try:
+        available = load_subjects(args.subjects_file)
+    except SubjectError as exc:
+        raise CliError(str(exc)) from exc
+    names = _names(args.subjects)
+    unknown = [n for n in names if n not in available]
+    if unknown:
+        raise CliError(f"--subjects: unknown subject(s) {unknown}; available: {sorted(available)}")
+    manifest = generate_dataset([available[n] for n in names], Path(args.out), args.per_subject, seed=args.seed)
+    print(f"wrote {args.per_subject * len(names)} samples; manifest {manifest}")
+    return 0
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from .lusnet.train import TrainConfig, train
+
+    cfg = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed, augment=not args.no_augment)
+    summary = train(
+        Path(args.data),
+        Path(args.out),
+        train_subjects=_names(args.subjects) if args.subjects else None,
+        val_subjects=_names(args.val_subjects) if args.val_subjects else None,
+        config=cfg,
+        resume=args.resume,
+    )
+    last = summary["history"][-1]
+    print(f"trained {len(summary['history'])} epochs in {summary['train_minutes']:.1f} min; last epoch {last}")
+    print(f"weights: {Path(args.out) / 'model.safetensors'}")
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from .lusnet.train import evaluate
+    from .lusnet.weights import load_lusnet
+
+    model, _ = load_lusnet(args.weights)
+    result = evaluate(model, Path(args.data), _names(args.subjects) if args.subjects else None)
+    print(f"Dice PL {result['dice_pl']:.3f}  RS {result['dice_rs']:.3f}  on {result['images']} images")
+    print(json.dumps(result))
+    return 0
+
+
+def cmd_loso(args: argparse.Namespace) -> int:
+    from .lusnet.train import TrainConfig, evaluate, train
+    from .lusnet.weights import load_lusnet
+
+    subjects = _names(args.subjects)
+    if len(subjects) < 2:
+        raise CliError(f"--subjects needs at least two subjects for leave-one-out, got {subjects}")
+    out = Path(args.out)
+    rows = []
+    for k, held in enumerate(subjects, start=1):
+        rest = [s for s in subjects if s != held]
+        fold = out / f"fold{k}_{held}"
+        train(Path(args.data), fold, rest, None, TrainConfig(epochs=args.epochs, seed=args.seed), resume=True)
+        model, _ = load_lusnet(fold / "model.safetensors")
+        res = evaluate(model, Path(args.data), [held])
+        rows.append({"loo_dataset_id": k, "held_out": held, "pl_dice": round(res["dice_pl"], 3), "rs_dice": round(res["dice_rs"], 3)})
+        print(f"fold {k}: held out {held}: PL {res['dice_pl']:.3f}  RS {res['dice_rs']:.3f}")
+    pl = [r["pl_dice"] for r in rows]
+    rs = [r["rs_dice"] for r in rows]
+    import csv
+
+    with (out / "table1.csv").open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    lines = ["| LOO Dataset ID | held out | PL Dice Score | RS Dice Score |", "|---|---|---|---|"]
+    lines += [f"| {r['loo_dataset_id']} | {r['held_out']} | {r['pl_dice']:.2f} | {r['rs_dice']:.2f} |" for r in rows]
+    lines.append(f"| mean +- std | | {np.mean(pl):.2f} +- {np.std(pl):.2f} | {np.mean(rs):.2f} +- {np.std(rs):.2f} |")
+    table = "\n".join(lines)
+    (out / "table1.md").write_text(table + "\n")
+    print(table)
+    return 0
+
+
+def cmd_segment(args: argparse.Namespace) -> int:
+    from .lusnet.infer import Segmenter
+    from .lusnet.segment_files import segment_paths
+
+    seg = Segmenter(args.weights, backend=args.backend, onnx_path=args.onnx)
+    n = segment_paths([Path(p) for p in args.paths], Path(args.out), seg, every=args.every)
+    print(f"segmented {n} frames into {args.out}")
+    return 0
+
+
+def cmd_export_onnx(args: argparse.Namespace) -> int:
+    from .lusnet.infer import export_onnx
+    from .lusnet.weights import load_lusnet
+
+    model, _ = load_lusnet(args.weights)
+    out = Path(args.out) if args.out else Path(args.weights).with_suffix(".onnx")
+    export_onnx(model, out, tuple(model.config.input_size))
+    print(f"wrote {out}")
+    return 0
+
+
+def cmd_figure_real(args: argparse.Namespace) -> int:
+    from .viz import real_segmentation_figure
+
+    path, stats = real_segmentation_figure(Path(args.data), Path(args.out), weights=args.weights)
+    print(json.dumps(stats))
+    print(f"wrote {path}")
+    return 0
+
+
+# --- navigation ---------------------------------------------------------------------------
+def _experiment_config(args: argparse.Namespace):
+    from .eval.experiment import ExperimentConfig
+
+    return ExperimentConfig(
+        duration_s=args.duration,
+        offset_mm=args.offset_mm,
+        perception=args.perception,
+        offset_sign=1.0 if args.offset_sign >= 0 else -1.0,
+    )
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    import time
+
+    from .eval.experiment import make_perception, make_template, run_trial
+    from .eval.report import write_trial_report
+
+    t0 = time.perf_counter()
+    subject = _load_subject(args)
+    cfg = _experiment_config(args)
+    perception = make_perception(cfg.perception)
+    template, template_image = make_template(perception, cfg.template_space)
+    trial = run_trial(subject, 0, args.seed, template, perception, cfg, template_image=template_image)
+    out = Path(args.out)
+    label = "ORACLE ablation (ground-truth masks)" if perception.oracle else "LUS-Net in the loop"
+    m = write_trial_report(trial, out, f"SIP navigation on {subject.name} ({label}), {cfg.offset_mm} mm offset")
+    wall = time.perf_counter() - t0
+    print(f"subject {subject.name}, perception: {label}, offset {cfg.offset_mm} mm, {cfg.duration_s} s navigation")
+    print(
+        f"final pose error: {m['final_trans_mm_breathing']:.2f} mm, {m['final_rot_deg_breathing']:.2f} deg "
+        f"(vs the static reference pose: {m['final_trans_mm_static']:.2f} mm, {m['final_rot_deg_static']:.2f} deg)"
+    )
+    print(
+        f"similarity start -> end: NCC {m['ncc_start']:.3f} -> {m['ncc_end']:.3f}, NSSD {m['nssd_start']:.3f} -> "
+        f"{m['nssd_end']:.3f}, MI {m['mi_start']:.3f} -> {m['mi_end']:.3f}; RMS force error {m['rms_force_error_n']:.2f} N"
+    )
+    print(f"report: {out}/ (curves.png, image_strip.png, metrics.json); wall time {wall:.1f} s")
+    return 0
+
+
+def cmd_experiment(args: argparse.Namespace) -> int:
+    import time
+
+    from tqdm import tqdm
+
+    from .eval.experiment import make_perception, make_template, run_trial, summarise_subject
+    from .eval.report import trials_to_rows, write_image_strip, write_subject_figures, write_table2
+    from .sim import SubjectError, load_subjects
+
+    if args.trials < 1:
+        raise CliError(f"--trials={args.trials} must be >= 1")
+    try:
+        subjects = load_subjects(args.subjects)
+    except SubjectError as exc:
+        raise CliError(str(exc)) from exc
+    names = _names(args.only) if args.only else [n for n in subjects if not n.startswith("train")]
+    unknown = [n for n in names if n not in subjects]
+    if unknown:
+        raise CliError(f"--only: unknown subject(s) {unknown}; available: {sorted(subjects)}")
+    cfg = _experiment_config(args)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    perception = make_perception(cfg.perception)
+    template, template_image = make_template(perception, cfg.template_space)
+    all_rows, table_rows = [], []
+    bar = tqdm(total=len(names) * args.trials, desc="trials", unit="trial")
+    for name in names:
+        trials = []
+        for k in range(args.trials):
+            trials.append(run_trial(subjects[name], k, args.seed, template, perception, cfg, template_image=template_image))
+            bar.set_postfix(subject=name, trans_mm=f"{trials[-1].summary['final_trans_mm_breathing']:.2f}")
+            bar.update()
+        sub_out = out / name
+        label = "ORACLE ablation" if perception.oracle else "LUS-Net"
+        write_subject_figures(trials, sub_out, f"{name}: {args.trials} trials ({label})")
+        write_image_strip(trials[0], sub_out)
+        rows = trials_to_rows(trials)
+        (sub_out / "trials.json").write_text(json.dumps(rows, indent=2))
+        all_rows += rows
+        table_rows.append(summarise_subject(trials))
+    bar.close()
+    wall = time.perf_counter() - t0
+    import csv
+
+    with (out / "trials.csv").open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(all_rows[0]))
+        w.writeheader()
+        w.writerows(all_rows)
+    (out / "trials.json").write_text(json.dumps(all_rows, indent=2))
+    text = write_table2(table_rows, {n: subjects[n].bmi for n in names}, out)
+    sim_s = len(names) * args.trials * cfg.duration_s
+    meta = {"wall_s": wall, "simulated_s": sim_s, "real_time_factor": sim_s / wall, "perception": perception.name, "config": vars(cfg) if hasattr(cfg, "__dict__") else str(cfg)}
+    (out / "run.json").write_text(json.dumps(meta, indent=2, default=str))
+    print(f"Table II ({'ORACLE ablation' if perception.oracle else 'LUS-Net in the loop'}; pose errors vs the breathing-compensated SIP unless noted)")
+    print(text)
+    print(f"wall time {wall:.1f} s for {sim_s:.0f} s of navigation ({sim_s / wall:.2f}x real time); results in {out}")
+    return 0
+
+
 # --- bench -------------------------------------------------------------------------------
 def cmd_bench_sim(args: argparse.Namespace) -> int:
     from .bench import bench_sim
@@ -96,6 +317,17 @@ def cmd_bench_control(args: argparse.Namespace) -> int:
     result = bench_control(n_steps=args.steps)
     for k, v in result.items():
         if k != "step_us":
+            print(f"{k}: {v}")
+    print(json.dumps(result))
+    return 0
+
+
+def cmd_bench_seg(args: argparse.Namespace) -> int:
+    from .bench import bench_seg
+
+    result = bench_seg(n_frames=args.frames, weights=args.weights)
+    for k, v in result.items():
+        if k != "ms_per_frame":
             print(f"{k}: {v}")
     print(json.dumps(result))
     return 0
@@ -122,6 +354,87 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_sim_compare_real)
 
+    ds = sub.add_parser("dataset", help="LUS-Net data sets").add_subparsers(dest="dataset_command", required=True)
+    p = ds.add_parser("generate", help="write a segmentation data set from the simulator")
+    p.add_argument("--subjects", default="train1,train2,train3,train4,phantom", help="comma-separated subject names")
+    p.add_argument("--subjects-file", type=Path, default=None, help="TOML file of subjects (default: packaged)")
+    p.add_argument("--per-subject", type=int, default=250)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="results/dataset")
+    p.set_defaults(func=cmd_dataset_generate)
+
+    p = sub.add_parser("train", help="train LUS-Net (Adam, lr 2e-4, batch 4; resumable)")
+    p.add_argument("--data", default="results/dataset")
+    p.add_argument("--out", default="runs/lusnet")
+    p.add_argument("--subjects", default=None, help="training subjects (default: all in the data set)")
+    p.add_argument("--val-subjects", default=None, help="subjects to report Dice on after each epoch")
+    p.add_argument("--epochs", type=int, default=12)
+    p.add_argument("--batch-size", type=int, default=4)
+    p.add_argument("--lr", type=float, default=2e-4)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-augment", action="store_true")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("evaluate", help="Dice per class of a model on a data set")
+    p.add_argument("--weights", required=True)
+    p.add_argument("--data", required=True)
+    p.add_argument("--subjects", default=None)
+    p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("loso", help="leave-one-subject-out training and Table I")
+    p.add_argument("--data", default="results/dataset")
+    p.add_argument("--subjects", default="train1,train2,train3,train4")
+    p.add_argument("--epochs", type=int, default=6)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="runs/loso")
+    p.set_defaults(func=cmd_loso)
+
+    p = sub.add_parser("segment", help="run LUS-Net on images, folders of images or videos")
+    p.add_argument("paths", nargs="+", help="image files, folders or videos")
+    p.add_argument("--out", required=True)
+    p.add_argument("--weights", default=None, help="safetensors weights (default: shipped model)")
+    p.add_argument("--backend", choices=("onnx", "torch"), default="onnx")
+    p.add_argument("--onnx", default=None, help="ONNX file (default: next to the weights)")
+    p.add_argument("--every", type=int, default=1, help="use every N-th video frame")
+    p.set_defaults(func=cmd_segment)
+
+    p = sub.add_parser("export-onnx", help="export LUS-Net weights to ONNX")
+    p.add_argument("--weights", required=True)
+    p.add_argument("--out", default=None)
+    p.set_defaults(func=cmd_export_onnx)
+
+    fig = sub.add_parser("figure", help="figures").add_subparsers(dest="figure_command", required=True)
+    p = fig.add_parser("real-seg", help="LUS-Net on SIP frames of the real CC BY clips (credited)")
+    p.add_argument("--data", default="../shared/data/lus-real-cc-by")
+    p.add_argument("--out", default="docs/figures/lusnet_real.png")
+    p.add_argument("--weights", default=None)
+    p.set_defaults(func=cmd_figure_real)
+
+    def nav_args(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--duration", type=float, default=5.0, help="navigation time [s]")
+        p.add_argument("--perception", choices=("lusnet", "oracle"), default="lusnet",
+                       help="lusnet (default) or oracle: ground-truth masks, an ablation")
+        p.add_argument("--offset-sign", type=float, default=1.0, help="direction of the offset along probe x")
+
+    p = sub.add_parser("demo", help="one simulated SIP navigation with a report (the main job)")
+    _add_subject_args(p)
+    p.set_defaults(subject="human4")
+    p.add_argument("--offset-mm", type=float, default=17.5)
+    p.add_argument("--out", default="results/demo")
+    nav_args(p)
+    p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("experiment", help="the paper's protocol: 5 trials per subject, Table II")
+    p.add_argument("--subjects", type=Path, default=None, help="TOML file of subjects (default: packaged)")
+    p.add_argument("--only", default=None, help="comma-separated subset (default: all but train*)")
+    p.add_argument("--trials", type=int, default=5)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--offset-mm", type=float, default=None, help="deviation (default: d_rib/2 per subject)")
+    p.add_argument("--out", default="results/experiment")
+    nav_args(p)
+    p.set_defaults(func=cmd_experiment)
+
     bench = sub.add_parser("bench", help="speed and memory benchmarks").add_subparsers(dest="bench_command", required=True)
     p = bench.add_parser("sim", help="simulator frames/s (256x256 with masks, one core) and memory")
     p.add_argument("--subject", default="human1")
@@ -131,6 +444,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = bench.add_parser("control", help="one 1 kHz servo step (kinematics, laws, fusion, pseudo-inverse)")
     p.add_argument("--steps", type=int, default=20000)
     p.set_defaults(func=cmd_bench_control)
+    p = bench.add_parser("seg", help="LUS-Net ms per 256x256 frame, PyTorch and ONNX Runtime, 2 threads")
+    p.add_argument("--frames", type=int, default=100)
+    p.add_argument("--weights", default=None)
+    p.set_defaults(func=cmd_bench_seg)
     return parser
 
 
@@ -140,7 +457,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
         return int(args.func(args) or 0)
-    except (CliError, ValueError, FileNotFoundError) as exc:
+    except (CliError, ValueError, FileNotFoundError, KeyError) as exc:
         print(f"sipnav: error: {exc}", file=sys.stderr)
         return 2
 

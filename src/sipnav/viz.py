@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["overlay_masks", "image_statistics", "read_clip_frame", "sim_vs_real_figure", "REAL_CREDIT"]
+__all__ = ["overlay_masks", "image_statistics", "read_clip_frame", "real_segmentation_figure", "sim_vs_real_figure", "REAL_CREDIT"]
 
 #: Credit line for frames of the real CC BY 4.0 clips (see shared/data/lus-real-cc-by/README.md).
 REAL_CREDIT = (
@@ -127,3 +127,61 @@ def sim_vs_real_figure(data_dir: Path, out: Path, seed: int = 0, subjects: tuple
     fig.savefig(out, dpi=110)
     plt.close(fig)
     return out
+
+
+#: The 20 clips whose frames show the SIP (bat sign), per the data set's README.
+REAL_SIP_STEMS = (
+    "Reg_Image_182106_crop", "Reg_Image_182340_crop",
+    "Reg_pat1Image_132943", "Reg_pat1Image_133043", "Reg_pat1Image_133138", "Reg_pat1Image_133232",
+    "Reg_pat1Image_133327", "Reg_pat1Image_133410", "Reg_pat2Image_134138", "Reg_pat2Image_134348",
+    "Reg_pat3Image_134711", "Reg_pat3Image_134811", "Reg_pat3Image_134904", "Reg_pat3Image_135026",
+    "Reg_pat3Image_135128", "Reg_pat3Image_135215", "Reg_pat4Image_135904", "Reg_pat4Image_140238",
+    "Reg_pat4Image_140606", "Reg_pat4Image_140705",
+)
+
+
+def real_segmentation_figure(data_dir: Path, out: Path, weights: str | None = None) -> tuple[Path, dict]:
+    """LUS-Net overlays on the middle frame of each real SIP clip, with detection counts."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .lusnet.infer import Segmenter
+    from .perception.instances import instances_from_mask
+
+    clips = Path(data_dir) / "clips"
+    if not clips.is_dir():
+        raise FileNotFoundError(f"--data={str(data_dir)!r} has no clips/ folder (expected the lus-real-cc-by data set)")
+    seg = Segmenter(weights, backend="torch")
+    files = {p.stem: p for p in clips.iterdir()}
+    results = []
+    for stem in REAL_SIP_STEMS:
+        if stem not in files:
+            raise FileNotFoundError(f"clip {stem!r} is missing from {str(clips)!r}")
+        frame = read_clip_frame(files[stem])
+        s = seg.predict(frame)
+        min_area = max(int(frame.size * 30 / 65536), 1)
+        n_pl, n_rs = len(instances_from_mask(s.pl, min_area)), len(instances_from_mask(s.rs, min_area))
+        results.append((stem, frame, s, n_pl, n_rs))
+    cols = 5
+    rows = int(np.ceil(len(results) / cols))
+    fig, axes = plt.subplots(rows, cols, figsize=(3.0 * cols, 3.2 * rows))
+    for ax in axes.ravel():
+        ax.axis("off")
+    for ax, (stem, frame, s, n_pl, n_rs) in zip(axes.ravel(), results):
+        ax.imshow(overlay_masks(frame, s.pl, s.rs)[..., ::-1])
+        ax.set_title(f"{stem.replace('Reg_', '').replace('_crop', '')}\nPL {n_pl}  RS {n_rs}", fontsize=8)
+    fig.suptitle("LUS-Net (trained on simulation only) on real SIP frames: PL yellow, RS blue")
+    fig.text(0.5, 0.005, REAL_CREDIT.replace("resized to 256x256, no other change", "masks overlaid"), ha="center", fontsize=7)
+    fig.tight_layout(rect=(0, 0.02, 1, 0.97))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    stats = {
+        "frames": len(results),
+        "with_pl": sum(r[3] > 0 for r in results),
+        "with_rs": sum(r[4] > 0 for r in results),
+        "with_two_or_more_rs": sum(r[4] >= 2 for r in results),
+    }
+    return out, stats

@@ -1,5 +1,16 @@
 """Navigation: the closed loop of world, robot, perception and servo."""
 
-from .session import ClosedLoop, FeatureSource, LoopTrace, oracle_centroids
+from .perception import LUSNetPerception, OraclePerception, PerceptionResult
+from .session import ClosedLoop, FeatureSource, ForceSensor, ImageSource, LaserSensors, LoopTrace
 
-__all__ = ["ClosedLoop", "FeatureSource", "LoopTrace", "oracle_centroids"]
+__all__ = [
+    "ClosedLoop",
+    "FeatureSource",
+    "ForceSensor",
+    "ImageSource",
+    "LUSNetPerception",
+    "LaserSensors",
+    "LoopTrace",
+    "OraclePerception",
+    "PerceptionResult",
+]

@@ -11,7 +11,7 @@ lasers every ``laser_every`` steps, images every ``image_every`` steps
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Callable, Mapping
+from typing import Callable, Protocol
 
 import numpy as np
 
@@ -22,10 +22,24 @@ from ..servo.controller import JointVelocityCommand, ServoController, StopComman
 from ..servo.types import Stamped
 from ..sim.world import Frame, UltrasoundWorld
 
-__all__ = ["ClosedLoop", "LoopTrace", "FeatureSource"]
+__all__ = ["ClosedLoop", "LoopTrace", "FeatureSource", "ImageSource", "LaserSensors", "ForceSensor"]
 
-#: Turns a frame into per-class centroids ``{class: (n, 2)}`` in probe-frame mm.
-FeatureSource = Callable[[Frame], Mapping[str, np.ndarray]]
+#: Perception: a frame -> :class:`~sipnav.nav.perception.PerceptionResult` (centroids per class, masks).
+FeatureSource = Callable[[Frame], "PerceptionResult"]
+
+
+class ImageSource(Protocol):
+    """Where frames come from: the simulator renders at the probe pose; a scanner ignores it."""
+
+    def render(self, T_base_probe: np.ndarray, t: float) -> Frame: ...
+
+
+class LaserSensors(Protocol):
+    def laser_distances(self, T_base_probe: np.ndarray, t: float) -> np.ndarray: ...
+
+
+class ForceSensor(Protocol):
+    def contact_force(self, T_base_probe: np.ndarray, t: float) -> float: ...
 
 
 @dataclass
@@ -44,6 +58,8 @@ class LoopTrace:
     twist: list[np.ndarray] = field(default_factory=list)
     lasers: list[np.ndarray] = field(default_factory=list)
     frames: list[Frame] = field(default_factory=list)
+    frame_t: list[float] = field(default_factory=list)
+    perception: list = field(default_factory=list)
     features: list[dict] = field(default_factory=list)
     stops: list[tuple[float, str]] = field(default_factory=list)
 
@@ -63,9 +79,11 @@ class ClosedLoop:
 
     Parameters
     ----------
-    world, kinematics, robot, controller: the parts.
-    features: frame -> centroids per class (LUS-Net or an oracle); None runs
-        without images (IBVS must then be disabled in the controller).
+    world, kinematics, robot, controller: the parts. The world is the image
+        source, the lasers and the force sensor unless others are given.
+    features: perception, frame -> centroids per class (LUS-Net, or the
+        oracle ablation); None runs without images (IBVS must then be
+        disabled in the controller).
     template: the anatomical feature map's template (needed with ``features``).
     image_every, laser_every: sensor periods in base steps.
     perception_latency_steps: delay from image capture to features.
@@ -86,6 +104,9 @@ class ClosedLoop:
         perception_latency_steps: int = 10,
         keep_frames: bool = False,
         record_every: int = 10,
+        image_source: ImageSource | None = None,
+        lasers: LaserSensors | None = None,
+        force_sensor: ForceSensor | None = None,
     ) -> None:
         for name, v in (("image_every", image_every), ("laser_every", laser_every), ("record_every", record_every)):
             if not isinstance(v, int) or v < 1:
@@ -97,6 +118,9 @@ class ClosedLoop:
         if features is not None and template is None:
             raise ValueError("ClosedLoop: a feature source needs a template feature map")
         self.world, self.kin, self.robot, self.controller = world, kinematics, robot, controller
+        self.image_source = image_source or world
+        self.laser_sensors = lasers or world
+        self.force_sensor = force_sensor or world
         self.features_fn, self.template = features, template
         self.image_every, self.laser_every = image_every, laser_every
         self.latency = perception_latency_steps
@@ -116,17 +140,19 @@ class ClosedLoop:
         t = self.robot.t
         state = self.robot.read_state()
         T = self.kin.probe_pose(state.q)
-        force = Stamped(t, world.contact_force(T, t))
+        force = Stamped(t, self.force_sensor.contact_force(T, t))
         if k % self.laser_every == 0:
-            self._lasers = Stamped(t, world.laser_distances(T, t))
+            self._lasers = Stamped(t, self.laser_sensors.laser_distances(T, t))
         if self.features_fn is not None and k % self.image_every == 0:
-            frame = world.render(T, t)
-            centroids = self.features_fn(frame)
-            feats = self.template.features(centroids)
+            frame = self.image_source.render(T, t)
+            result = self.features_fn(frame)
+            feats = self.template.features(result.centroids)
             self._pending = (k + self.latency, Stamped(t, feats))
             self.trace.features.append(feats)
+            self.trace.frame_t.append(t)
             if self.keep_frames:
                 self.trace.frames.append(frame)
+                self.trace.perception.append(result)
         if self._pending is not None and k >= self._pending[0]:
             self._features = self._pending[1]
             self._pending = None
@@ -163,13 +189,3 @@ class ClosedLoop:
             if stop_on_stop and isinstance(cmd, StopCommand) and cmd.latched:
                 break
         return self.trace
-
-
-def oracle_centroids(frame: Frame, min_area_px: int = 30) -> dict[str, np.ndarray]:
-    """Ground-truth centroids from the simulator's instance masks (ORACLE ablation only)."""
-    from ..perception.instances import centroids_mm, instances_from_labels
-
-    return {
-        "pl": centroids_mm(instances_from_labels(frame.pl_instances, min_area_px), frame.geometry),
-        "rs": centroids_mm(instances_from_labels(frame.rs_instances, min_area_px), frame.geometry),
-    }

@@ -76,3 +76,4 @@ class AnatomicalFeatureMap:
             if feat is not None:
                 out[name] = (to_probe_point(feat[0]), to_probe_point(feat[1]))
         return out
+

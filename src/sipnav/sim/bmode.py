@@ -137,10 +137,8 @@ class BModeSimulator:
         delta = np.maximum(indent[:, self._n_elev // 2], 0.0)
 
         P = self._pts @ R.T.astype(np.float32) + p_mm.astype(np.float32)
-        u = P[:, 0].reshape(L, S)
-        v = P[:, 1].reshape(L, S)
-        z = P[:, 2].reshape(L, S)
-        d_obs = chest.skin_height_mm(u, v) + rise - z
+        # Tissue coordinates: foot point on the skin and depth along the skin normal.
+        u, v, d_obs = chest.normal_coordinates(P[:, 0].reshape(L, S), P[:, 1].reshape(L, S), P[:, 2].reshape(L, S), rise)
         d = chest.undeform_depth(d_obs, delta[:, None]).astype(np.float32)
 
         # --- ribs and their shadows -------------------------------------------------------

@@ -61,6 +61,27 @@ class Chest:
         n = np.array([-dh_du, -dh_dv, 1.0])
         return n / np.linalg.norm(n)
 
+    def normal_coordinates(
+        self, u: np.ndarray, v: np.ndarray, z: np.ndarray, rise_mm: float, iterations: int = 2
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Tissue coordinates ``(u0, v0, d)`` of chest-frame points ``(u, v, z)`` [mm].
+
+        ``(u0, v0)`` is the foot of the point on the (risen) skin along the
+        skin normal and ``d`` the depth along that normal, so that ribs and
+        pleura follow the curved chest wall at constant depth (as anatomy does)
+        rather than at constant vertical depth. Fixed-point iterations from the
+        vertical projection; two are exact to ~0.01 mm for the radii here.
+        """
+        u0, v0 = u, v
+        for _ in range(iterations):
+            hu = -2 * self._a_u * u0 + self._k_uv * v0
+            hv = -2 * self._a_v * v0 + self._k_uv * u0
+            inv_n = 1.0 / np.sqrt(1.0 + hu * hu + hv * hv)
+            d = (self.skin_height_mm(u0, v0) + rise_mm - z) * inv_n
+            u0 = u - d * hu * inv_n
+            v0 = v - d * hv * inv_n
+        return u0, v0, d
+
     def ray_skin_distance_mm(self, origins: np.ndarray, directions: np.ndarray, rise_mm: float) -> np.ndarray:
         """Distance along rays to the (risen) skin, ``inf`` where a ray misses.
 

@@ -102,8 +102,11 @@ class UltrasoundWorld:
     ----------
     subject: the anatomy.
     config: probe, image, sensors and placement.
-    seed: seeds the tissue speckle (same seed, same images) and sensor noise.
+    seed: seeds the tissue speckle (same seed, same images) and, unless
+        ``noise_seed`` is given, the electronic and sensor noise.
     breathing_phase: breathing phase at ``t = 0`` [rad].
+    noise_seed: seeds image noise and sensor noise separately from the tissue
+        (repeated trials on one subject: same tissue, other noise).
     """
 
     #: Indentation beyond which a pose is physically impossible (probe inside the chest wall).
@@ -115,9 +118,11 @@ class UltrasoundWorld:
         config: WorldConfig | None = None,
         seed: int = 0,
         breathing_phase: float = 0.0,
+        noise_seed: int | None = None,
     ) -> None:
-        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-            raise ValueError(f"UltrasoundWorld: seed={seed!r} must be a non-negative integer")
+        for name, value in (("seed", seed), ("noise_seed", seed if noise_seed is None else noise_seed)):
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
+                raise ValueError(f"UltrasoundWorld: {name}={value!r} must be a non-negative integer")
         self.subject = subject
         self.config = config or WorldConfig()
         self.seed = int(seed)
@@ -125,7 +130,8 @@ class UltrasoundWorld:
         self.geometry = ImageGeometry.for_probe(self.config.probe, self.config.image_width, self.config.image_height)
         self.speckle = speckle_field(self.seed)
         self.bmode = BModeSimulator(self.chest, self.speckle, self.config.probe, self.geometry, self.config.bmode)
-        self._sensor_rng = np.random.default_rng(np.random.SeedSequence([self.seed, 0x1A5E7]))
+        self.noise_seed = self.seed if noise_seed is None else int(noise_seed)
+        self._sensor_rng = np.random.default_rng(np.random.SeedSequence([self.noise_seed, 0x1A5E7]))
         self._force_bias = 0.0
         self._force_t: float | None = None
         self._T_chest_base = inv_T(np.asarray(self.config.T_base_chest, dtype=float))
@@ -188,7 +194,7 @@ class UltrasoundWorld:
         """B-mode frame and ground-truth masks at pose ``T_base_probe`` and time ``t`` [s]."""
         R, p_mm = self.probe_in_chest(T_base_probe)
         self._check_inside(R, p_mm, t)
-        noise_rng = np.random.default_rng(np.random.SeedSequence([self.seed, 0xB0DE, int(round(t * 1e6)) & 0xFFFFFFFF]))
+        noise_rng = np.random.default_rng(np.random.SeedSequence([self.noise_seed, 0xB0DE, int(round(t * 1e6)) & 0xFFFFFFFF]))
         image, pl, rs, scan = self.bmode.render(R, p_mm, t, noise_rng)
         return Frame(
             image=image,

@@ -1,0 +1,267 @@
+"""The paper's navigation protocol (Sec. III-A/B) on simulated subjects.
+
+Per trial:
+
+1. *SIP identification*: the reference pose is the SIP of the subject (centre
+   of an intercostal space, normal to the skin, 3.5 N) and the reference image
+   the frame there.
+2. *Deviation*: the probe is translated by ``d_rib / 2`` along its own x axis
+   (keeping its orientation, so it is no longer normal to the curved skin).
+3. *Navigation* for ``duration_s`` with the template taken from the phantom's
+   SIP at a different rib space, processed by the same perception.
+
+Pose errors are reported against the static reference pose (the paper's
+definition) and against the breathing-compensated SIP (the reference moved
+with the chest at the same instant): with the probe riding on a breathing
+chest the first includes the chest's rise.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..frames import make_T
+from ..nav.perception import LUSNetPerception, OraclePerception
+from ..nav.session import ClosedLoop
+from ..perception.afm import AnatomicalFeatureMap
+from ..robot import PandaKinematics, SimulatedRobot
+from ..servo import IBVS, ForceRegulation, NormalPositioning, ServoController
+from ..sim import Subject, UltrasoundWorld, get_subject
+from .metrics import mutual_information, ncc, nssd_series, pixel_distance, pose_error_mm_deg, rms_force_error
+
+__all__ = ["ExperimentConfig", "TARGETS", "TrialResult", "make_perception", "make_template", "run_trial", "summarise_subject"]
+
+#: Issue targets for the humans (translation mm, rotation deg, convergence s, RMS force N).
+TARGETS = {"trans_mm": 2.0, "rot_deg": 2.0, "converge_s": 4.0, "rms_force_n": 0.5}
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """Protocol parameters.
+
+    Attributes
+    ----------
+    duration_s: navigation time per trial (the paper's 5 s).
+    force_n: desired contact force.
+    offset_sign: direction of the d_rib/2 deviation along probe x.
+    offset_mm: deviation; None = d_rib / 2 of each subject.
+    template_space: intercostal space of the phantom template (0 = the SIP's own).
+    perception: ``"lusnet"`` (default) or ``"oracle"`` (ablation with ground-truth masks).
+    mi_bins: histogram bins of the mutual information.
+    """
+
+    duration_s: float = 5.0
+    force_n: float = 3.5
+    offset_sign: float = 1.0
+    offset_mm: float | None = None
+    template_space: int = 1
+    perception: str = "lusnet"
+    mi_bins: int = 32
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.duration_s) and self.duration_s > 0):
+            raise ValueError(f"ExperimentConfig: duration_s={self.duration_s!r} must be > 0")
+        if self.perception not in ("lusnet", "oracle"):
+            raise ValueError(f"ExperimentConfig: perception={self.perception!r}, expected 'lusnet' or 'oracle'")
+        if self.offset_sign not in (-1.0, 1.0):
+            raise ValueError(f"ExperimentConfig: offset_sign={self.offset_sign!r} must be +1 or -1")
+
+
+@dataclass
+class TrialResult:
+    """Everything one navigation produced. Series are at the image rate (``frame_t``)."""
+
+    subject: str
+    trial: int
+    seed: int
+    perception: str
+    frame_t: np.ndarray
+    ncc: np.ndarray
+    nssd: np.ndarray
+    mi: np.ndarray
+    pose_t: np.ndarray
+    pose_static: list[dict]
+    pose_breathing: list[dict]
+    force_t: np.ndarray
+    force_n: np.ndarray
+    pixel_distance_template: dict[str, np.ndarray]
+    pixel_distance_reference: dict[str, np.ndarray]
+    summary: dict = field(default_factory=dict)
+    frames: list = field(default_factory=list, repr=False)
+    masks: list = field(default_factory=list, repr=False)
+    reference_image: np.ndarray | None = field(default=None, repr=False)
+    template_image: np.ndarray | None = field(default=None, repr=False)
+
+
+def make_perception(kind: str, segmenter=None):
+    """The perception of a run: LUS-Net (default) or the oracle ablation."""
+    return OraclePerception() if kind == "oracle" else LUSNetPerception(segmenter)
+
+
+def make_template(perception, template_space: int = 1, seed: int = 0) -> tuple[AnatomicalFeatureMap, np.ndarray]:
+    """Template feature map from the phantom's SIP at intercostal space ``template_space``."""
+    phantom = UltrasoundWorld(get_subject("phantom"), seed=seed)
+    u = template_space * phantom.subject.rib_spacing_mm
+    T = phantom.surface_pose(u, 0.0, phantom.indentation_for_force(3.5, u))
+    frame = phantom.render(T)
+    result = perception(frame)
+    if not any(len(v) for v in result.centroids.values()):
+        raise RuntimeError("template: the perception found no anatomy in the phantom's SIP image")
+    return AnatomicalFeatureMap(result.centroids), frame.image
+
+
+def _feature_px(world: UltrasoundWorld, feats: dict, idx: int) -> dict[str, np.ndarray]:
+    """Image ``(col, row)`` of the query (idx 0) or template (idx 1) point of each class."""
+    out = {}
+    for name, pair in feats.items():
+        x_mm, z_mm = pair[idx][0] * 1000.0, pair[idx][2] * 1000.0
+        out[name] = np.array(world.geometry.mm_to_pixel(x_mm, z_mm))
+    return out
+
+
+def run_trial(
+    subject: Subject,
+    trial: int,
+    seed: int,
+    template: AnatomicalFeatureMap,
+    perception,
+    config: ExperimentConfig | None = None,
+    kinematics: PandaKinematics | None = None,
+    keep_frames: bool = True,
+    template_image: np.ndarray | None = None,
+) -> TrialResult:
+    """One navigation: deviation of d_rib/2 from the SIP, then ``duration_s`` of servoing."""
+    cfg = config or ExperimentConfig()
+    rng = np.random.default_rng([seed, trial, 0x7A1])
+    world = UltrasoundWorld(
+        subject, seed=seed, breathing_phase=float(rng.uniform(0, 2 * math.pi)), noise_seed=int(rng.integers(2**31))
+    )
+    kin = kinematics or PandaKinematics()
+    T_ref = world.sip_pose(cfg.force_n, t=0.0)
+    ref_frame = world.render(T_ref, 0.0)
+    ref_result = perception(ref_frame)
+    ref_feats = template.features(ref_result.centroids)
+    offset = (cfg.offset_mm if cfg.offset_mm is not None else subject.rib_spacing_mm / 2) * cfg.offset_sign
+    T_start = T_ref @ make_T(p=np.array([offset / 1000.0, 0.0, 0.0]))
+    robot = SimulatedRobot(kin, kin.inverse_kinematics(T_start))
+    ctl = ServoController(kin, NormalPositioning(), ForceRegulation(), IBVS())
+    loop = ClosedLoop(world, kin, robot, ctl, features=perception, template=template, keep_frames=True, record_every=33)
+    trace = loop.run(cfg.duration_s)
+
+    fan = world.bmode.converter.fan_mask
+    images = [f.image for f in trace.frames]
+    ref = ref_frame.image
+    result = TrialResult(
+        subject=subject.name,
+        trial=trial,
+        seed=seed,
+        perception=perception.name,
+        frame_t=np.asarray(trace.frame_t),
+        ncc=np.array([ncc(im, ref, fan) for im in images]),
+        nssd=nssd_series(images, ref, fan),
+        mi=np.array([mutual_information(im, ref, cfg.mi_bins, fan) for im in images]),
+        pose_t=np.asarray(trace.t),
+        pose_static=[pose_error_mm_deg(T_ref, T) for T in trace.T_base_probe],
+        pose_breathing=[pose_error_mm_deg(world.sip_pose(cfg.force_n, t=t), T) for t, T in zip(trace.t, trace.T_base_probe)],
+        force_t=np.asarray(trace.t),
+        force_n=np.asarray(trace.force_n),
+        pixel_distance_template={},
+        pixel_distance_reference={},
+        frames=images if keep_frames else [],
+        masks=[(p.pl_mask, p.rs_mask) for p in trace.perception] if keep_frames else [],
+        reference_image=ref,
+        template_image=template_image,
+    )
+    ref_px = _feature_px(world, ref_feats, 0)
+    for name in ("pl", "rs"):
+        d_t, d_r = [], []
+        for feats in trace.features:
+            if name in feats:
+                q = _feature_px(world, {name: feats[name]}, 0)[name]
+                d_t.append(pixel_distance(q, _feature_px(world, {name: feats[name]}, 1)[name]))
+                d_r.append(pixel_distance(q, ref_px[name]) if name in ref_px else np.nan)
+            else:
+                d_t.append(np.nan)  # not detected in that frame
+                d_r.append(np.nan)
+        result.pixel_distance_template[name] = np.array(d_t)
+        result.pixel_distance_reference[name] = np.array(d_r)
+    result.summary = _trial_summary(result, cfg, trace.stops)
+    return result
+
+
+def _converge_time(t: np.ndarray, trans: np.ndarray, rot: np.ndarray) -> float:
+    """First time after which the error stays within the targets (inf if never)."""
+    ok = (trans < TARGETS["trans_mm"]) & (rot < TARGETS["rot_deg"])
+    if not ok[-1]:
+        return math.inf
+    bad = np.nonzero(~ok)[0]
+    return float(t[bad[-1] + 1]) if bad.size else float(t[0])
+
+
+def _trial_summary(r: TrialResult, cfg: ExperimentConfig, stops: list) -> dict:
+    def rel(series: np.ndarray) -> float:
+        return float(100 * (series[-1] - series[0]) / abs(series[0])) if series[0] != 0 else math.nan
+
+    out = {
+        "subject": r.subject,
+        "trial": r.trial,
+        "seed": r.seed,
+        "perception": r.perception,
+        "ncc_start": float(r.ncc[0]),
+        "ncc_end": float(r.ncc[-1]),
+        "delta_ncc_pct": rel(r.ncc),
+        "nssd_start": float(r.nssd[0]),
+        "nssd_end": float(r.nssd[-1]),
+        "delta_nssd_pct": float(100 * (r.nssd[-1] - r.nssd[0])),
+        "mi_start": float(r.mi[0]),
+        "mi_end": float(r.mi[-1]),
+        "delta_mi_pct": rel(r.mi),
+        "rms_force_error_n": rms_force_error(r.force_n[r.force_t > 0.0], cfg.force_n),
+        "stops": [s[1] for s in stops],
+    }
+    for key, series in (("static", r.pose_static), ("breathing", r.pose_breathing)):
+        trans = np.array([p["trans_mm"] for p in series])
+        rot = np.array([p["rot_deg"] for p in series])
+        out[f"final_trans_mm_{key}"] = float(trans[-1])
+        out[f"final_rot_deg_{key}"] = float(rot[-1])
+        out[f"converge_s_{key}"] = _converge_time(r.pose_t, trans, rot)
+        for axis in ("tx_mm", "ty_mm", "tz_mm", "rx_deg", "ry_deg", "rz_deg"):
+            out[f"final_{axis}_{key}"] = float(series[-1][axis])
+    out["success"] = bool(out["final_trans_mm_breathing"] < TARGETS["trans_mm"] and out["final_rot_deg_breathing"] < TARGETS["rot_deg"])
+    return out
+
+
+def summarise_subject(trials: list[TrialResult]) -> dict:
+    """Table II row: mean +- std over the trials of one subject."""
+    s = [t.summary for t in trials]
+
+    def ms(key: str) -> tuple[float, float]:
+        v = np.array([x[key] for x in s], dtype=float)
+        return float(np.mean(v)), float(np.std(v))
+
+    row = {"subject": s[0]["subject"], "trials": len(s), "perception": s[0]["perception"]}
+    for key in (
+        "delta_ncc_pct",
+        "delta_nssd_pct",
+        "delta_mi_pct",
+        "final_trans_mm_static",
+        "final_rot_deg_static",
+        "final_trans_mm_breathing",
+        "final_rot_deg_breathing",
+        "rms_force_error_n",
+        "converge_s_breathing",
+    ):
+        row[f"{key}_mean"], row[f"{key}_std"] = ms(key)
+    row["successes"] = int(sum(x["success"] for x in s))
+    return row
+
+
+def timed(fn, *args, **kwargs):
+    """``(result, seconds)`` of a call."""
+    t0 = time.perf_counter()
+    out = fn(*args, **kwargs)
+    return out, time.perf_counter() - t0

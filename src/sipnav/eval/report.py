@@ -1,0 +1,173 @@
+"""Reports of navigation trials: the curves of Fig. 4/5, image strips (Fig. 4f/6), tables."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from .experiment import TrialResult
+
+__all__ = ["write_trial_report", "write_subject_figures", "write_table2", "trials_to_rows", "TABLE2_COLUMNS"]
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _band(ax, t: np.ndarray, series: list[np.ndarray], label: str, colour=None) -> None:
+    n = min(len(s) for s in series)
+    arr = np.array([s[:n] for s in series], dtype=float)
+    mean, std = np.nanmean(arr, axis=0), np.nanstd(arr, axis=0)
+    (line,) = ax.plot(t[:n], mean, label=label, color=colour)
+    ax.fill_between(t[:n], mean - std, mean + std, alpha=0.2, color=line.get_color())
+
+
+def write_subject_figures(trials: list[TrialResult], out: Path, title: str, pose: str = "breathing") -> list[Path]:
+    """Fig. 4/5-style panels (mean +- std over trials): similarity, pose error, pixel distance, force."""
+    plt = _plt()
+    out.mkdir(parents=True, exist_ok=True)
+    t_img = trials[0].frame_t
+    t_pose = trials[0].pose_t
+    fig, axes = plt.subplots(2, 3, figsize=(15, 7.5))
+    ax = axes[0, 0]
+    for key, label in (("ncc", "NCC"), ("nssd", "NSSD"), ("mi", "MI [nats]")):
+        _band(ax, t_img, [getattr(r, key) for r in trials], label)
+    ax.set(title="similarity to the reference image", xlabel="time [s]")
+    ax.legend()
+    series = [r.pose_breathing if pose == "breathing" else r.pose_static for r in trials]
+    ax = axes[0, 1]
+    for axis in "xyz":
+        _band(ax, t_pose, [np.array([p[f"t{axis}_mm"] for p in s]) for s in series], f"t{axis}")
+    ax.set(title=f"translational error ({pose} reference, base frame)", xlabel="time [s]", ylabel="mm")
+    ax.axhline(0, color="k", lw=0.5)
+    ax.legend()
+    ax = axes[0, 2]
+    for axis in "xyz":
+        _band(ax, t_pose, [np.array([p[f"r{axis}_deg"] for p in s]) for s in series], f"r{axis}")
+    ax.set(title="rotational error", xlabel="time [s]", ylabel="deg")
+    ax.axhline(0, color="k", lw=0.5)
+    ax.legend()
+    ax = axes[1, 0]
+    for name in ("pl", "rs"):
+        _band(ax, t_img, [r.pixel_distance_template[name] for r in trials], f"{name.upper()} to template")
+    ax.set(title="pixel distance of paired anatomies (gaps: not detected)", xlabel="time [s]", ylabel="px")
+    ax.legend()
+    ax = axes[1, 1]
+    _band(ax, trials[0].force_t, [r.force_n for r in trials], "measured force")
+    ax.axhline(3.5, color="k", ls="--", lw=0.8, label="target 3.5 N")
+    ax.set(title="contact force", xlabel="time [s]", ylabel="N")
+    ax.legend()
+    ax = axes[1, 2]
+    _band(ax, t_pose, [np.array([p["trans_mm"] for p in s]) for s in series], "translation [mm]")
+    _band(ax, t_pose, [np.array([p["rot_deg"] for p in s]) for s in series], "rotation [deg]")
+    ax.axhline(2.0, color="k", ls="--", lw=0.8, label="2 mm / 2 deg")
+    ax.set(title="pose error norm", xlabel="time [s]", yscale="log")
+    ax.legend()
+    fig.suptitle(title)
+    fig.tight_layout()
+    path = out / "curves.png"
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return [path]
+
+
+def write_image_strip(trial: TrialResult, out: Path, times=(0.0, 0.5, 1.0, 2.0, 3.0, 5.0)) -> Path:
+    """Frames at several timestamps with the segmentation outlined, beside reference and template."""
+    import cv2
+
+    from ..viz import overlay_masks
+
+    tiles, labels = [], []
+    if trial.template_image is not None:
+        tiles.append(cv2.cvtColor(trial.template_image, cv2.COLOR_GRAY2BGR))
+        labels.append("template (phantom)")
+    if trial.reference_image is not None:
+        tiles.append(cv2.cvtColor(trial.reference_image, cv2.COLOR_GRAY2BGR))
+        labels.append("reference (SIP)")
+    for t in times:
+        i = int(np.argmin(np.abs(trial.frame_t - t)))
+        pl, rs = trial.masks[i]
+        tiles.append(overlay_masks(trial.frames[i], pl, rs))
+        labels.append(f"t = {trial.frame_t[i]:.2f} s")
+    for tile, label in zip(tiles, labels):
+        cv2.putText(tile, label, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+    path = out / "image_strip.png"
+    cv2.imwrite(str(path), np.hstack(tiles))
+    return path
+
+
+def _clean(v):
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
+def write_trial_report(trial: TrialResult, out: Path, title: str) -> dict:
+    """One trial's report folder: curves, image strip, metrics.json."""
+    out.mkdir(parents=True, exist_ok=True)
+    write_subject_figures([trial], out, title)
+    write_image_strip(trial, out)
+    metrics = {k: _clean(v) for k, v in trial.summary.items()}
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    return metrics
+
+
+TABLE2_COLUMNS = [
+    ("subject", "subject"),
+    ("bmi", "BMI"),
+    ("delta_ncc_pct", "dNCC [%]"),
+    ("delta_nssd_pct", "dNSSD [pp]"),
+    ("delta_mi_pct", "dMI [%]"),
+    ("final_trans_mm_breathing", "trans [mm]"),
+    ("final_rot_deg_breathing", "rot [deg]"),
+    ("final_trans_mm_static", "trans vs static ref [mm]"),
+    ("final_rot_deg_static", "rot vs static ref [deg]"),
+    ("rms_force_error_n", "RMS force err [N]"),
+    ("converge_s_breathing", "converged [s]"),
+    ("successes", "within 2 mm / 2 deg"),
+]
+
+
+def trials_to_rows(trials: list[TrialResult]) -> list[dict]:
+    """Per-trial summary rows (JSON-safe)."""
+    return [{k: _clean(v) if not isinstance(v, list) else "; ".join(v) for k, v in t.summary.items()} for t in trials]
+
+
+def write_table2(rows: list[dict], bmis: dict[str, float], out: Path) -> str:
+    """Table II (mean +- std per subject) as CSV and as printed text; returns the text."""
+    header = [label for _, label in TABLE2_COLUMNS]
+    lines = []
+    csv_rows = []
+    for row in rows:
+        cells, rec = [], {}
+        for key, label in TABLE2_COLUMNS:
+            if key == "subject":
+                val = row["subject"]
+            elif key == "bmi":
+                val = f"{bmis.get(row['subject'], float('nan')):.1f}"
+            elif key == "successes":
+                val = f"{row['successes']}/{row['trials']}"
+            else:
+                val = f"{row[key + '_mean']:.2f} +- {row[key + '_std']:.2f}"
+            cells.append(val)
+            rec[label] = val
+        lines.append(cells)
+        csv_rows.append(rec)
+    with (out / "table2.csv").open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=header)
+        w.writeheader()
+        w.writerows(csv_rows)
+    widths = [max(len(h), *(len(r[i]) for r in lines)) for i, h in enumerate(header)]
+    fmt = "  ".join(f"{{:<{w}}}" for w in widths)
+    text = "\n".join([fmt.format(*header), fmt.format(*["-" * w for w in widths])] + [fmt.format(*r) for r in lines])
+    (out / "table2.txt").write_text(text + "\n")
+    return text

@@ -1,0 +1,167 @@
+"""LUS-Net inference on frames of any size, with PyTorch or ONNX Runtime.
+
+Frames are brought to the network's working resolution the way the simulator
+frames its images: the fan's bounding box (non-black region) is cropped and
+resized to ``input_size``; masks are mapped back to the input frame's pixels.
+ONNX Runtime is the default backend: ``sipnav bench seg`` measures it faster
+than PyTorch on the CPU. A missing ONNX file is an error, never a silent switch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .model import CLASSES
+
+__all__ = ["Segmenter", "Segmentation", "default_weights_path", "default_onnx_path", "export_onnx", "fan_bbox"]
+
+
+def default_weights_path() -> Path:
+    """The shipped LUS-Net weights."""
+    return Path(str(resources.files("sipnav") / "data" / "lusnet.safetensors"))
+
+
+def default_onnx_path() -> Path:
+    """The shipped ONNX export of the same weights."""
+    return Path(str(resources.files("sipnav") / "data" / "lusnet.onnx"))
+
+
+def fan_bbox(image: np.ndarray, threshold: int = 12) -> tuple[int, int, int, int]:
+    """``(x0, y0, x1, y1)`` bounding box of the image's largest bright region (the fan)."""
+    small = cv2.GaussianBlur(image, (0, 0), 3)
+    mask = (small > threshold).astype(np.uint8)
+    n, _, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    if n <= 1:
+        return 0, 0, image.shape[1], image.shape[0]
+    i = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    x, y, w, h = (int(stats[i, k]) for k in (cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP, cv2.CC_STAT_WIDTH, cv2.CC_STAT_HEIGHT))
+    return x, y, x + w, y + h
+
+
+def export_onnx(model, path: str | Path, size: tuple[int, int] = (256, 256)) -> Path:
+    """Export ``model`` to ONNX with a dynamic batch axis at input ``(B, 1, H, W)``."""
+    import torch
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    x = torch.zeros(1, 1, *size)
+    torch.onnx.export(
+        model.eval(),
+        (x,),
+        str(path),
+        input_names=["image"],
+        output_names=["logits"],
+        dynamic_axes={"image": {0: "batch"}, "logits": {0: "batch"}},
+        opset_version=17,
+        dynamo=False,
+    )
+    return path
+
+
+@dataclass(frozen=True)
+class Segmentation:
+    """Masks of one frame at the input's size.
+
+    Attributes
+    ----------
+    pl, rs: ``(H, W)`` bool masks.
+    prob: ``(2, H, W)`` float32 probabilities (PL, RS).
+    """
+
+    pl: np.ndarray
+    rs: np.ndarray
+    prob: np.ndarray
+
+
+class Segmenter:
+    """Runs LUS-Net on grey or colour frames of any size.
+
+    Parameters
+    ----------
+    weights: safetensors weights (default: the shipped model).
+    backend: ``"onnx"`` (ONNX Runtime, default) or ``"torch"``.
+    onnx_path: ONNX file for the onnx backend (default: the shipped export).
+    threads: CPU threads.
+    threshold: probability threshold of the masks.
+    """
+
+    def __init__(
+        self,
+        weights: str | Path | None = None,
+        backend: str = "onnx",
+        onnx_path: str | Path | None = None,
+        threads: int = 2,
+        threshold: float = 0.5,
+    ) -> None:
+        from .weights import load_lusnet
+
+        if backend not in ("onnx", "torch"):
+            raise ValueError(f"backend={backend!r}, expected 'onnx' or 'torch'")
+        if not 0.0 < threshold < 1.0:
+            raise ValueError(f"threshold={threshold!r} must lie in (0, 1)")
+        self.weights = Path(weights) if weights is not None else default_weights_path()
+        self.model, self.meta = load_lusnet(self.weights)
+        self.size = tuple(self.model.config.input_size)
+        self.backend = backend
+        self.threshold = threshold
+        if backend == "onnx":
+            import onnxruntime as ort
+
+            path = Path(onnx_path) if onnx_path is not None else (
+                default_onnx_path() if weights is None else self.weights.with_suffix(".onnx")
+            )
+            if not path.is_file():
+                raise FileNotFoundError(
+                    f"ONNX file {str(path)!r} does not exist; export it with 'sipnav export-onnx' or use backend='torch'"
+                )
+            so = ort.SessionOptions()
+            so.intra_op_num_threads = threads
+            so.inter_op_num_threads = 1
+            self._session = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+        else:
+            import torch
+
+            torch.set_num_threads(threads)
+
+    def _check(self, image: np.ndarray) -> np.ndarray:
+        image = np.asarray(image)
+        if image.ndim == 3 and image.shape[2] in (3, 4):
+            image = cv2.cvtColor(image[..., :3], cv2.COLOR_BGR2GRAY)
+        if image.ndim != 2 or min(image.shape) < 16:
+            raise ValueError(f"image must be (H, W) grey or (H, W, 3) colour with H, W >= 16, got shape {image.shape}")
+        if image.dtype != np.uint8:
+            raise ValueError(f"image must be uint8, got {image.dtype}")
+        return image
+
+    def logits(self, batch: np.ndarray) -> np.ndarray:
+        """Network logits ``(B, 2, h, w)`` of float32 ``batch (B, 1, h, w)`` in [0, 1] at the working size."""
+        if self.backend == "onnx":
+            return self._session.run(None, {"image": batch.astype(np.float32)})[0]
+        import torch
+
+        with torch.inference_mode():
+            return self.model(torch.from_numpy(batch.astype(np.float32))).numpy()
+
+    def predict(self, image: np.ndarray, crop_fan: bool = True) -> Segmentation:
+        """Segment one frame; masks come back at the frame's size.
+
+        ``crop_fan`` crops the fan's bounding box first (for scanner frames with
+        borders); the simulator's frames are already framed that way.
+        """
+        image = self._check(image)
+        H, W = image.shape
+        x0, y0, x1, y1 = fan_bbox(image) if crop_fan else (0, 0, W, H)
+        crop = image[y0:y1, x0:x1]
+        h, w = self.size
+        x = cv2.resize(crop, (w, h), interpolation=cv2.INTER_AREA).astype(np.float32)[None, None] / 255.0
+        logit = self.logits(x)[0]
+        prob_small = 1.0 / (1.0 + np.exp(-logit))
+        prob = np.zeros((len(CLASSES), H, W), np.float32)
+        for c in range(len(CLASSES)):
+            prob[c, y0:y1, x0:x1] = cv2.resize(prob_small[c], (x1 - x0, y1 - y0), interpolation=cv2.INTER_LINEAR)
+        return Segmentation(pl=prob[0] > self.threshold, rs=prob[1] > self.threshold, prob=prob)

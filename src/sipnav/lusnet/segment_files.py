@@ -1,0 +1,83 @@
+"""``sipnav segment``: LUS-Net over image files, folders of images and videos."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Iterator
+
+import cv2
+import numpy as np
+
+from ..perception.instances import instances_from_mask
+from ..viz import overlay_masks
+from .infer import Segmenter
+
+__all__ = ["iter_frames", "segment_paths", "IMAGE_SUFFIXES", "VIDEO_SUFFIXES"]
+
+IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff"}
+VIDEO_SUFFIXES = {".mp4", ".mpeg", ".mpg", ".mov", ".avi", ".mkv"}
+
+
+def iter_frames(paths: list[Path], every: int = 1) -> Iterator[tuple[str, np.ndarray]]:
+    """Yield ``(stem, grey frame)`` for image files, images in folders and video frames.
+
+    Video frames are named ``<stem>_f<index>``; every ``every``-th frame is used.
+    """
+    if every < 1:
+        raise ValueError(f"every={every!r} must be >= 1")
+    for path in paths:
+        path = Path(path)
+        if path.is_dir():
+            files = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES | VIDEO_SUFFIXES)
+            yield from iter_frames(files, every)
+        elif not path.exists():
+            raise FileNotFoundError(f"input {str(path)!r} does not exist")
+        elif path.suffix.lower() in IMAGE_SUFFIXES:
+            img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+            if img is None:
+                raise ValueError(f"input {str(path)!r} is not a readable image")
+            yield path.stem, img
+        elif path.suffix.lower() in VIDEO_SUFFIXES:
+            cap = cv2.VideoCapture(str(path))
+            if not cap.isOpened():
+                raise ValueError(f"input {str(path)!r} is not a readable video")
+            i = 0
+            while True:
+                ok, frame = cap.read()
+                if not ok:
+                    break
+                if i % every == 0:
+                    yield f"{path.stem}_f{i:04d}", cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
+                i += 1
+            cap.release()
+        else:
+            raise ValueError(
+                f"input {str(path)!r}: unsupported type {path.suffix!r}; expected images {sorted(IMAGE_SUFFIXES)} "
+                f"or videos {sorted(VIDEO_SUFFIXES)}"
+            )
+
+
+def segment_paths(paths: list[Path], out: Path, segmenter: Segmenter, every: int = 1, progress: bool = True) -> int:
+    """Segment every frame; writes ``<stem>_pl.png``, ``<stem>_rs.png`` (0/255, input size),
+    ``<stem>_overlay.png`` and ``<stem>_centroids.json`` (pixel centroids per instance). Returns the count."""
+    from tqdm import tqdm
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    n = 0
+    for stem, frame in tqdm(iter_frames(paths, every), desc="segment", unit="frame", disable=not progress):
+        seg = segmenter.predict(frame)
+        cv2.imwrite(str(out / f"{stem}_pl.png"), seg.pl.astype(np.uint8) * 255)
+        cv2.imwrite(str(out / f"{stem}_rs.png"), seg.rs.astype(np.uint8) * 255)
+        cv2.imwrite(str(out / f"{stem}_overlay.png"), overlay_masks(frame, seg.pl, seg.rs))
+        min_area = max(int(frame.size * 30 / 65536), 1)  # 30 px at 256 x 256
+        cents = {
+            name: [list(ins.centroid_px) for ins in instances_from_mask(mask, min_area)]
+            for name, mask in (("pl", seg.pl), ("rs", seg.rs))
+        }
+        (out / f"{stem}_centroids.json").write_text(json.dumps({"size": list(frame.shape), **cents}, indent=1))
+        n += 1
+    if n == 0:
+        raise ValueError(f"no frames found in {[str(p) for p in paths]}")
+    return n

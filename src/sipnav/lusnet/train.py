@@ -1,0 +1,149 @@
+"""Training and evaluation of LUS-Net (Adam, lr 2e-4, batch 4, as in the paper)."""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .augment import USAugment
+from .data import SegmentationDataset, read_manifest
+from .loss import lusnet_loss
+from .model import CLASSES, LUSNet, LUSNetConfig
+from .weights import save_lusnet
+
+__all__ = ["TrainConfig", "train", "evaluate", "dice_scores"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Training hyper-parameters.
+
+    Attributes
+    ----------
+    epochs: passes over the training set.
+    batch_size, lr: the paper's 4 and 2e-4 (Adam).
+    alpha: BCE weight of Eq. (2).
+    seed: seeds weights, shuffling and augmentation.
+    augment: use the flip/rotation + ultrasound augmentation.
+    threads: torch CPU threads.
+    """
+
+    epochs: int = 12
+    batch_size: int = 4
+    lr: float = 2e-4
+    alpha: float = 0.5
+    seed: int = 0
+    augment: bool = True
+    threads: int = 2
+
+    def __post_init__(self) -> None:
+        if self.epochs < 1 or self.batch_size < 1:
+            raise ValueError(f"TrainConfig: epochs={self.epochs!r} and batch_size={self.batch_size!r} must be >= 1")
+        if not (math.isfinite(self.lr) and self.lr > 0):
+            raise ValueError(f"TrainConfig: lr={self.lr!r} must be > 0")
+
+
+def dice_scores(pred: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """Hard Dice per sample and class ``(B, C)`` of binary ``pred, target (B, C, H, W)``; 1 when both empty."""
+    pred, target = pred.astype(bool), target.astype(bool)
+    inter = (pred & target).sum((-2, -1))
+    total = pred.sum((-2, -1)) + target.sum((-2, -1))
+    return np.where(total == 0, 1.0, 2 * inter / np.maximum(total, 1))
+
+
+@torch.inference_mode()
+def evaluate(model: LUSNet, data_dir: Path, subjects: list[str] | None = None, batch_size: int = 8) -> dict[str, float]:
+    """Mean Dice per class (threshold 0.5) of ``model`` on a data set."""
+    ds = SegmentationDataset(read_manifest(data_dir, subjects), size=model.config.input_size)
+    model.eval()
+    scores = []
+    for i in range(0, len(ds), batch_size):
+        xs, ys = zip(*(ds[j] for j in range(i, min(i + batch_size, len(ds)))))
+        prob = torch.sigmoid(model(torch.stack(xs))).numpy()
+        scores.append(dice_scores(prob > 0.5, torch.stack(ys).numpy() > 0.5))
+    s = np.concatenate(scores)
+    return {f"dice_{c}": float(s[:, k].mean()) for k, c in enumerate(CLASSES)} | {"images": int(len(s))}
+
+
+def train(
+    data_dir: Path,
+    out_dir: Path,
+    train_subjects: list[str] | None = None,
+    val_subjects: list[str] | None = None,
+    config: TrainConfig | None = None,
+    model_config: LUSNetConfig | None = None,
+    resume: bool = False,
+    progress: bool = True,
+) -> dict:
+    """Train LUS-Net; checkpoints ``out_dir/last.pt`` every epoch (resumable), writes
+    ``out_dir/model.safetensors`` and ``out_dir/history.json``. Returns the summary."""
+    from tqdm import tqdm
+
+    cfg = config or TrainConfig()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    model = LUSNet(model_config)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    start_epoch, history = 0, []
+    ckpt_path = out_dir / "last.pt"
+    if resume and ckpt_path.is_file():
+        ckpt = torch.load(ckpt_path, weights_only=True)
+        if ckpt["model_config"] != model.config.to_dict():
+            raise ValueError(f"--resume: {ckpt_path} was trained with another architecture {ckpt['model_config']}")
+        model.load_state_dict(ckpt["model"])
+        opt.load_state_dict(ckpt["optimizer"])
+        start_epoch, history = int(ckpt["epoch"]) + 1, json.loads(ckpt["history"])
+        log.info("resuming from epoch %d", start_epoch)
+    samples = read_manifest(data_dir, train_subjects)
+    ds = SegmentationDataset(samples, size=model.config.input_size, augment=USAugment() if cfg.augment else None, seed=cfg.seed)
+    t0 = time.perf_counter()
+    for epoch in range(start_epoch, cfg.epochs):
+        ds.epoch = epoch
+        model.train()
+        order = torch.randperm(len(ds), generator=torch.Generator().manual_seed(cfg.seed * 1000 + epoch)).tolist()
+        losses = []
+        bar = tqdm(range(0, len(order), cfg.batch_size), desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="batch", disable=not progress)
+        for b in bar:
+            xs, ys = zip(*(ds[i] for i in order[b : b + cfg.batch_size]))
+            loss = lusnet_loss(model(torch.stack(xs)), torch.stack(ys), cfg.alpha)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            losses.append(float(loss.detach()))
+            bar.set_postfix(loss=f"{np.mean(losses[-20:]):.4f}")
+        entry = {"epoch": epoch + 1, "loss": float(np.mean(losses)), "elapsed_s": time.perf_counter() - t0}
+        if val_subjects:
+            entry |= evaluate(model, data_dir, val_subjects)
+        history.append(entry)
+        log.info("epoch %s", entry)
+        torch.save(
+            {
+                "model": model.state_dict(),
+                "optimizer": opt.state_dict(),
+                "epoch": epoch,
+                "history": json.dumps(history),
+                "model_config": model.config.to_dict(),
+            },
+            ckpt_path,
+        )
+    summary = {
+        "train_subjects": train_subjects,
+        "val_subjects": val_subjects,
+        "train_config": asdict(cfg),
+        "history": history,
+        "train_minutes": history[-1]["elapsed_s"] / 60 if history else 0.0,
+    }
+    save_lusnet(model, out_dir / "model.safetensors", extra={"train": {k: summary[k] for k in ("train_subjects", "train_config")}})
+    (out_dir / "history.json").write_text(json.dumps(summary, indent=2))
+    return summary

@@ -1,0 +1,203 @@
+"""LUS-Net: shapes, loss values, training, determinism, weights, ONNX, data sets, segment."""
+
+import csv
+import json
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from sipnav.lusnet import (
+    DatasetError,
+    LUSNet,
+    LUSNetConfig,
+    Segmenter,
+    WeightsError,
+    dice_index,
+    export_onnx,
+    load_lusnet,
+    lusnet_loss,
+    read_manifest,
+    save_lusnet,
+)
+from sipnav.lusnet.data import SegmentationDataset
+from sipnav.lusnet.generate import generate_dataset
+from sipnav.lusnet.train import TrainConfig, train
+
+TINY = LUSNetConfig(features=(4, 8), dilations=(1, 2), input_size=(64, 64))
+
+
+@pytest.mark.parametrize("shape", [(1, 1, 97, 131), (2, 1, 64, 64), (1, 1, 33, 250)])
+def test_output_shapes_for_odd_sizes(shape):
+    model = LUSNet(LUSNetConfig(features=(4, 8, 16), dilations=(1, 2, 2))).eval()
+    with torch.no_grad():
+        y = model(torch.rand(shape))
+    assert y.shape == (shape[0], 2, shape[2], shape[3])
+
+
+def test_bad_inputs_to_the_network():
+    with pytest.raises(ValueError, match="B, 1, H, W"):
+        LUSNet(TINY)(torch.rand(1, 3, 64, 64))
+    with pytest.raises(ValueError, match="dilations"):
+        LUSNetConfig(features=(4, 8), dilations=(1,))
+
+
+def test_loss_values_by_hand():
+    logits = torch.zeros(1, 2, 2, 2)  # p = 0.5 everywhere
+    target = torch.tensor([[[[1.0, 0], [0, 0]], [[1, 1], [0, 0]]]])
+    # BCE = ln 2; Dice_PL = (2*0.5 + 1)/(4*0.25 + 1 + 1) = 2/3; Dice_RS = (2*1 + 1)/(1 + 2 + 1) = 3/4
+    np.testing.assert_allclose(dice_index(torch.sigmoid(logits), target).numpy(), [[2 / 3, 3 / 4]], rtol=1e-6)
+    bce, dice_loss = np.log(2), 1 - (2 / 3 + 3 / 4) / 2
+    assert float(lusnet_loss(logits, target, alpha=1.0)) == pytest.approx(bce, rel=1e-6)
+    assert float(lusnet_loss(logits, target, alpha=0.0)) == pytest.approx(dice_loss, rel=1e-6)
+    assert float(lusnet_loss(logits, target, alpha=0.3)) == pytest.approx(0.3 * bce + 0.7 * dice_loss, rel=1e-6)
+    perfect = torch.where(target > 0, 20.0, -20.0)
+    assert float(lusnet_loss(perfect, target)) < 1e-3
+    with pytest.raises(ValueError, match="alpha"):
+        lusnet_loss(logits, target, alpha=1.5)
+
+
+@pytest.fixture(scope="module")
+def tiny_dataset(tmp_path_factory):
+    from sipnav.sim import get_subject
+
+    out = tmp_path_factory.mktemp("ds")
+    generate_dataset([get_subject("train1"), get_subject("train3")], out, per_subject=4, seed=3, progress=False)
+    return out
+
+
+def test_generated_dataset_is_readable_and_labelled(tiny_dataset):
+    samples = read_manifest(tiny_dataset)
+    assert len(samples) == 8 and {s.subject for s in samples} == {"train1", "train3"}
+    ds = SegmentationDataset(samples, size=(64, 64))
+    x, y = ds[0]
+    assert x.shape == (1, 64, 64) and y.shape == (2, 64, 64)
+    assert set(np.unique(y.numpy())) <= {0.0, 1.0}
+    with open(tiny_dataset / "manifest.csv") as fh:
+        row = next(csv.DictReader(fh))
+    assert abs(float(row["u_mm"])) <= 20 + 36 and abs(float(row["tilt_x_deg"])) <= 10
+
+
+def test_tiny_training_lowers_the_loss_and_is_deterministic(tiny_dataset, tmp_path):
+    cfg = TrainConfig(epochs=4, batch_size=4, lr=3e-3, seed=5, threads=1)
+    a = train(tiny_dataset, tmp_path / "a", config=cfg, model_config=TINY, progress=False)
+    losses = [h["loss"] for h in a["history"]]
+    assert losses[-1] < losses[0]
+    b = train(tiny_dataset, tmp_path / "b", config=cfg, model_config=TINY, progress=False)
+    ma, _ = load_lusnet(tmp_path / "a" / "model.safetensors")
+    mb, _ = load_lusnet(tmp_path / "b" / "model.safetensors")
+    for (k, va), vb in zip(ma.state_dict().items(), mb.state_dict().values()):
+        assert torch.equal(va, vb), k
+
+
+def test_training_resumes_from_checkpoint(tiny_dataset, tmp_path):
+    cfg2 = TrainConfig(epochs=2, batch_size=4, seed=1, threads=1)
+    train(tiny_dataset, tmp_path / "r", config=TrainConfig(epochs=1, batch_size=4, seed=1, threads=1), model_config=TINY, progress=False)
+    resumed = train(tiny_dataset, tmp_path / "r", config=cfg2, model_config=TINY, resume=True, progress=False)
+    full = train(tiny_dataset, tmp_path / "f", config=cfg2, model_config=TINY, progress=False)
+    assert [h["epoch"] for h in resumed["history"]] == [1, 2]
+    assert resumed["history"][-1]["loss"] == pytest.approx(full["history"][-1]["loss"], rel=1e-6)
+
+
+def test_weights_round_trip_and_bad_files(tmp_path):
+    torch.manual_seed(0)
+    model = LUSNet(TINY).eval()
+    path = save_lusnet(model, tmp_path / "w.safetensors")
+    loaded, meta = load_lusnet(path)
+    x = torch.rand(1, 1, 64, 64)
+    with torch.no_grad():
+        assert torch.equal(model(x), loaded(x))
+    assert json.loads(meta["config"])["features"] == [4, 8]
+    with pytest.raises(WeightsError, match="does not exist"):
+        load_lusnet(tmp_path / "missing.safetensors")
+    (tmp_path / "junk.safetensors").write_bytes(b"not a safetensors file at all")
+    with pytest.raises(WeightsError, match="not a readable"):
+        load_lusnet(tmp_path / "junk.safetensors")
+    # weights of another architecture under this one's metadata
+    from safetensors.torch import save_file
+
+    other = LUSNet(LUSNetConfig(features=(4, 6), dilations=(1, 2), input_size=(64, 64)))
+    save_file({k: v.contiguous() for k, v in other.state_dict().items()}, str(tmp_path / "mix.safetensors"),
+              metadata={"config": json.dumps(TINY.to_dict()), "format": "sipnav-lusnet-1"})
+    with pytest.raises(WeightsError, match="does not match"):
+        load_lusnet(tmp_path / "mix.safetensors")
+
+
+def test_onnx_runtime_gives_the_same_masks(tmp_path, world):
+    torch.manual_seed(1)
+    model = LUSNet(LUSNetConfig(features=(4, 8, 16), dilations=(1, 2, 2), input_size=(256, 256))).eval()
+    w = save_lusnet(model, tmp_path / "m.safetensors")
+    export_onnx(model, tmp_path / "m.onnx")
+    image = world.render(world.sip_pose()).image
+    a = Segmenter(w, backend="torch").predict(image, crop_fan=False)
+    b = Segmenter(w, backend="onnx").predict(image, crop_fan=False)
+    np.testing.assert_allclose(a.prob, b.prob, atol=1e-4)
+    assert (a.pl != b.pl).mean() < 1e-4 and (a.rs != b.rs).mean() < 1e-4
+    with pytest.raises(FileNotFoundError, match="ONNX file"):
+        Segmenter(w, backend="onnx", onnx_path=tmp_path / "nope.onnx")
+
+
+def _write_sample(root, sid, img, pl, rs):
+    (root / "images").mkdir(parents=True, exist_ok=True)
+    (root / "masks").mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(root / "images" / f"{sid}.png"), img)
+    cv2.imwrite(str(root / "masks" / f"{sid}_pl.png"), pl)
+    cv2.imwrite(str(root / "masks" / f"{sid}_rs.png"), rs)
+    return {"id": sid, "subject": "s", "image": f"images/{sid}.png", "pl": f"masks/{sid}_pl.png", "rs": f"masks/{sid}_rs.png"}
+
+
+def _manifest(root, rows):
+    with open(root / "manifest.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+
+def test_dataset_loader_bad_inputs(tmp_path):
+    img = np.zeros((32, 32), np.uint8)
+    ok = np.zeros((32, 32), np.uint8)
+    with pytest.raises(DatasetError, match="missing manifest"):
+        read_manifest(tmp_path)
+    row = _write_sample(tmp_path, "a", img, ok, ok)
+    _manifest(tmp_path, [row])
+    assert len(read_manifest(tmp_path)) == 1
+    with pytest.raises(DatasetError, match="no rows for subject"):
+        read_manifest(tmp_path, ["other"])
+    _manifest(tmp_path, [{k: v for k, v in row.items() if k != "rs"}])
+    with pytest.raises(DatasetError, match="missing column"):
+        read_manifest(tmp_path)
+    _manifest(tmp_path, [row | {"image": "images/nope.png"}])
+    with pytest.raises(DatasetError, match="does not exist"):
+        read_manifest(tmp_path)
+    bad_size = _write_sample(tmp_path, "b", img, np.zeros((16, 32), np.uint8), ok)
+    _manifest(tmp_path, [bad_size])
+    with pytest.raises(DatasetError, match="mask is"):
+        SegmentationDataset(read_manifest(tmp_path))
+    grey = _write_sample(tmp_path, "c", img, ok, np.full((32, 32), 128, np.uint8))
+    _manifest(tmp_path, [grey])
+    with pytest.raises(DatasetError, match="not binary"):
+        SegmentationDataset(read_manifest(tmp_path))
+
+
+def test_segment_command_on_images_and_video(tmp_path, world):
+    from sipnav.cli import main
+
+    torch.manual_seed(2)
+    model = LUSNet(LUSNetConfig(features=(4, 8, 16), dilations=(1, 2, 2))).eval()
+    w = save_lusnet(model, tmp_path / "m.safetensors")
+    frame = world.render(world.sip_pose()).image
+    big = cv2.copyMakeBorder(cv2.resize(frame, (411, 300)), 40, 20, 60, 30, cv2.BORDER_CONSTANT, value=0)
+    cv2.imwrite(str(tmp_path / "scan.png"), big)
+    vw = cv2.VideoWriter(str(tmp_path / "clip.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 10, (big.shape[1], big.shape[0]))
+    for _ in range(3):
+        vw.write(cv2.cvtColor(big, cv2.COLOR_GRAY2BGR))
+    vw.release()
+    out = tmp_path / "out"
+    rc = main(["segment", str(tmp_path / "scan.png"), str(tmp_path / "clip.avi"), "--out", str(out), "--weights", str(w), "--backend", "torch"])
+    assert rc == 0
+    pl = cv2.imread(str(out / "scan_pl.png"), cv2.IMREAD_GRAYSCALE)
+    assert pl.shape == big.shape and set(np.unique(pl)) <= {0, 255}
+    assert (out / "scan_overlay.png").is_file() and json.loads((out / "scan_centroids.json").read_text())["size"] == list(big.shape)
+    assert (out / "clip_f0002_rs.png").is_file()
+    assert main(["segment", str(tmp_path / "nope.png"), "--out", str(out), "--weights", str(w), "--backend", "torch"]) == 2

@@ -1,0 +1,66 @@
+"""The closed-loop navigator, the experiment command and their reports (small versions)."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from sipnav.cli import main
+from sipnav.eval.experiment import ExperimentConfig, make_perception, make_template, run_trial, summarise_subject
+from sipnav.sim import get_subject
+
+
+@pytest.fixture(scope="module")
+def lusnet_template():
+    perception = make_perception("lusnet")
+    template, image = make_template(perception)
+    return perception, template, image
+
+
+def test_template_comes_from_the_phantom_at_another_rib_space(lusnet_template):
+    perception, template, image = lusnet_template
+    assert perception.name == "lusnet" and not perception.oracle
+    assert len(template.template["pl"]) >= 1 and len(template.template["rs"]) >= 1
+    # the central PL instance of the template sits near the image centre line
+    assert np.min(np.abs(template.template["pl"][:, 0])) < 5.0
+
+
+def test_lusnet_navigation_reduces_the_offset(lusnet_template):
+    perception, template, image = lusnet_template
+    cfg = ExperimentConfig(duration_s=2.5, offset_mm=10.0)
+    r = run_trial(get_subject("human1"), 0, 0, template, perception, cfg, template_image=image)
+    s = r.summary
+    start = r.pose_breathing[0]["trans_mm"]
+    assert start == pytest.approx(10.0, abs=0.6)
+    assert s["final_trans_mm_breathing"] < 3.0
+    assert s["ncc_end"] > s["ncc_start"] and s["mi_end"] > s["mi_start"]
+    assert s["rms_force_error_n"] < 0.6
+    assert len(r.frame_t) == len(r.ncc) == len(r.frames) and r.nssd.min() == 0.0
+
+
+def test_oracle_mode_is_named_as_such():
+    perception = make_perception("oracle")
+    template, image = make_template(perception)
+    r = run_trial(get_subject("human3"), 0, 1, template, perception, ExperimentConfig(duration_s=0.5, perception="oracle"))
+    assert r.perception == "oracle" and r.summary["perception"] == "oracle"
+    row = summarise_subject([r])
+    assert row["perception"] == "oracle" and row["trials"] == 1
+
+
+def test_experiment_command_writes_table2(tmp_path):
+    subjects = tmp_path / "subjects.toml"
+    subjects.write_text(
+        "[tiny]\nbmi = 24.0\nchest_wall_thickness_mm = 15.0\nrib_spacing_mm = 30.0\nrib_width_mm = 15.0\n"
+    )
+    out = tmp_path / "exp"
+    rc = main(["experiment", "--subjects", str(subjects), "--trials", "2", "--duration", "0.6", "--out", str(out), "--perception", "oracle"])
+    assert rc == 0
+    rows = list(csv.DictReader(open(out / "table2.csv")))
+    assert len(rows) == 1 and rows[0]["subject"] == "tiny" and "+-" in rows[0]["trans [mm]"]
+    trials = json.loads((out / "trials.json").read_text())
+    assert len(trials) == 2 and trials[0]["seed"] == 0
+    assert (out / "tiny" / "curves.png").is_file() and (out / "tiny" / "image_strip.png").is_file()
+    assert json.loads((out / "run.json").read_text())["simulated_s"] == pytest.approx(1.2)
+    assert main(["experiment", "--subjects", str(tmp_path / "nope.toml"), "--out", str(out)]) == 2
+    assert main(["experiment", "--trials", "0", "--out", str(out)]) == 2
