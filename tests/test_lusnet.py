@@ -201,3 +201,22 @@ def test_segment_command_on_images_and_video(tmp_path, world):
     assert (out / "scan_overlay.png").is_file() and json.loads((out / "scan_centroids.json").read_text())["size"] == list(big.shape)
     assert (out / "clip_f0002_rs.png").is_file()
     assert main(["segment", str(tmp_path / "nope.png"), "--out", str(out), "--weights", str(w), "--backend", "torch"]) == 2
+
+
+def test_shipped_model_is_small_safe_and_onnx_matches_pytorch(world):
+    from sipnav.lusnet import default_onnx_path, default_weights_path
+
+    w, o = default_weights_path(), default_onnx_path()
+    assert w.stat().st_size < 10 * 2**20 and o.stat().st_size < 10 * 2**20
+    model, meta = load_lusnet(w)
+    assert json.loads(meta["train"])["train_config"]["seed"] == 0
+    frame = world.render(world.sip_pose())
+    a = Segmenter(backend="torch").predict(frame.image, crop_fan=False)
+    b = Segmenter(backend="onnx").predict(frame.image, crop_fan=False)
+    np.testing.assert_allclose(a.prob, b.prob, atol=1e-4)
+    assert (a.pl != b.pl).mean() < 1e-3 and (a.rs != b.rs).mean() < 1e-3
+    # and it finds the anatomy of an unseen subject at the SIP
+    from sipnav.lusnet.train import dice_scores
+
+    d = dice_scores(np.stack([b.pl, b.rs])[None], np.stack([frame.pl_mask, frame.rs_mask])[None])[0]
+    assert d[0] > 0.7 and d[1] > 0.8, d

@@ -56,10 +56,14 @@ def test_sip_pl_centred_and_rib_shadows_symmetric(world):
     rs_x = sorted((_centroid_mm(world, frame.rs_instances == i)[0] for i in rs_ids), key=abs)[:2]
     assert rs_x[0] * rs_x[1] < 0
     assert abs(rs_x[0] + rs_x[1]) < 1.0
-    # Where they start the shadows sit at +-d_rib/2 (deeper they fan out with the beams).
+    # Where they start, the shadows sit where the ribs are: at +-d_rib/2 along the skin, drawn
+    # towards the axis by the chest's curvature at the ribs' depth (deeper they fan out with the beams).
     at_ribs = _shadow_centres_at_rib(world, frame)
     central = sorted(at_ribs, key=abs)[:2]
-    np.testing.assert_allclose(sorted(np.abs(central)), world.subject.rib_spacing_mm / 2, atol=1.5)
+    s = world.subject
+    half = s.rib_spacing_mm / 2
+    expected = half - s.chest_wall_thickness_mm * half / s.skin_radius_cc_mm
+    np.testing.assert_allclose(sorted(np.abs(central)), expected, atol=1.0)
 
 
 def _shadow_centres_at_rib(world, frame, band_mm=3.0):
@@ -82,7 +86,7 @@ def test_moving_probe_along_x_moves_rib_shadows_the_other_way(world):
     a = _shadow_centres_at_rib(world, world.render(T0))
     b = _shadow_centres_at_rib(world, world.render(T1))
     # match each shadow of the first frame to the nearest one shifted by -5 mm
-    shifts = [b[np.argmin(np.abs(b - (x - 5.0)))] - x for x in a if -40 < x < 40]
+    shifts = [b[np.argmin(np.abs(b - (x - 5.0)))] - x for x in a if -30 < x < 30]  # fully in view
     assert len(shifts) >= 2
     np.testing.assert_allclose(shifts, -5.0, atol=0.5)
 

@@ -88,3 +88,15 @@ def test_breathing_moves_the_anatomy_by_the_given_amplitude(human1):
     # Lung sliding follows the subject's slide amplitude.
     _, slide = w.chest.breathing(0.25 / human1.breathing_rate_hz)
     assert abs(slide - human1.pleura_slide_mm) < 1e-9
+
+
+def test_noise_seed_changes_noise_not_tissue(human1):
+    a = UltrasoundWorld(human1, seed=0, noise_seed=1)
+    b = UltrasoundWorld(human1, seed=0, noise_seed=2)
+    T = a.sip_pose()
+    assert a.indentation_for_force(3.5) == b.indentation_for_force(3.5, t=1.7)  # breathing does not change it
+    fa, fb = a.render(T, 0.0), b.render(T, 0.0)
+    np.testing.assert_array_equal(fa.pl_instances, fb.pl_instances)
+    assert np.corrcoef(fa.image.ravel().astype(float), fb.image.ravel().astype(float))[0, 1] > 0.95
+    assert not np.array_equal(fa.image, fb.image)
+    assert a.laser_distances(T)[0] != b.laser_distances(T)[0] or a.laser_distances(T)[1] != b.laser_distances(T)[1]

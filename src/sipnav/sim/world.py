@@ -135,6 +135,7 @@ class UltrasoundWorld:
         self._force_bias = 0.0
         self._force_t: float | None = None
         self._T_chest_base = inv_T(np.asarray(self.config.T_base_chest, dtype=float))
+        self._indent_cache: dict[tuple[float, float, float], float] = {}
 
     # --- poses ----------------------------------------------------------------------------
     @property
@@ -170,9 +171,19 @@ class UltrasoundWorld:
         return self.T_base_chest @ make_T(R, tip_mm / 1000.0)
 
     def indentation_for_force(self, force_n: float, u_mm: float = 0.0, v_mm: float = 0.0, t: float = 0.0) -> float:
-        """Tip indentation [mm] that gives ``force_n`` with the probe normal at ``(u, v)``."""
+        """Tip indentation [mm] that gives ``force_n`` with the probe normal at ``(u, v)``.
+
+        Breathing translates the skin without changing its shape, so the answer
+        does not depend on ``t``; it is cached per ``(force, u, v)``.
+        """
         if not (math.isfinite(force_n) and force_n > 0):
             raise ValueError(f"force_n={force_n!r} must be a finite force > 0 N")
+        key = (float(force_n), float(u_mm), float(v_mm))
+        if key not in self._indent_cache:
+            self._indent_cache[key] = self._solve_indentation(force_n, u_mm, v_mm, 0.0)
+        return self._indent_cache[key]
+
+    def _solve_indentation(self, force_n: float, u_mm: float, v_mm: float, t: float) -> float:
         lo, hi = 0.0, self.MAX_INDENTATION_FRACTION * self.subject.chest_wall_thickness_mm
         if self.true_force(self.surface_pose(u_mm, v_mm, hi, t), t) < force_n:
             raise ValueError(f"force_n={force_n!r} N cannot be reached within the chest wall of {self.subject.name!r}")
