@@ -84,7 +84,7 @@ def test_tiny_training_lowers_the_loss_and_is_deterministic(tiny_dataset, tmp_pa
     a = train(tiny_dataset, tmp_path / "a", config=cfg, model_config=TINY, progress=False)
     losses = [h["loss"] for h in a["history"]]
     assert losses[-1] < losses[0]
-    b = train(tiny_dataset, tmp_path / "b", config=cfg, model_config=TINY, progress=False)
+    train(tiny_dataset, tmp_path / "b", config=cfg, model_config=TINY, progress=False)
     ma, _ = load_lusnet(tmp_path / "a" / "model.safetensors")
     mb, _ = load_lusnet(tmp_path / "b" / "model.safetensors")
     for (k, va), vb in zip(ma.state_dict().items(), mb.state_dict().values()):

@@ -33,7 +33,7 @@ def test_lusnet_navigation_reduces_the_offset(lusnet_template):
     s = r.summary
     start = r.pose_breathing[0]["trans_mm"]
     assert start == pytest.approx(10.0, abs=0.6)
-    assert s["final_trans_mm_breathing"] < 3.0
+    assert s["final_trans_mm_breathing"] < 3.0 and s["outcome"] == "reference SIP"
     assert s["ncc_end"] > s["ncc_start"] and s["mi_end"] > s["mi_start"]
     assert s["rms_force_error_n"] < 0.6
     assert len(r.frame_t) == len(r.ncc) == len(r.frames) and r.nssd.min() == 0.0
@@ -58,6 +58,7 @@ def test_experiment_command_writes_table2(tmp_path):
     assert rc == 0
     rows = list(csv.DictReader(open(out / "table2.csv")))
     assert len(rows) == 1 and rows[0]["subject"] == "tiny" and "+-" in rows[0]["trans [mm]"]
+    assert rows[0]["within 2 mm / 2 deg"].endswith("/2") and rows[0]["at the next SIP"].endswith("/2")
     trials = json.loads((out / "trials.json").read_text())
     assert len(trials) == 2 and trials[0]["seed"] == 0
     assert (out / "tiny" / "curves.png").is_file() and (out / "tiny" / "image_strip.png").is_file()

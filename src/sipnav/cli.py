@@ -205,6 +205,7 @@ def _experiment_config(args: argparse.Namespace):
     return ExperimentConfig(
         duration_s=args.duration,
         offset_mm=args.offset_mm,
+        offset_frac=getattr(args, "offset_frac", 0.5),
         perception=args.perception,
         offset_sign=1.0 if args.offset_sign >= 0 else -1.0,
     )
@@ -227,6 +228,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     m = write_trial_report(trial, out, f"SIP navigation on {subject.name} ({label}), {cfg.offset_mm} mm offset")
     wall = time.perf_counter() - t0
     print(f"subject {subject.name}, perception: {label}, offset {cfg.offset_mm} mm, {cfg.duration_s} s navigation")
+    print(f"outcome: {m['outcome']}")
     print(
         f"final pose error: {m['final_trans_mm_breathing']:.2f} mm, {m['final_rot_deg_breathing']:.2f} deg "
         f"(vs the static reference pose: {m['final_trans_mm_static']:.2f} mm, {m['final_rot_deg_static']:.2f} deg)"
@@ -368,7 +370,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="runs/lusnet")
     p.add_argument("--subjects", default=None, help="training subjects (default: all in the data set)")
     p.add_argument("--val-subjects", default=None, help="subjects to report Dice on after each epoch")
-    p.add_argument("--epochs", type=int, default=12)
+    p.add_argument("--epochs", type=int, default=16)
     p.add_argument("--batch-size", type=int, default=4)
     p.add_argument("--lr", type=float, default=2e-4)
     p.add_argument("--seed", type=int, default=0)
@@ -385,7 +387,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("loso", help="leave-one-subject-out training and Table I")
     p.add_argument("--data", default="results/dataset")
     p.add_argument("--subjects", default="train1,train2,train3,train4")
-    p.add_argument("--epochs", type=int, default=6)
+    p.add_argument("--epochs", type=int, default=16)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="runs/loso")
     p.set_defaults(func=cmd_loso)
@@ -430,7 +432,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--only", default=None, help="comma-separated subset (default: all but train*)")
     p.add_argument("--trials", type=int, default=5)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--offset-mm", type=float, default=None, help="deviation (default: d_rib/2 per subject)")
+    p.add_argument("--offset-mm", type=float, default=None, help="deviation (default: --offset-frac x d_rib per subject)")
+    p.add_argument("--offset-frac", type=float, default=0.5, help="deviation as a fraction of the rib spacing (paper: 0.5)")
     p.add_argument("--out", default="results/experiment")
     nav_args(p)
     p.set_defaults(func=cmd_experiment)

@@ -48,7 +48,8 @@ class ExperimentConfig:
     duration_s: navigation time per trial (the paper's 5 s).
     force_n: desired contact force.
     offset_sign: direction of the d_rib/2 deviation along probe x.
-    offset_mm: deviation; None = d_rib / 2 of each subject.
+    offset_mm: deviation; None = ``offset_frac * d_rib`` of each subject.
+    offset_frac: deviation as a fraction of the rib spacing (the paper: 1/2).
     template_space: intercostal space of the phantom template (0 = the SIP's own).
     perception: ``"lusnet"`` (default) or ``"oracle"`` (ablation with ground-truth masks).
     mi_bins: histogram bins of the mutual information.
@@ -58,6 +59,7 @@ class ExperimentConfig:
     force_n: float = 3.5
     offset_sign: float = 1.0
     offset_mm: float | None = None
+    offset_frac: float = 0.5
     template_space: int = 1
     perception: str = "lusnet"
     mi_bins: int = 32
@@ -67,6 +69,8 @@ class ExperimentConfig:
             raise ValueError(f"ExperimentConfig: duration_s={self.duration_s!r} must be > 0")
         if self.perception not in ("lusnet", "oracle"):
             raise ValueError(f"ExperimentConfig: perception={self.perception!r}, expected 'lusnet' or 'oracle'")
+        if not 0.0 <= self.offset_frac <= 1.0:
+            raise ValueError(f"ExperimentConfig: offset_frac={self.offset_frac!r} must lie in [0, 1]")
         if self.offset_sign not in (-1.0, 1.0):
             raise ValueError(f"ExperimentConfig: offset_sign={self.offset_sign!r} must be +1 or -1")
 
@@ -145,7 +149,7 @@ def run_trial(
     ref_frame = world.render(T_ref, 0.0)
     ref_result = perception(ref_frame)
     ref_feats = template.features(ref_result.centroids)
-    offset = (cfg.offset_mm if cfg.offset_mm is not None else subject.rib_spacing_mm / 2) * cfg.offset_sign
+    offset = (cfg.offset_mm if cfg.offset_mm is not None else cfg.offset_frac * subject.rib_spacing_mm) * cfg.offset_sign
     T_start = T_ref @ make_T(p=np.array([offset / 1000.0, 0.0, 0.0]))
     robot = SimulatedRobot(kin, kin.inverse_kinematics(T_start))
     ctl = ServoController(kin, NormalPositioning(), ForceRegulation(), IBVS())
@@ -189,7 +193,7 @@ def run_trial(
                 d_r.append(np.nan)
         result.pixel_distance_template[name] = np.array(d_t)
         result.pixel_distance_reference[name] = np.array(d_r)
-    result.summary = _trial_summary(result, cfg, trace.stops)
+    result.summary = _trial_summary(result, cfg, trace.stops, subject.rib_spacing_mm)
     return result
 
 
@@ -202,7 +206,7 @@ def _converge_time(t: np.ndarray, trans: np.ndarray, rot: np.ndarray) -> float:
     return float(t[bad[-1] + 1]) if bad.size else float(t[0])
 
 
-def _trial_summary(r: TrialResult, cfg: ExperimentConfig, stops: list) -> dict:
+def _trial_summary(r: TrialResult, cfg: ExperimentConfig, stops: list, rib_spacing_mm: float) -> dict:
     def rel(series: np.ndarray) -> float:
         return float(100 * (series[-1] - series[0]) / abs(series[0])) if series[0] != 0 else math.nan
 
@@ -232,6 +236,14 @@ def _trial_summary(r: TrialResult, cfg: ExperimentConfig, stops: list) -> dict:
         for axis in ("tx_mm", "ty_mm", "tz_mm", "rx_deg", "ry_deg", "rz_deg"):
             out[f"final_{axis}_{key}"] = float(series[-1][axis])
     out["success"] = bool(out["final_trans_mm_breathing"] < TARGETS["trans_mm"] and out["final_rot_deg_breathing"] < TARGETS["rot_deg"])
+    # The SIP repeats every rib space: a probe one space away found *a* SIP, not the reference one.
+    tx = out["final_tx_mm_breathing"]
+    if out["success"]:
+        out["outcome"] = "reference SIP"
+    elif abs(abs(tx) - rib_spacing_mm) < 0.25 * rib_spacing_mm:
+        out["outcome"] = "neighbouring SIP"
+    else:
+        out["outcome"] = "not at a SIP"
     return out
 
 
@@ -241,7 +253,8 @@ def summarise_subject(trials: list[TrialResult]) -> dict:
 
     def ms(key: str) -> tuple[float, float]:
         v = np.array([x[key] for x in s], dtype=float)
-        return float(np.mean(v)), float(np.std(v))
+        v = v[np.isfinite(v)]  # e.g. convergence time: over the trials that converged
+        return (float(np.mean(v)), float(np.std(v))) if v.size else (math.nan, math.nan)
 
     row = {"subject": s[0]["subject"], "trials": len(s), "perception": s[0]["perception"]}
     for key in (
@@ -257,6 +270,7 @@ def summarise_subject(trials: list[TrialResult]) -> dict:
     ):
         row[f"{key}_mean"], row[f"{key}_std"] = ms(key)
     row["successes"] = int(sum(x["success"] for x in s))
+    row["neighbouring"] = int(sum(x["outcome"] == "neighbouring SIP" for x in s))
     return row
 
 

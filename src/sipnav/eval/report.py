@@ -70,7 +70,7 @@ def write_subject_figures(trials: list[TrialResult], out: Path, title: str, pose
     _band(ax, t_pose, [np.array([p["trans_mm"] for p in s]) for s in series], "translation [mm]")
     _band(ax, t_pose, [np.array([p["rot_deg"] for p in s]) for s in series], "rotation [deg]")
     ax.axhline(2.0, color="k", ls="--", lw=0.8, label="2 mm / 2 deg")
-    ax.set(title="pose error norm", xlabel="time [s]", yscale="log")
+    ax.set(title="pose error norm", xlabel="time [s]", yscale="log", ylim=(1e-2, 100))
     ax.legend()
     fig.suptitle(title)
     fig.tight_layout()
@@ -132,8 +132,9 @@ TABLE2_COLUMNS = [
     ("final_trans_mm_static", "trans vs static ref [mm]"),
     ("final_rot_deg_static", "rot vs static ref [deg]"),
     ("rms_force_error_n", "RMS force err [N]"),
-    ("converge_s_breathing", "converged [s]"),
+    ("converge_s_breathing", "converged [s] (of those that did)"),
     ("successes", "within 2 mm / 2 deg"),
+    ("neighbouring", "at the next SIP"),
 ]
 
 
@@ -154,8 +155,10 @@ def write_table2(rows: list[dict], bmis: dict[str, float], out: Path) -> str:
                 val = row["subject"]
             elif key == "bmi":
                 val = f"{bmis.get(row['subject'], float('nan')):.1f}"
-            elif key == "successes":
-                val = f"{row['successes']}/{row['trials']}"
+            elif key in ("successes", "neighbouring"):
+                val = f"{row[key]}/{row['trials']}"
+            elif not math.isfinite(row[key + "_mean"]):
+                val = "never"
             else:
                 val = f"{row[key + '_mean']:.2f} +- {row[key + '_std']:.2f}"
             cells.append(val)

@@ -37,7 +37,7 @@ class TrainConfig:
     threads: torch CPU threads.
     """
 
-    epochs: int = 12
+    epochs: int = 16
     batch_size: int = 4
     lr: float = 2e-4
     alpha: float = 0.5

@@ -5,8 +5,6 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import torch
-
 from .model import LUSNet, LUSNetConfig
 
 __all__ = ["save_lusnet", "load_lusnet", "WeightsError"]

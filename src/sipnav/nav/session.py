@@ -11,7 +11,7 @@ lasers every ``laser_every`` steps, images every ``image_every`` steps
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Callable, Protocol
+from typing import TYPE_CHECKING, Callable, Protocol
 
 import numpy as np
 
@@ -21,6 +21,9 @@ from ..robot.sim_robot import SimulatedRobot
 from ..servo.controller import JointVelocityCommand, ServoController, StopCommand
 from ..servo.types import Stamped
 from ..sim.world import Frame, UltrasoundWorld
+
+if TYPE_CHECKING:
+    from .perception import PerceptionResult
 
 __all__ = ["ClosedLoop", "LoopTrace", "FeatureSource", "ImageSource", "LaserSensors", "ForceSensor"]
 
