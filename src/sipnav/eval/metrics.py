@@ -70,7 +70,10 @@ def mutual_information(a: np.ndarray, b: np.ndarray, bins: int = 32, mask: np.nd
     if not isinstance(bins, (int, np.integer)) or bins < 2:
         raise ValueError(f"bins={bins!r} must be an integer >= 2")
     x, y = _pair(a, b, mask)
-    joint, _, _ = np.histogram2d(x, y, bins=bins, range=[[0, 256], [0, 256]])
+    # Joint histogram over [0, 256) per axis (same bins as histogram2d), via one bincount.
+    ix = np.clip((x * (bins / 256.0)).astype(np.int64), 0, bins - 1)
+    iy = np.clip((y * (bins / 256.0)).astype(np.int64), 0, bins - 1)
+    joint = np.bincount(ix * bins + iy, minlength=bins * bins).reshape(bins, bins).astype(np.float64)
     p = joint / joint.sum()
     px = p.sum(axis=1, keepdims=True)
     py = p.sum(axis=0, keepdims=True)
