@@ -302,37 +302,30 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 
 
 # --- bench -------------------------------------------------------------------------------
+def _print_bench(result: dict) -> int:
+    """Figures one per line, then the whole result as JSON on the last line."""
+    for k, v in result.items():
+        print(f"{k}: {v}")
+    print(json.dumps(result))
+    return 0
+
+
 def cmd_bench_sim(args: argparse.Namespace) -> int:
     from .bench import bench_sim
 
-    result = bench_sim(subject_name=args.subject, n_frames=args.frames, seed=args.seed)
-    for k, v in result.items():
-        if k != "frames_per_s":
-            print(f"{k}: {v}")
-    print(json.dumps(result))
-    return 0
+    return _print_bench(bench_sim(subject_name=args.subject, n_frames=args.frames, seed=args.seed))
 
 
 def cmd_bench_control(args: argparse.Namespace) -> int:
     from .bench import bench_control
 
-    result = bench_control(n_steps=args.steps)
-    for k, v in result.items():
-        if k != "step_us":
-            print(f"{k}: {v}")
-    print(json.dumps(result))
-    return 0
+    return _print_bench(bench_control(n_steps=args.steps))
 
 
 def cmd_bench_seg(args: argparse.Namespace) -> int:
     from .bench import bench_seg
 
-    result = bench_seg(n_frames=args.frames, weights=args.weights)
-    for k, v in result.items():
-        if k != "ms_per_frame":
-            print(f"{k}: {v}")
-    print(json.dumps(result))
-    return 0
+    return _print_bench(bench_seg(n_frames=args.frames, weights=args.weights))
 
 
 # --- parser ------------------------------------------------------------------------------
