@@ -117,7 +117,9 @@ def joint_velocity(J: np.ndarray, twist_b: np.ndarray, dq_max: np.ndarray, limit
     """Eq. (12) with damping: ``dq = J^+ twist_b`` scaled uniformly into the joint velocity limits."""
     JJt = J @ J.T
     lam2 = _damping(J, limits.dls_epsilon, limits.dls_lambda_max)
-    dq = J.T @ np.linalg.solve(JJt + lam2 * np.eye(JJt.shape[0]), twist_b)
+    if lam2 > 0:
+        JJt = JJt + lam2 * np.eye(JJt.shape[0])
+    dq = J.T @ np.linalg.solve(JJt, twist_b)
     ratio = float(np.max(np.abs(dq) / dq_max))
     if ratio > 1.0:
         dq = dq / ratio

@@ -72,16 +72,15 @@ class PolarScan:
 
 def relabel_left_to_right(labels: np.ndarray) -> np.ndarray:
     """Map arbitrary positive labels to 1..n ordered by mean column (0 stays 0)."""
-    out = np.zeros(labels.shape, dtype=np.uint8)
-    values = np.unique(labels)
-    values = values[values > 0]
-    if values.size == 0:
-        return out
-    cols = np.arange(labels.shape[1])[None, :]
-    centres = [float((cols * (labels == v)).sum() / max((labels == v).sum(), 1)) for v in values]
-    for new, idx in enumerate(np.argsort(centres), start=1):
-        out[labels == values[idx]] = new
-    return out
+    values, inverse = np.unique(labels, return_inverse=True)
+    inverse = inverse.reshape(labels.shape)
+    cols = np.broadcast_to(np.arange(labels.shape[1]), labels.shape)
+    mean_col = np.bincount(inverse.ravel(), weights=cols.ravel(), minlength=len(values))
+    mean_col /= np.maximum(np.bincount(inverse.ravel(), minlength=len(values)), 1)
+    fg = np.nonzero(values > 0)[0]
+    lut = np.zeros(len(values), dtype=np.uint8)
+    lut[fg[np.argsort(mean_col[fg], kind="stable")]] = np.arange(1, len(fg) + 1)
+    return lut[inverse]
 
 
 class BModeSimulator:
