@@ -14,13 +14,8 @@ REAL_CREDIT = (
     "POCUS dataset, CC BY 4.0; middle frame of each clip, resized to 256x256, no other change."
 )
 
-#: Real clips that show the SIP (bat sign), per the data set's README.
-REAL_SIP_CLIPS = (
-    "Reg_Image_182106_crop.mp4",
-    "Reg_pat1Image_133043.mpeg",
-    "Reg_pat3Image_134711.mpeg",
-    "Reg_pat4Image_140238.mpeg",
-)
+#: The four real SIP clips shown beside simulated frames (stems from :data:`REAL_SIP_STEMS`).
+REAL_SIP_FIGURE_STEMS = ("Reg_Image_182106_crop", "Reg_pat1Image_133043", "Reg_pat3Image_134711", "Reg_pat4Image_140238")
 
 
 def overlay_masks(image: np.ndarray, pl: np.ndarray, rs: np.ndarray, alpha: float = 0.25) -> np.ndarray:
@@ -36,6 +31,14 @@ def overlay_masks(image: np.ndarray, pl: np.ndarray, rs: np.ndarray, alpha: floa
         contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
         cv2.drawContours(out, contours, -1, c, 1)
     return out
+
+
+def clip_path(clips: Path, stem: str) -> Path:
+    """The clip file with this stem in ``clips`` (any video suffix)."""
+    found = sorted(p for p in Path(clips).glob(f"{stem}.*") if p.is_file())
+    if not found:
+        raise FileNotFoundError(f"clip {stem!r} is missing from {str(clips)!r}")
+    return found[0]
 
 
 def read_clip_frame(path: Path, fraction: float = 0.5) -> np.ndarray:
@@ -102,9 +105,9 @@ def sim_vs_real_figure(data_dir: Path, out: Path, seed: int = 0, subjects: tuple
     for name in subjects:
         world = UltrasoundWorld(get_subject(name), seed=seed)
         sims.append((name, world.render(world.sip_pose(), 0.0).image))
-    for clip in REAL_SIP_CLIPS:
-        frame = read_clip_frame(clips / clip)
-        reals.append((clip.split(".")[0].replace("_crop", ""), cv2.resize(frame, (256, 256), interpolation=cv2.INTER_AREA)))
+    for stem in REAL_SIP_FIGURE_STEMS:
+        frame = read_clip_frame(clip_path(clips, stem))
+        reals.append((stem.replace("_crop", ""), cv2.resize(frame, (256, 256), interpolation=cv2.INTER_AREA)))
     n = max(len(sims), len(reals))
     fig, axes = plt.subplots(2, n, figsize=(3.2 * n, 7.6))
     for row, items, label in ((0, sims, "simulated"), (1, reals, "real")):
@@ -154,12 +157,9 @@ def real_segmentation_figure(data_dir: Path, out: Path, weights: str | None = No
     if not clips.is_dir():
         raise FileNotFoundError(f"--data={str(data_dir)!r} has no clips/ folder (expected the lus-real-cc-by data set)")
     seg = Segmenter(weights, backend="torch")
-    files = {p.stem: p for p in clips.iterdir()}
     results = []
     for stem in REAL_SIP_STEMS:
-        if stem not in files:
-            raise FileNotFoundError(f"clip {stem!r} is missing from {str(clips)!r}")
-        frame = read_clip_frame(files[stem])
+        frame = read_clip_frame(clip_path(clips, stem))
         s = seg.predict(frame)
         min_area = max(int(frame.size * 30 / 65536), 1)
         n_pl, n_rs = len(instances_from_mask(s.pl, min_area)), len(instances_from_mask(s.rs, min_area))

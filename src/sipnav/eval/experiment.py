@@ -19,7 +19,6 @@ chest the first includes the chest's rise.
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -273,9 +272,3 @@ def summarise_subject(trials: list[TrialResult]) -> dict:
     row["neighbouring"] = int(sum(x["outcome"] == "neighbouring SIP" for x in s))
     return row
 
-
-def timed(fn, *args, **kwargs):
-    """``(result, seconds)`` of a call."""
-    t0 = time.perf_counter()
-    out = fn(*args, **kwargs)
-    return out, time.perf_counter() - t0

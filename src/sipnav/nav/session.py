@@ -66,16 +66,6 @@ class LoopTrace:
     features: list[dict] = field(default_factory=list)
     stops: list[tuple[float, str]] = field(default_factory=list)
 
-    def arrays(self) -> dict[str, np.ndarray]:
-        return {
-            "t": np.asarray(self.t),
-            "T_base_probe": np.asarray(self.T_base_probe),
-            "force_n": np.asarray(self.force_n),
-            "true_force_n": np.asarray(self.true_force_n),
-            "q": np.asarray(self.q),
-            "twist": np.asarray(self.twist),
-        }
-
 
 class ClosedLoop:
     """Steps world, robot and controller together.

@@ -2,7 +2,7 @@
 
 from .controller import JointVelocityCommand, ServoController, StopCommand
 from .force import ForceGains, ForceRegulation
-from .fusion import FusionLimits, dls_pinv, fuse_twists, joint_velocity, limit_twist, paper_eq11, probe_twist_to_base
+from .fusion import FusionLimits, fuse_twists, joint_velocity, limit_twist, paper_eq11, probe_twist_to_base
 from .ibvs import IBVS, IBVSGains, interaction_matrix_paper, interaction_matrix_point
 from .normal import NormalGains, NormalPositioning
 from .types import LawOutput, Stamped, check_fresh
@@ -21,7 +21,6 @@ __all__ = [
     "Stamped",
     "StopCommand",
     "check_fresh",
-    "dls_pinv",
     "fuse_twists",
     "interaction_matrix_paper",
     "interaction_matrix_point",

@@ -9,7 +9,7 @@ import numpy as np
 
 from .types import LawOutput
 
-__all__ = ["FusionLimits", "fuse_twists", "probe_twist_to_base", "paper_eq11", "dls_pinv", "joint_velocity"]
+__all__ = ["FusionLimits", "fuse_twists", "probe_twist_to_base", "paper_eq11", "joint_velocity"]
 
 
 @dataclass(frozen=True)
@@ -91,17 +91,6 @@ def _damping(J: np.ndarray, epsilon: float, lambda_max: float) -> float:
     return lambda_max**2 * (1.0 - s_min2 / epsilon**2) if s_min2 < epsilon**2 else 0.0
 
 
-def dls_pinv(J: np.ndarray, epsilon: float = 0.05, lambda_max: float = 0.05) -> np.ndarray:
-    """Damped least-squares pseudo-inverse ``(n, 6)`` of ``J (6, n)``.
-
-    ``J^T (J J^T + lambda^2 I)^-1`` with ``lambda^2 = lambda_max^2 (1 - (s_min / epsilon)^2)``
-    when the smallest singular value ``s_min < epsilon`` (Nakamura / Chiaverini),
-    else the plain Moore-Penrose pseudo-inverse.
-    """
-    lam2 = _damping(J, epsilon, lambda_max)
-    return J.T @ np.linalg.inv(J @ J.T + lam2 * np.eye(J.shape[0]))
-
-
 def limit_twist(twist: np.ndarray, limits: FusionLimits) -> np.ndarray:
     """Scale linear and angular parts down to the speed limits (direction kept)."""
     out = twist.copy()
@@ -114,7 +103,12 @@ def limit_twist(twist: np.ndarray, limits: FusionLimits) -> np.ndarray:
 
 
 def joint_velocity(J: np.ndarray, twist_b: np.ndarray, dq_max: np.ndarray, limits: FusionLimits) -> np.ndarray:
-    """Eq. (12) with damping: ``dq = J^+ twist_b`` scaled uniformly into the joint velocity limits."""
+    """Eq. (12) with damping: ``dq = J^+ twist_b`` scaled uniformly into the joint velocity limits.
+
+    ``J^+ = J^T (J J^T + lambda^2 I)^-1`` with ``lambda^2 = lambda_max^2 (1 - (s_min / epsilon)^2)``
+    when the smallest singular value ``s_min < epsilon`` (Nakamura / Chiaverini), else the
+    plain Moore-Penrose pseudo-inverse.
+    """
     JJt = J @ J.T
     lam2 = _damping(J, limits.dls_epsilon, limits.dls_lambda_max)
     if lam2 > 0:
