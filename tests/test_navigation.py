@@ -2,12 +2,20 @@
 
 import csv
 import json
+import os
 
 import numpy as np
 import pytest
 
 from sipnav.cli import main
-from sipnav.eval.experiment import ExperimentConfig, make_perception, make_template, run_trial, summarise_subject
+from sipnav.eval.experiment import (
+    ExperimentConfig,
+    make_perception,
+    make_template,
+    run_trial,
+    run_trials,
+    summarise_subject,
+)
 from sipnav.sim import get_subject
 
 
@@ -65,3 +73,21 @@ def test_experiment_command_writes_table2(tmp_path):
     assert json.loads((out / "run.json").read_text())["simulated_s"] == pytest.approx(1.2)
     assert main(["experiment", "--subjects", str(tmp_path / "nope.toml"), "--out", str(out)]) == 2
     assert main(["experiment", "--trials", "0", "--out", str(out)]) == 2
+    assert main(["experiment", "--workers", "0", "--out", str(out)]) == 2
+    assert json.loads((out / "run.json").read_text())["workers"] == min(os.cpu_count() or 1, 2)
+
+
+def test_parallel_trials_match_serial_ones():
+    perception = make_perception("oracle")
+    template, image = make_template(perception)
+    cfg = ExperimentConfig(duration_s=0.4, perception="oracle")
+    jobs = [(get_subject("human1"), 0), (get_subject("human2"), 1)]
+    serial = {(r.subject, r.trial): r for r in run_trials(jobs, 3, template, image, cfg, workers=1)}
+    parallel = {(r.subject, r.trial): r for r in run_trials(jobs, 3, template, image, cfg, workers=2)}
+    assert serial.keys() == parallel.keys() == {("human1", 0), ("human2", 1)}
+    for key, r in serial.items():
+        assert parallel[key].summary["final_trans_mm_breathing"] == r.summary["final_trans_mm_breathing"]
+        np.testing.assert_array_equal(parallel[key].ncc, r.ncc)
+    assert len(serial[("human1", 0)].frames) > 0 and serial[("human2", 1)].frames == []  # frames of trial 0 only
+    with pytest.raises(ValueError, match="workers=0"):
+        next(run_trials(jobs, 3, template, image, cfg, workers=0))

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 from pathlib import Path
 
@@ -246,12 +247,14 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 
     from tqdm import tqdm
 
-    from .eval.experiment import make_perception, make_template, run_trial, summarise_subject
+    from .eval.experiment import make_perception, make_template, run_trials, summarise_subject
     from .eval.report import trials_to_rows, write_image_strip, write_subject_figures, write_table2
     from .sim import SubjectError, load_subjects
 
     if args.trials < 1:
         raise CliError(f"--trials={args.trials} must be >= 1")
+    if args.workers < 1:
+        raise CliError(f"--workers={args.workers} must be >= 1")
     try:
         subjects = load_subjects(args.subjects)
     except SubjectError as exc:
@@ -266,14 +269,18 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     perception = make_perception(cfg.perception)
     template, template_image = make_template(perception, cfg.template_space)
+    jobs = [(subjects[n], k) for n in names for k in range(args.trials)]
+    workers = min(args.workers, len(jobs))
+    by_subject: dict[str, dict[int, object]] = {n: {} for n in names}
     all_rows, table_rows = [], []
-    bar = tqdm(total=len(names) * args.trials, desc="trials", unit="trial")
+    bar = tqdm(total=len(jobs), desc=f"trials ({workers} worker{'s' if workers > 1 else ''})", unit="trial")
+    for r in run_trials(jobs, args.seed, template, template_image, cfg, workers, perception if workers == 1 else None):
+        by_subject[r.subject][r.trial] = r
+        bar.set_postfix(subject=r.subject, trans_mm=f"{r.summary['final_trans_mm_breathing']:.2f}")
+        bar.update()
+        bar.refresh()
     for name in names:
-        trials = []
-        for k in range(args.trials):
-            trials.append(run_trial(subjects[name], k, args.seed, template, perception, cfg, template_image=template_image))
-            bar.set_postfix(subject=name, trans_mm=f"{trials[-1].summary['final_trans_mm_breathing']:.2f}")
-            bar.update()
+        trials = [by_subject[name][k] for k in range(args.trials)]
         sub_out = out / name
         label = "ORACLE ablation" if perception.oracle else "LUS-Net"
         write_subject_figures(trials, sub_out, f"{name}: {args.trials} trials ({label})")
@@ -293,11 +300,14 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     (out / "trials.json").write_text(json.dumps(all_rows, indent=2))
     text = write_table2(table_rows, {n: subjects[n].bmi for n in names}, out)
     sim_s = len(names) * args.trials * cfg.duration_s
-    meta = {"wall_s": wall, "simulated_s": sim_s, "real_time_factor": sim_s / wall, "perception": perception.name, "config": vars(cfg) if hasattr(cfg, "__dict__") else str(cfg)}
+    meta = {"wall_s": wall, "simulated_s": sim_s, "workers": workers, "real_time_factor": sim_s / wall, "perception": perception.name, "config": vars(cfg) if hasattr(cfg, "__dict__") else str(cfg)}
     (out / "run.json").write_text(json.dumps(meta, indent=2, default=str))
     print(f"Table II ({'ORACLE ablation' if perception.oracle else 'LUS-Net in the loop'}; pose errors vs the breathing-compensated SIP unless noted)")
     print(text)
-    print(f"wall time {wall:.1f} s for {sim_s:.0f} s of navigation ({sim_s / wall:.2f}x real time); results in {out}")
+    print(
+        f"wall time {wall:.1f} s for {sim_s:.0f} s of navigation ({sim_s / wall:.2f}x real time, {workers} workers); "
+        f"results in {out}"
+    )
     return 0
 
 
@@ -428,6 +438,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--offset-mm", type=float, default=None, help="deviation (default: --offset-frac x d_rib per subject)")
     p.add_argument("--offset-frac", type=float, default=0.5, help="deviation as a fraction of the rib spacing (paper: 0.5)")
     p.add_argument("--out", default="results/experiment")
+    p.add_argument(
+        "--workers", type=int, default=os.cpu_count() or 1, help="trials run in this many processes (default: one per core)"
+    )
     nav_args(p)
     p.set_defaults(func=cmd_experiment)
 

@@ -19,6 +19,9 @@ chest the first includes the chest's rise.
 from __future__ import annotations
 
 import math
+import multiprocessing
+from collections.abc import Iterator
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -32,7 +35,16 @@ from ..servo import IBVS, ForceRegulation, NormalPositioning, ServoController
 from ..sim import Subject, UltrasoundWorld, get_subject
 from .metrics import mutual_information, ncc, nssd_series, pixel_distance, pose_error_mm_deg, rms_force_error
 
-__all__ = ["ExperimentConfig", "TARGETS", "TrialResult", "make_perception", "make_template", "run_trial", "summarise_subject"]
+__all__ = [
+    "ExperimentConfig",
+    "TARGETS",
+    "TrialResult",
+    "make_perception",
+    "make_template",
+    "run_trial",
+    "run_trials",
+    "summarise_subject",
+]
 
 #: Issue targets for the humans (translation mm, rotation deg, convergence s, RMS force N).
 TARGETS = {"trans_mm": 2.0, "rot_deg": 2.0, "converge_s": 4.0, "rms_force_n": 0.5}
@@ -100,9 +112,15 @@ class TrialResult:
     template_image: np.ndarray | None = field(default=None, repr=False)
 
 
-def make_perception(kind: str, segmenter=None):
-    """The perception of a run: LUS-Net (default) or the oracle ablation."""
-    return OraclePerception() if kind == "oracle" else LUSNetPerception(segmenter)
+def make_perception(kind: str, segmenter=None, threads: int = 2):
+    """The perception of a run: LUS-Net (default, ``threads`` CPU threads) or the oracle ablation."""
+    if kind == "oracle":
+        return OraclePerception()
+    if segmenter is None:
+        from ..lusnet.infer import Segmenter
+
+        segmenter = Segmenter(threads=threads)
+    return LUSNetPerception(segmenter)
 
 
 def make_template(perception, template_space: int = 1, seed: int = 0) -> tuple[AnatomicalFeatureMap, np.ndarray]:
@@ -194,6 +212,58 @@ def run_trial(
         result.pixel_distance_reference[name] = np.array(d_r)
     result.summary = _trial_summary(result, cfg, trace.stops, subject.rib_spacing_mm)
     return result
+
+
+# --- parallel trials ----------------------------------------------------------------------
+_WORKER: dict = {}
+
+
+def _init_worker(perception_kind: str, template: AnatomicalFeatureMap, template_image: np.ndarray | None) -> None:
+    # One process per core, each with one inference thread: trials are independent.
+    import torch
+
+    torch.set_num_threads(1)
+    _WORKER.update(perception=make_perception(perception_kind, threads=1), template=template, image=template_image)
+    _WORKER["kin"] = PandaKinematics()
+
+
+def _worker_trial(subject: Subject, trial: int, seed: int, cfg: ExperimentConfig, keep_frames: bool) -> TrialResult:
+    w = _WORKER
+    return run_trial(subject, trial, seed, w["template"], w["perception"], cfg, w["kin"], keep_frames, w["image"])
+
+
+def run_trials(
+    jobs: list[tuple[Subject, int]],
+    seed: int,
+    template: AnatomicalFeatureMap,
+    template_image: np.ndarray | None,
+    config: ExperimentConfig | None = None,
+    workers: int = 1,
+    perception=None,
+    keep_frames_of_first: bool = True,
+) -> Iterator[TrialResult]:
+    """Run ``(subject, trial)`` jobs, yielding results as they finish (in any order).
+
+    With ``workers > 1`` the trials run in that many processes (spawned, each
+    with its own one-thread perception); every trial is seeded by
+    ``(seed, trial)`` alone, so the results do not depend on ``workers``.
+    Frames are kept only for trial 0 of each subject (the image strip) when
+    ``keep_frames_of_first``.
+    """
+    cfg = config or ExperimentConfig()
+    if not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"run_trials: workers={workers!r} must be an integer >= 1")
+    if workers == 1:
+        perception = perception or make_perception(cfg.perception)
+        kin = PandaKinematics()
+        for subject, k in jobs:
+            yield run_trial(subject, k, seed, template, perception, cfg, kin, keep_frames_of_first and k == 0, template_image)
+        return
+    ctx = multiprocessing.get_context("spawn")  # no fork after torch / ONNX Runtime threads exist
+    with ProcessPoolExecutor(workers, ctx, _init_worker, (cfg.perception, template, template_image)) as pool:
+        futures = [pool.submit(_worker_trial, s, k, seed, cfg, keep_frames_of_first and k == 0) for s, k in jobs]
+        for fut in as_completed(futures):
+            yield fut.result()
 
 
 def _converge_time(t: np.ndarray, trans: np.ndarray, rot: np.ndarray) -> float:

@@ -102,20 +102,34 @@ class ServoController:
             return StopCommand("robot state: non-finite joints", latched=True)
         if now - state.t > self.max_state_age_s:
             return StopCommand(f"robot state: stale ({(now - state.t) * 1e3:.1f} ms old)")
-        zero = LawOutput()
-        laws = {
-            "normal": self.normal.update(lasers, now) if self.normal else zero,
-            "force": self.force.update(force, now) if self.force else zero,
-            "ibvs": self.ibvs.update(features, now) if self.ibvs else zero,
-        }
+        laws = self.laws(now, lasers, force, features)
         for name, out in laws.items():
             if not out.valid:
                 return StopCommand(f"{name}: {out.reason}", latched=out.fault)
         twist_p = limit_twist(fuse_twists(laws["normal"], laws["ibvs"], laws["force"], self.limits.axial_owner), self.limits)
+        return self.command(state, twist_p, laws)
+
+    def laws(
+        self, now: float, lasers: Stamped | None, force: Stamped | None, features: Stamped | None
+    ) -> dict[str, LawOutput]:
+        """Each law's output at ``now`` (a disabled law gives a valid zero twist)."""
+        zero = LawOutput()
+        return {
+            "normal": self.normal.update(lasers, now) if self.normal else zero,
+            "force": self.force.update(force, now) if self.force else zero,
+            "ibvs": self.ibvs.update(features, now) if self.ibvs else zero,
+        }
+
+    def command(
+        self, state: RobotState, twist_probe: np.ndarray, laws: dict[str, LawOutput] | None = None
+    ) -> JointVelocityCommand | StopCommand:
+        """Joint velocities realising a probe-frame twist (already fused and limited) at ``state``."""
         if state.q.shape != (self.kin.nq,):
             return StopCommand(f"robot state: expected {self.kin.nq} joints, got shape {state.q.shape}", latched=True)
+        if not math.isfinite(float(np.sum(twist_probe))):
+            return StopCommand("twist: non-finite", latched=True)
         T, J = self.kin.pose_and_jacobian_unchecked(state.q)
-        dq = joint_velocity(J, probe_twist_to_base(T, twist_p), self.kin.dq_max, self.limits)
+        dq = joint_velocity(J, probe_twist_to_base(T, twist_probe), self.kin.dq_max, self.limits)
         if not math.isfinite(float(dq.sum())):
             return StopCommand("joint velocity: non-finite (singular Jacobian)", latched=True)
-        return JointVelocityCommand(dq=dq, twist_probe=twist_p, laws=laws)
+        return JointVelocityCommand(dq=dq, twist_probe=np.asarray(twist_probe, float), laws=laws or {})
