@@ -25,4 +25,4 @@ def test_bench_control_prints_json_last(capsys):
     assert main(["bench", "control", "--steps", "300"]) == 0
     last = capsys.readouterr().out.strip().splitlines()[-1]
     result = json.loads(last)
-    assert result["step_us"] > 0 and result["steps"] == 300
+    assert result["step_us"] > 0 and result["supervised_step_us"] > 0 and result["steps"] == 300

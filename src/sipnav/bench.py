@@ -67,13 +67,21 @@ def bench_sim(subject_name: str = "human1", n_frames: int = 300, seed: int = 0) 
 
 
 def bench_control(n_steps: int = 20000, seed: int = 0) -> dict[str, float]:
-    """Time of one 1 kHz servo step: kinematics, the three laws, fusion, DLS pseudo-inverse.
+    """Time of one 1 kHz servo step: kinematics, the three laws, fusion, DLS pseudo-inverse;
+    and of the same step under the safety supervisor (its checks and envelope added).
 
     Inputs are fresh, finite and change every step (lasers, force, features at
     a d_rib/2 offset), so no law short-cuts; the median over ``n_steps`` is reported.
     """
     from .robot import PandaKinematics, SimulatedRobot
-    from .servo import IBVS, ForceRegulation, IBVSGains, NormalPositioning, ServoController, Stamped
+    from .servo import (
+        IBVS,
+        ForceRegulation,
+        IBVSGains,
+        NormalPositioning,
+        ServoController,
+        Stamped,
+    )
     from .sim import UltrasoundWorld, get_subject
 
     if n_steps < 100:
@@ -85,24 +93,28 @@ def bench_control(n_steps: int = 20000, seed: int = 0) -> dict[str, float]:
     ctl = ServoController(
         kin, NormalPositioning(), ForceRegulation(), IBVS(IBVSGains(stop_threshold_m=0.0))
     )
-    rng = np.random.default_rng(seed)
-    state = robot.read_state()
-    p_star = np.array([0.0, 0.0, 0.03])
-    times = np.empty(n_steps)
-    for k in range(n_steps):
-        t = k * 1e-3
-        state = type(state)(t=t, q=state.q, dq=state.dq)
-        lasers = Stamped(t, 0.03 + 0.001 * rng.standard_normal(4))
-        force = Stamped(t, 3.5 + 0.1 * rng.standard_normal())
-        feats = Stamped(t, {"pl": (p_star + [0.016, 0, 0.001 * rng.standard_normal()], p_star), "rs": (p_star + [0.015, 0, 0.02], p_star + [0, 0, 0.02])})
-        t0 = time.perf_counter()
-        ctl.step(t, state, lasers, force, feats)
-        times[k] = time.perf_counter() - t0
-    return {
-        "steps": n_steps,
-        "step_us_p95": round(float(np.percentile(times, 95)) * 1e6, 1),
-        "step_us": round(float(np.median(times)) * 1e6, 1),
-    }
+    from .safety import Supervisor
+
+    out: dict[str, float] = {"steps": n_steps}
+    for key, step in (("step_us", ctl.step), ("supervised_step_us", Supervisor(ctl).step)):
+        ctl.reset()
+        rng = np.random.default_rng(seed)
+        state = robot.read_state()
+        p_star = np.array([0.0, 0.0, 0.03])
+        times = np.empty(n_steps)
+        for k in range(n_steps):
+            t = k * 1e-3
+            state = type(state)(t=t, q=state.q, dq=state.dq)
+            lasers = Stamped(t, 0.03 + 0.001 * rng.standard_normal(4))
+            force = Stamped(t, 3.5 + 0.1 * rng.standard_normal())
+            feats = Stamped(t, {"pl": (p_star + [0.016, 0, 0.001 * rng.standard_normal()], p_star),
+                                "rs": (p_star + [0.015, 0, 0.02], p_star + [0, 0, 0.02])})
+            t0 = time.perf_counter()
+            step(t, state, lasers, force, feats)
+            times[k] = time.perf_counter() - t0
+        out[f"{key}_p95"] = round(float(np.percentile(times, 95)) * 1e6, 1)
+        out[key] = round(float(np.median(times)) * 1e6, 1)
+    return out
 
 
 def bench_seg(n_frames: int = 100, weights: str | None = None) -> dict[str, float]:

@@ -223,8 +223,20 @@ def cmd_demo(args: argparse.Namespace) -> int:
     cfg = _experiment_config(args)
     perception = make_perception(cfg.perception)
     template, template_image = make_template(perception, cfg.template_space)
-    trial = run_trial(subject, 0, args.seed, template, perception, cfg, template_image=template_image)
     out = Path(args.out)
+    recorder = None
+    if not args.no_record:
+        from .record import McapRecorder
+
+        recorder = McapRecorder(out / "session.mcap", {"subject": subject.name, "seed": args.seed, "offset_mm": cfg.offset_mm,
+                                                       "perception": perception.name, "duration_s": cfg.duration_s})
+    try:
+        trial = run_trial(subject, 0, args.seed, template, perception, cfg, template_image=template_image,
+                          observers=[recorder] if recorder else None)
+    finally:
+        if recorder is not None:
+            recorder.close()
+
     label = "ORACLE ablation (ground-truth masks)" if perception.oracle else "LUS-Net in the loop"
     m = write_trial_report(trial, out, f"SIP navigation on {subject.name} ({label}), {cfg.offset_mm} mm offset")
     wall = time.perf_counter() - t0
@@ -238,7 +250,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
         f"similarity start -> end: NCC {m['ncc_start']:.3f} -> {m['ncc_end']:.3f}, NSSD {m['nssd_start']:.3f} -> "
         f"{m['nssd_end']:.3f}, MI {m['mi_start']:.3f} -> {m['mi_end']:.3f}; RMS force error {m['rms_force_error_n']:.2f} N"
     )
-    print(f"report: {out}/ (curves.png, image_strip.png, metrics.json); wall time {wall:.1f} s")
+    print(f"supervisor: {trial.summary['ended']}")
+    rec_note = ", session.mcap" if recorder else ""
+    print(f"report: {out}/ (curves.png, image_strip.png, metrics.json{rec_note}); wall time {wall:.1f} s")
     return 0
 
 
@@ -247,8 +261,18 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 
     from tqdm import tqdm
 
-    from .eval.experiment import make_perception, make_template, run_trials, summarise_subject
-    from .eval.report import trials_to_rows, write_image_strip, write_subject_figures, write_table2
+    from .eval.experiment import (
+        make_perception,
+        make_template,
+        run_trials,
+        summarise_subject,
+    )
+    from .eval.report import (
+        trials_to_rows,
+        write_image_strip,
+        write_subject_figures,
+        write_table2,
+    )
     from .sim import SubjectError, load_subjects
 
     if args.trials < 1:
@@ -309,6 +333,88 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         f"results in {out}"
     )
     return 0
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from .lusnet.infer import Segmenter
+    from .record import RecordingError
+    from .record.replay import replay
+
+    out = args.out or args.file.with_suffix("").parent / (args.file.stem + "_replay")
+    try:
+        report, _ = replay(args.file, Segmenter(weights=args.weights), out)
+    except RecordingError as exc:
+        raise CliError(str(exc)) from exc
+    if not report["complete"]:
+        print(f"WARNING: {report['error']}; reporting the readable part", file=sys.stderr)
+    print(f"{report['file']}: {report['duration_s']:.2f} s, {sum(report['messages'].values())} messages, {report['frames']} frames")
+    for topic, n in sorted(report["messages"].items()):
+        print(f"  {topic:<24} {n}")
+    print(f"perception re-run: anatomy in {report['frames_with_anatomy_rerun']}/{report['frames']} frames, Dice vs recorded "
+          f"masks PL {report['rerun_vs_recorded_dice_pl']:.3f} RS {report['rerun_vs_recorded_dice_rs']:.3f}")
+    print(f"force: RMS error {report['rms_force_error_n']:.3f} N, max {report['max_force_n']:.2f} N")
+    for t, msg in report["transitions"]:
+        print(f"  t={t:7.3f} s  {msg}")
+    print(f"final state: {report['final_state']}")
+    print(f"report: {out}/ (replay.json, replay.png)")
+    return 0 if report["complete"] else 1
+
+
+# --- safety ------------------------------------------------------------------------------
+def cmd_faults(args: argparse.Namespace) -> int:
+    import csv
+    import time
+
+    from tqdm import tqdm
+
+    from .safety.campaign import EpisodeConfig, run_campaign, summarise_campaign
+
+    if args.episodes < 1:
+        raise CliError(f"--episodes={args.episodes} must be >= 1")
+    if args.workers < 1:
+        raise CliError(f"--workers={args.workers} must be >= 1")
+    if not (args.duration > 0):
+        raise CliError(f"--duration={args.duration} must be > 0 s")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    rows = []
+    workers = min(args.workers, args.episodes)
+    cfg = EpisodeConfig(duration_s=args.duration)
+    with tqdm(total=args.episodes, desc=f"episodes ({workers} workers)", unit="ep") as bar:
+        for row in run_campaign(args.episodes, args.seed, args.perception, workers, cfg):
+            rows.append(row)
+            bar.set_postfix(aborts=sum(r["aborted"] for r in rows), breaches=sum(r["breaches"] for r in rows))
+            bar.update()
+    rows.sort(key=lambda r: r["episode"])
+    wall = time.perf_counter() - t0
+    summary = summarise_campaign(rows)
+    summary.update(seed=args.seed, perception=args.perception, duration_s=args.duration, wall_s=wall, workers=workers)
+    (out / "episodes.json").write_text(json.dumps(rows, indent=1, default=str))
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    keys = ["episode", "subject", "offset_mm", "fault_kinds", "state", "ended", "holds", "recoveries", "aborted",
+            "breaches", "invalid_commands", "max_true_force_n", "final_trans_mm", "final_rot_deg", "success"]
+    with (out / "episodes.csv").open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=keys, extrasaction="ignore")
+        w.writeheader()
+        w.writerows(rows)
+    tot = summary["total"]
+    lines = [f"fault campaign: {tot['episodes']} episodes, seed {args.seed}, {args.duration} s each, perception {args.perception}"]
+    width = max(len(k) for k in tot)
+    lines += [f"  {k.replace('_', ' '):<{width}}  {v}" for k, v in tot.items()]
+    lines.append("")
+    head = f"  {'fault kind':<14} {'episodes':>8} {'holds':>6} {'aborts':>6} {'recoveries':>10} {'successes':>9} {'breaches':>8} {'invalid':>7}"
+    lines.append(head)
+    for kind, c in summary["per_kind"].items():
+        lines.append(
+            f"  {kind:<14} {c['episodes']:>8} {c['holds']:>6} {c['aborts']:>6} {c['recoveries']:>10} {c['successes']:>9} "
+            f"{c['breaches']:>8} {c['invalid']:>7}"
+        )
+    text = "\n".join(lines)
+    (out / "summary.txt").write_text(text + "\n")
+    print(text)
+    print(f"wall time {wall:.1f} s ({workers} workers); results in {out}")
+    return 0 if tot["limit_breaches"] == 0 and tot["commands_from_invalid_data"] == 0 else 1
 
 
 # --- bench -------------------------------------------------------------------------------
@@ -427,8 +533,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(subject="human4")
     p.add_argument("--offset-mm", type=float, default=17.5)
     p.add_argument("--out", default="results/demo")
+    p.add_argument("--no-record", action="store_true", help="do not record the session to OUT/session.mcap")
     nav_args(p)
     p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("replay", help="read a recorded session back, re-run LUS-Net on its images, report")
+    p.add_argument("file", type=Path)
+    p.add_argument("--out", type=Path, default=None, help="folder for replay.json and replay.png (default: beside the file)")
+    p.add_argument("--weights", default=None, help="LUS-Net weights (default: the shipped model)")
+    p.set_defaults(func=cmd_replay)
 
     p = sub.add_parser("experiment", help="the paper's protocol: 5 trials per subject, Table II")
     p.add_argument("--subjects", type=Path, default=None, help="TOML file of subjects (default: packaged)")
@@ -443,6 +556,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     nav_args(p)
     p.set_defaults(func=cmd_experiment)
+
+    p = sub.add_parser("faults", help="fault campaign: supervised navigations with random faults, audited")
+    p.add_argument("--episodes", type=int, default=200)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--duration", type=float, default=5.0, help="navigation time per episode [s]")
+    p.add_argument("--perception", choices=("lusnet", "oracle"), default="lusnet",
+                   help="lusnet (default) or oracle: ground-truth masks, an ablation")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="episodes run in this many processes")
+    p.add_argument("--out", default="results/faults")
+    p.set_defaults(func=cmd_faults)
 
     bench = sub.add_parser("bench", help="speed and memory benchmarks").add_subparsers(dest="bench_command", required=True)
     p = bench.add_parser("sim", help="simulator frames/s (256x256 with masks, one core) and memory")

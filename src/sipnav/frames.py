@@ -29,6 +29,8 @@ every function that takes one says in which frame and about which point.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -41,6 +43,7 @@ __all__ = [
     "skew",
     "adjoint",
     "pose_error",
+    "pose_distance",
 ]
 
 
@@ -98,6 +101,13 @@ def adjoint(T_a_b: np.ndarray) -> np.ndarray:
     Ad[:3, 3:] = skew(p) @ R
     Ad[3:, 3:] = R
     return Ad
+
+
+def pose_distance(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
+    """Translation [m] and rotation angle [rad] between two poses ``(4, 4)``."""
+    dp = float(np.linalg.norm(T_b[:3, 3] - T_a[:3, 3]))
+    cos = 0.5 * (float(np.trace(T_b[:3, :3] @ T_a[:3, :3].T)) - 1.0)
+    return dp, math.acos(min(1.0, max(-1.0, cos)))
 
 
 def pose_error(T_ref: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -33,7 +33,14 @@ from ..perception.afm import AnatomicalFeatureMap
 from ..robot import PandaKinematics, SimulatedRobot
 from ..servo import IBVS, ForceRegulation, NormalPositioning, ServoController
 from ..sim import Subject, UltrasoundWorld, get_subject
-from .metrics import mutual_information, ncc, nssd_series, pixel_distance, pose_error_mm_deg, rms_force_error
+from .metrics import (
+    mutual_information,
+    ncc,
+    nssd_series,
+    pixel_distance,
+    pose_error_mm_deg,
+    rms_force_error,
+)
 
 __all__ = [
     "ExperimentConfig",
@@ -64,6 +71,7 @@ class ExperimentConfig:
     template_space: intercostal space of the phantom template (0 = the SIP's own).
     perception: ``"lusnet"`` (default) or ``"oracle"`` (ablation with ground-truth masks).
     mi_bins: histogram bins of the mutual information.
+    supervised: run under the safety supervisor (:class:`sipnav.safety.Supervisor`, default).
     """
 
     duration_s: float = 5.0
@@ -74,6 +82,7 @@ class ExperimentConfig:
     template_space: int = 1
     perception: str = "lusnet"
     mi_bins: int = 32
+    supervised: bool = True
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.duration_s) and self.duration_s > 0):
@@ -154,6 +163,7 @@ def run_trial(
     kinematics: PandaKinematics | None = None,
     keep_frames: bool = True,
     template_image: np.ndarray | None = None,
+    observers: list | None = None,
 ) -> TrialResult:
     """One navigation: deviation of d_rib/2 from the SIP, then ``duration_s`` of servoing."""
     cfg = config or ExperimentConfig()
@@ -170,7 +180,13 @@ def run_trial(
     T_start = T_ref @ make_T(p=np.array([offset / 1000.0, 0.0, 0.0]))
     robot = SimulatedRobot(kin, kin.inverse_kinematics(T_start))
     ctl = ServoController(kin, NormalPositioning(), ForceRegulation(), IBVS())
-    loop = ClosedLoop(world, kin, robot, ctl, features=perception, template=template, keep_frames=True, record_every=33)
+    if cfg.supervised:
+        from ..safety import Supervisor
+
+        ctl = Supervisor(ctl)
+    loop = ClosedLoop(
+        world, kin, robot, ctl, features=perception, template=template, keep_frames=True, record_every=33, observers=observers
+    )
     trace = loop.run(cfg.duration_s)
 
     fan = world.bmode.converter.fan_mask
@@ -211,6 +227,8 @@ def run_trial(
         result.pixel_distance_template[name] = np.array(d_t)
         result.pixel_distance_reference[name] = np.array(d_r)
     result.summary = _trial_summary(result, cfg, trace.stops, subject.rib_spacing_mm)
+    result.summary["ended"] = getattr(ctl, "ended", "unsupervised")
+    result.summary["transitions"] = [f"{x.t:.3f} s {x.target.value}: {x.reason}" for x in getattr(ctl, "transitions", [])]
     return result
 
 

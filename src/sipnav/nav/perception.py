@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..perception.instances import centroids_mm, instances_from_labels, instances_from_mask
+from ..perception.quality import COUPLING_THRESHOLD, near_field_level
 from ..sim.world import Frame
 
 __all__ = ["PerceptionResult", "LUSNetPerception", "OraclePerception"]
@@ -24,6 +25,7 @@ class PerceptionResult:
     centroids: dict[str, np.ndarray]
     pl_mask: np.ndarray
     rs_mask: np.ndarray
+    note: str = ""  # e.g. why the frame gave nothing (a blank, uncoupled image)
 
 
 class LUSNetPerception:
@@ -33,20 +35,30 @@ class LUSNetPerception:
     ----------
     segmenter: a :class:`sipnav.lusnet.Segmenter` (default: the shipped model, ONNX Runtime).
     min_area_px: smallest instance kept [px at the frame's size].
+    coupling_threshold: frames whose near field is darker than this are blank
+        (no gel / no contact, :mod:`sipnav.perception.quality`): no anatomy, the
+        network is not asked (it would call the dark image one big rib shadow).
     """
 
     name = "lusnet"
     oracle = False
 
-    def __init__(self, segmenter=None, min_area_px: int = 30) -> None:
+    def __init__(self, segmenter=None, min_area_px: int = 30, coupling_threshold: float = COUPLING_THRESHOLD) -> None:
         if segmenter is None:
             from ..lusnet.infer import Segmenter
 
             segmenter = Segmenter()
         self.segmenter = segmenter
         self.min_area_px = min_area_px
+        self.coupling_threshold = coupling_threshold
 
     def __call__(self, frame: Frame) -> PerceptionResult:
+        level = near_field_level(frame.image)
+        if level < self.coupling_threshold:
+            empty = np.zeros(frame.image.shape, dtype=bool)
+            none = np.zeros((0, 2))
+            note = f"blank image: near field {level:.0f} < {self.coupling_threshold:.0f} grey levels (no acoustic coupling)"
+            return PerceptionResult({"pl": none, "rs": none}, empty, empty, note)
         seg = self.segmenter.predict(frame.image, crop_fan=False)
         cents = {
             "pl": centroids_mm(instances_from_mask(seg.pl, self.min_area_px), frame.geometry),

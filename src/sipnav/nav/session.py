@@ -10,6 +10,7 @@ lasers every ``laser_every`` steps, images every ``image_every`` steps
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Callable, Protocol
 
@@ -25,16 +26,28 @@ from ..sim.world import Frame, UltrasoundWorld
 if TYPE_CHECKING:
     from .perception import PerceptionResult
 
-__all__ = ["ClosedLoop", "LoopTrace", "FeatureSource", "ImageSource", "LaserSensors", "ForceSensor"]
+__all__ = ["ClosedLoop", "LoopTrace", "LoopObserver", "FeatureSource", "ImageSource", "LaserSensors", "ForceSensor", "check_frame"]
 
 #: Perception: a frame -> :class:`~sipnav.nav.perception.PerceptionResult` (centroids per class, masks).
 FeatureSource = Callable[[Frame], "PerceptionResult"]
 
 
 class ImageSource(Protocol):
-    """Where frames come from: the simulator renders at the probe pose; a scanner ignores it."""
+    """Where frames come from: the simulator renders at the probe pose; a scanner ignores it.
 
-    def render(self, T_base_probe: np.ndarray, t: float) -> Frame: ...
+    ``render`` may return ``None`` (no frame this period: a dropped frame);
+    ``Frame.t`` is the acquisition time, which may lie in the past (a delayed frame).
+    """
+
+    def render(self, T_base_probe: np.ndarray, t: float) -> Frame | None: ...
+
+
+class LoopObserver(Protocol):
+    """Sees everything a :class:`ClosedLoop` does (recorders, auditors). Both hooks are optional."""
+
+    def on_frame(self, t: float, frame: Frame, result: "PerceptionResult | None", features: dict | None, error: str) -> None: ...
+
+    def on_step(self, loop: "ClosedLoop", t: float, state, T_base_probe: np.ndarray, lasers, force, features, cmd) -> None: ...
 
 
 class LaserSensors(Protocol):
@@ -65,6 +78,23 @@ class LoopTrace:
     perception: list = field(default_factory=list)
     features: list[dict] = field(default_factory=list)
     stops: list[tuple[float, str]] = field(default_factory=list)
+    states: list[str] = field(default_factory=list)
+    perception_errors: list[tuple[float, str]] = field(default_factory=list)
+    dropped_frames: int = 0
+
+
+def check_frame(frame: Frame, shape: tuple[int, int]) -> str:
+    """``""`` if ``frame.image`` is a ``shape`` uint8 image with a finite time stamp, else why not."""
+    image = getattr(frame, "image", None)
+    if not isinstance(image, np.ndarray):
+        return f"image: expected a numpy array, got {type(image).__name__}"
+    if image.dtype != np.uint8:
+        return f"image: expected dtype uint8, got {image.dtype}"
+    if image.shape != tuple(shape):
+        return f"image: expected shape {tuple(shape)}, got {image.shape}"
+    if not isinstance(frame.t, (int, float)) or not math.isfinite(frame.t):
+        return f"image: time stamp {frame.t!r} is not finite"
+    return ""
 
 
 class ClosedLoop:
@@ -100,6 +130,7 @@ class ClosedLoop:
         image_source: ImageSource | None = None,
         lasers: LaserSensors | None = None,
         force_sensor: ForceSensor | None = None,
+        observers: list | None = None,
     ) -> None:
         for name, v in (("image_every", image_every), ("laser_every", laser_every), ("record_every", record_every)):
             if not isinstance(v, int) or v < 1:
@@ -118,6 +149,8 @@ class ClosedLoop:
         self.image_every, self.laser_every = image_every, laser_every
         self.latency = perception_latency_steps
         self.keep_frames, self.record_every = keep_frames, record_every
+        self.observers = list(observers or [])
+        self.image_shape = (world.config.image_height, world.config.image_width)
         self.trace = LoopTrace()
         self._step = 0
         self._lasers: Stamped | None = None
@@ -137,15 +170,7 @@ class ClosedLoop:
         if k % self.laser_every == 0:
             self._lasers = Stamped(t, self.laser_sensors.laser_distances(T, t))
         if self.features_fn is not None and k % self.image_every == 0:
-            frame = self.image_source.render(T, t)
-            result = self.features_fn(frame)
-            feats = self.template.features(result.centroids)
-            self._pending = (k + self.latency, Stamped(t, feats))
-            self.trace.features.append(feats)
-            self.trace.frame_t.append(t)
-            if self.keep_frames:
-                self.trace.frames.append(frame)
-                self.trace.perception.append(result)
+            self._image(T, t, k)
         if self._pending is not None and k >= self._pending[0]:
             self._features = self._pending[1]
             self._pending = None
@@ -161,6 +186,9 @@ class ClosedLoop:
         else:
             self.robot.command_joint_velocity(cmd.dq)
             twist = cmd.twist_probe
+        for ob in self.observers:
+            if hasattr(ob, "on_step"):
+                ob.on_step(self, t, state, T, self._lasers, force, self._features, cmd)
         if k % self.record_every == 0:
             tr = self.trace
             tr.t.append(t)
@@ -169,10 +197,39 @@ class ClosedLoop:
             tr.true_force_n.append(world.true_force(T, t))
             tr.q.append(state.q)
             tr.twist.append(twist)
+            st = getattr(self.controller, "state", None)
+            tr.states.append(st.value if st is not None else "")
             tr.lasers.append(np.asarray(self._lasers.value) if self._lasers else np.full(4, np.nan))
         self.robot.step()
         self._step += 1
         return cmd
+
+    def _image(self, T: np.ndarray, t: float, k: int) -> None:
+        """Grab a frame and run perception on it; a bad frame or a failing perception gives no features."""
+        frame = self.image_source.render(T, t)
+        if frame is None:
+            self.trace.dropped_frames += 1
+            return
+        result, feats, error = None, None, check_frame(frame, self.image_shape)
+        if not error:
+            try:
+                result = self.features_fn(frame)
+                feats = self.template.features(result.centroids)
+            except (ValueError, RuntimeError) as exc:  # perception refused the frame: no features, the watchdog decides
+                error = f"perception: {exc}"
+        for ob in self.observers:
+            if hasattr(ob, "on_frame"):
+                ob.on_frame(t, frame, result, feats, error or getattr(result, "note", ""))
+        if error:
+            self.trace.perception_errors.append((t, error))
+            return
+        # stamped with the acquisition time, so a delayed frame is seen as old
+        self._pending = (k + self.latency, Stamped(frame.t, feats))
+        self.trace.features.append(feats)
+        self.trace.frame_t.append(t)
+        if self.keep_frames:
+            self.trace.frames.append(frame)
+            self.trace.perception.append(result)
 
     def run(self, duration: float, stop_on_stop: bool = True) -> LoopTrace:
         """Run ``duration`` [s]; returns the trace. Ends early on a latched stop if asked."""

@@ -43,6 +43,8 @@ class Chest:
             raise ValueError(f"Chest: rib_compliance={rib_compliance!r} must lie in [0, 1]")
         self.subject = subject
         self.breathing_phase = float(breathing_phase)
+        #: Optional body motion (``breathing_time(t)``, ``breathing_scale(t)``); see :mod:`sipnav.sim.faults`.
+        self.motion = None
         self.rib_compliance = float(rib_compliance)
         s = subject
         self._a_u = 0.5 / s.skin_radius_cc_mm
@@ -114,8 +116,12 @@ class Chest:
     def breathing(self, t: float) -> tuple[float, float]:
         """``(rise_mm, slide_mm)`` at time ``t`` [s]: skin/rib rise and pleural slide."""
         s = self.subject
+        amplitude = s.breathing_amplitude_mm
+        if self.motion is not None:  # breath hold / deep breath (fault injection)
+            t, scale = self.motion.breathing_time(t), self.motion.breathing_scale(t)
+            amplitude = amplitude * scale
         ph = 2 * math.pi * s.breathing_rate_hz * t + self.breathing_phase
-        rise = 0.5 * s.breathing_amplitude_mm * (1 - math.cos(ph))
+        rise = 0.5 * amplitude * (1 - math.cos(ph))
         slide = s.pleura_slide_mm * math.sin(ph)
         return rise, slide
 

@@ -136,19 +136,31 @@ class UltrasoundWorld:
         self._force_t: float | None = None
         self._T_chest_base = inv_T(np.asarray(self.config.T_base_chest, dtype=float))
         self._indent_cache: dict[tuple[float, float, float], float] = {}
+        self._t_query = 0.0
+        #: Optional body motion (patient shift, breath hold, deep breath): see :mod:`sipnav.sim.faults`.
+        self.motion = None
+
+    def set_motion(self, motion) -> None:
+        """Attach a body motion (``shift_mm(t)``, ``breathing_time(t)``, ``breathing_scale(t)``) or ``None``."""
+        self.motion = motion
+        self.chest.motion = motion
 
     # --- poses ----------------------------------------------------------------------------
     @property
     def T_base_chest(self) -> np.ndarray:
         return np.asarray(self.config.T_base_chest, dtype=float)
 
-    def probe_in_chest(self, T_base_probe: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Probe rotation ``(3, 3)`` and tip position ``(3,)`` [mm] in the chest frame."""
+    def probe_in_chest(self, T_base_probe: np.ndarray, t: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """Probe rotation ``(3, 3)`` and tip position ``(3,)`` [mm] in the chest frame at time ``t``."""
+        self._t_query = t
         T = np.asarray(T_base_probe, dtype=float)
         if T.shape != (4, 4) or not np.all(np.isfinite(T)):
             raise ValueError(f"T_base_probe must be a finite (4, 4) matrix, got shape {T.shape}")
         T_cp = self._T_chest_base @ T
-        return T_cp[:3, :3], T_cp[:3, 3] * 1000.0
+        p_mm = T_cp[:3, 3] * 1000.0
+        if self.motion is not None:  # the patient moved: the chest frame is shifted
+            p_mm = p_mm - self.motion.shift_mm(self._t_query)
+        return T_cp[:3, :3], p_mm
 
     def surface_pose(self, u_mm: float = 0.0, v_mm: float = 0.0, indentation_mm: float = 0.0, t: float = 0.0,
                      tilt_x_rad: float = 0.0, tilt_y_rad: float = 0.0) -> np.ndarray:
@@ -168,6 +180,8 @@ class UltrasoundWorld:
         R = R @ _rot_xy(tilt_x_rad, tilt_y_rad)
         skin = np.array([u_mm, v_mm, float(self.chest.skin_height_mm(u_mm, v_mm)) + rise])
         tip_mm = skin - indentation_mm * n
+        if self.motion is not None:
+            tip_mm = tip_mm + self.motion.shift_mm(t)
         return self.T_base_chest @ make_T(R, tip_mm / 1000.0)
 
     def indentation_for_force(self, force_n: float, u_mm: float = 0.0, v_mm: float = 0.0, t: float = 0.0) -> float:
@@ -203,7 +217,7 @@ class UltrasoundWorld:
     # --- observations ---------------------------------------------------------------------
     def render(self, T_base_probe: np.ndarray, t: float = 0.0, keep_polar: bool = False) -> Frame:
         """B-mode frame and ground-truth masks at pose ``T_base_probe`` and time ``t`` [s]."""
-        R, p_mm = self.probe_in_chest(T_base_probe)
+        R, p_mm = self.probe_in_chest(T_base_probe, t)
         self._check_inside(R, p_mm, t)
         noise_rng = np.random.default_rng(np.random.SeedSequence([self.noise_seed, 0xB0DE, int(round(t * 1e6)) & 0xFFFFFFFF]))
         image, pl, rs, scan = self.bmode.render(R, p_mm, t, noise_rng)
@@ -220,7 +234,7 @@ class UltrasoundWorld:
 
     def true_laser_distances(self, T_base_probe: np.ndarray, t: float = 0.0) -> np.ndarray:
         """Noise-free distances ``(4,)`` [m] from each A-SEE sensor to the skin (``inf`` = miss)."""
-        R, p_mm = self.probe_in_chest(T_base_probe)
+        R, p_mm = self.probe_in_chest(T_base_probe, t)
         layout = self.config.layout
         origins = layout.positions_probe() * 1000.0 @ R.T + p_mm
         dirs = layout.directions_probe() @ R.T
@@ -238,7 +252,7 @@ class UltrasoundWorld:
 
     def face_indentation_mm(self, T_base_probe: np.ndarray, t: float = 0.0) -> np.ndarray:
         """Indentation of the convex face ``(n_lines, 3)`` [mm] below the skin (< 0: gap)."""
-        R, p_mm = self.probe_in_chest(T_base_probe)
+        R, p_mm = self.probe_in_chest(T_base_probe, t)
         rise, _ = self.chest.breathing(t)
         return self.bmode.face_indentation_mm(R, p_mm, rise)
 

@@ -1,0 +1,32 @@
+"""Image quality gate: is the probe acoustically coupled at all?
+
+Without gel or contact a B-mode frame is dark noise, and a segmenter trained on
+rib shadows (dark regions) sees one giant "shadow" in it. The gate looks at the
+near field, where a coupled probe always shows bright chest-wall tissue: the
+95th percentile grey level of the top third of the image. Measured on this
+project's data: coupled simulated frames 113-176 (all subjects, 1-6 N, +-17 mm,
+3 mm lift-off with partial coupling included), the 36 real clips 69-255
+(3 frames each), blank frames 10-12; the default threshold 40 sits between.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["near_field_level", "is_coupled", "COUPLING_THRESHOLD"]
+
+#: Near-field grey level below which a frame counts as uncoupled (blank).
+COUPLING_THRESHOLD = 40.0
+
+
+def near_field_level(image: np.ndarray) -> float:
+    """95th percentile grey level of the top third of an ``(H, W)`` uint8 image."""
+    image = np.asarray(image)
+    if image.ndim != 2 or image.shape[0] < 3:
+        raise ValueError(f"image must be (H, W) with H >= 3, got shape {image.shape}")
+    return float(np.percentile(image[: image.shape[0] // 3], 95))
+
+
+def is_coupled(image: np.ndarray, threshold: float = COUPLING_THRESHOLD) -> bool:
+    """True if the near field is bright enough for the probe to be coupled to the skin."""
+    return near_field_level(image) >= threshold

@@ -1,0 +1,465 @@
+"""Safety supervisor: a state machine around the servo laws.
+
+States
+------
+``approach``  establishing contact: the probe moves along its own axis (+z, into
+              the body) at ``approach_speed_m_s`` until the force reaches
+              ``contact_n``. The initial state, and the state after contact is lost.
+``servo``     the navigation: IBVS + A-SEE + force (the controller's laws).
+``done``      IBVS has converged (its in-plane command died out); force, A-SEE and
+              IBVS keep running. Leaves for ``servo`` if IBVS moves again.
+``hold``      in-plane motion stops. For image, anatomy and over-force holds the
+              force loop (and A-SEE, while its lasers are valid) keeps contact;
+              for workspace and joint-limit holds nothing moves except motion
+              back into the envelope. A hold that lasts ``hold_timeout_s`` aborts.
+``abort``     latched stop: zero velocity, and the arm is told to stop. Nothing
+              leaves it.
+
+Every step's command passes the envelope (joint position and velocity limits,
+probe speed limits, workspace bound around the start pose) before it leaves.
+Every transition is logged (:attr:`Supervisor.transitions`, and the
+``sipnav.safety`` logger) with its reason.
+
+Data rules: force missing, stale or non-finite -> abort; robot state non-finite
+-> abort; lasers missing, stale, NaN or out of range -> A-SEE pauses (its twist is
+zero) while the rest goes on; no fresh image within ``image_timeout_s`` -> hold;
+no PL and no RS for ``anatomy_lost_frames`` frames -> hold, and abort after
+``anatomy_abort_s``. No motion is ever computed from an invalid input: a law
+whose input is invalid contributes a zero twist or the step does not move.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from enum import Enum
+
+import numpy as np
+
+from ..frames import pose_distance
+from ..robot.interface import RobotState
+from ..servo.controller import JointVelocityCommand, ServoController, StopCommand
+from ..servo.fusion import fuse_twists, limit_twist
+from ..servo.types import LawOutput, Stamped
+
+__all__ = ["State", "SupervisorLimits", "Supervisor", "Transition"]
+
+log = logging.getLogger("sipnav.safety")
+
+
+class State(str, Enum):
+    APPROACH = "approach"
+    SERVO = "servo"
+    DONE = "done"
+    HOLD = "hold"
+    ABORT = "abort"
+
+
+@dataclass(frozen=True)
+class SupervisorLimits:
+    """Limits and timeouts of the supervisor (safe defaults for a probe on a person).
+
+    Attributes
+    ----------
+    force_soft_n, force_hard_n: hold above the soft limit, abort above the hard
+        one (held for ``force_hard_steps`` consecutive readings, so a single
+        electrical spike does not abort but a real overload does within ms).
+    force_resume_n: an over-force hold resumes below this.
+    contact_lost_n: force below this for ``contact_lost_s`` means contact is lost.
+    contact_n: approach ends (contact established) at this force.
+    approach_speed_m_s: probe speed along its axis while approaching.
+    approach_max_m: abort if contact is not made within this travel.
+    max_linear_m_s, max_angular_rad_s: probe speed envelope (commands are scaled into it).
+    workspace_m, workspace_rad: bound on translation and rotation from the start pose.
+    joint_margin_rad: keep this far from the joint position limits.
+    joint_velocity_fraction: commanded joint speeds stay within this fraction of the limits.
+    horizon_s: look-ahead for the position checks (one command period plus the arm's lag).
+    image_timeout_s: hold if no fresh frame arrived for this long.
+    laser_timeout_s, force_timeout_s: older readings are stale.
+    anatomy_lost_frames: hold after this many frames with no PL and no RS.
+    anatomy_abort_s: abort if the anatomy stays lost this long.
+    hold_timeout_s: abort if any hold lasts this long.
+    force_jump_n, force_jump_s: a reading this far from the last accepted one is
+        implausible (tissue cannot change the force that fast): the step does not
+        move; if it lasts ``force_jump_s`` the run aborts. 50 ms blind on force is
+        safe for a probe at rest: breathing moves the skin ~0.1 mm in that time.
+    laser_jump_m, laser_jump_s: a laser reading this far from the last accepted
+        one is a spike: A-SEE pauses; a new level that persists ``laser_jump_s``
+        is accepted.
+    done_after_s, done_speed_m_s, done_rate_rad_s: ``done`` once IBVS's in-plane
+        command (v_x, w_y) stayed below these speeds this long.
+    """
+
+    force_soft_n: float = 8.0
+    force_hard_n: float = 12.0
+    force_hard_steps: int = 3
+    force_resume_n: float = 6.0
+    contact_lost_n: float = 0.5
+    contact_lost_s: float = 0.03
+    contact_n: float = 2.0
+    approach_speed_m_s: float = 0.005
+    approach_max_m: float = 0.015
+    max_linear_m_s: float = 0.05
+    max_angular_rad_s: float = 0.6
+    workspace_m: float = 0.040
+    workspace_rad: float = math.radians(20.0)
+    joint_margin_rad: float = 0.02
+    joint_velocity_fraction: float = 0.9
+    horizon_s: float = 0.02
+    image_timeout_s: float = 0.2
+    laser_timeout_s: float = 0.1
+    force_timeout_s: float = 0.005
+    anatomy_lost_frames: int = 10
+    anatomy_abort_s: float = 3.0
+    hold_timeout_s: float = 3.0
+    done_after_s: float = 0.3
+    force_jump_n: float = 3.0
+    force_jump_s: float = 0.05
+    laser_jump_m: float = 0.010
+    laser_jump_s: float = 0.1
+    done_speed_m_s: float = 0.0008
+    done_rate_rad_s: float = 0.01
+
+    def __post_init__(self) -> None:
+        for key, v in vars(self).items():
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+                raise ValueError(f"SupervisorLimits: {key}={v!r} must be a finite number > 0")
+        if not self.contact_lost_n < self.contact_n < self.force_resume_n < self.force_soft_n < self.force_hard_n:
+            raise ValueError(
+                "SupervisorLimits: expected contact_lost_n < contact_n < force_resume_n < force_soft_n < force_hard_n, got "
+                f"{self.contact_lost_n}, {self.contact_n}, {self.force_resume_n}, {self.force_soft_n}, {self.force_hard_n}"
+            )
+        if not self.joint_velocity_fraction <= 1.0:
+            raise ValueError(f"SupervisorLimits: joint_velocity_fraction={self.joint_velocity_fraction!r} must be <= 1")
+        for key in ("force_hard_steps", "anatomy_lost_frames"):
+            if not isinstance(getattr(self, key), int):
+                raise ValueError(f"SupervisorLimits: {key}={getattr(self, key)!r} must be an integer")
+
+
+@dataclass(frozen=True)
+class Transition:
+    """One state change: time [s], from, to, and why."""
+
+    t: float
+    source: State
+    target: State
+    reason: str
+
+
+@dataclass
+class _Inputs:
+    """Validity of one step's inputs, as the supervisor judged them."""
+
+    lasers_ok: bool = False
+    laser_reason: str = ""
+    image_fresh: bool = False
+    anatomy: bool = False
+
+
+@dataclass
+class StepInfo:
+    """What the supervisor decided in one step (for logs, recordings and audits)."""
+
+    state: State
+    lasers_used: bool
+    features_used: bool
+    force_used: bool
+    blocked: str = ""
+
+
+class Supervisor:
+    """State machine around a :class:`~sipnav.servo.ServoController` (same ``step`` signature).
+
+    Parameters
+    ----------
+    controller: the laws, fusion and joint mapping.
+    limits: the supervisor's limits.
+    """
+
+    def __init__(self, controller: ServoController, limits: SupervisorLimits | None = None) -> None:
+        self.controller = controller
+        self.kin = controller.kin
+        self.limits = limits or SupervisorLimits()
+        self.state = State.APPROACH
+        self.reason = "start: establishing contact"
+        self.transitions: list[Transition] = []
+        self.last_info: StepInfo | None = None
+        self.normal_paused: str = ""  # why A-SEE is paused ("" = running)
+        self._T_start: np.ndarray | None = None
+        self._since = 0.0  # time the current state began
+        self._hard_count = 0
+        self._low_since: float | None = None
+        self._approach_from: np.ndarray | None = None
+        self._last_frame_t: float | None = None
+        self._lost_frames = 0
+        self._lost_since: float | None = None
+        self._converged_since: float | None = None
+        self._hold_kind = ""
+        self._t0 = 0.0
+        self._force_last: tuple[float, float] | None = None
+        self._laser_last: tuple[float, np.ndarray] | None = None
+        self._laser_seen_t: float | None = None
+        self._laser_jump = False
+
+    # --- bookkeeping ------------------------------------------------------------------
+    @property
+    def ended(self) -> str:
+        """How the run ended (so far): the state and its reason."""
+        return f"{self.state.value}: {self.reason}"
+
+    def _go(self, t: float, target: State, reason: str, hold_kind: str = "") -> None:
+        if target == self.state and (target != State.HOLD or hold_kind == self._hold_kind):
+            return
+        self.transitions.append(Transition(t, self.state, target, reason))
+        (log.warning if target in (State.HOLD, State.ABORT) else log.info)(
+            "t=%.3f s %s -> %s: %s", t, self.state.value, target.value, reason
+        )
+        self.state, self.reason, self._since, self._hold_kind = target, reason, t, hold_kind
+        if target == State.APPROACH:
+            self._approach_from = None
+        if target != State.DONE:
+            self._converged_since = None
+
+    def _abort(self, t: float, reason: str) -> StopCommand:
+        self._go(t, State.ABORT, reason)
+        self.last_info = StepInfo(State.ABORT, False, False, False)
+        return StopCommand(f"abort: {reason}", latched=True)
+
+    def _hold_still(self, t: float, reason: str) -> StopCommand:
+        self.last_info = StepInfo(self.state, False, False, False, blocked=reason)
+        return StopCommand(reason)
+
+    # --- checks ------------------------------------------------------------------------
+    def _check_lasers(self, lasers: Stamped | None, now: float) -> tuple[bool, str]:
+        if lasers is None:
+            return False, "lasers: missing"
+        age = now - lasers.t
+        if not math.isfinite(age) or age > self.limits.laser_timeout_s or age < -1e-9:
+            return False, f"lasers: stale or badly stamped (age {age * 1e3:.1f} ms)"
+        d = np.asarray(lasers.value, dtype=float)
+        if d.shape != (4,):
+            return False, f"lasers: expected 4 readings, got shape {d.shape}"
+        if np.isnan(d).any():
+            return False, "lasers: NaN reading"
+        if not np.isfinite(d).all():
+            return False, "lasers: out of range"
+        if lasers.t != self._laser_seen_t:  # judge each reading once
+            self._laser_seen_t = lasers.t
+            last = self._laser_last
+            jump = last is not None and float(np.max(np.abs(d - last[1]))) > self.limits.laser_jump_m
+            if jump and lasers.t - last[0] <= self.limits.laser_jump_s:
+                self._laser_jump = True
+            else:
+                self._laser_last, self._laser_jump = (lasers.t, d.copy()), False
+        if self._laser_jump:
+            return False, f"lasers: implausible jump (> {self.limits.laser_jump_m * 1e3:.0f} mm in one reading)"
+        return True, ""
+
+    def _check_force(self, force: Stamped | None, now: float) -> str:
+        if force is None:
+            return "force: missing"
+        try:
+            f = float(force.value)
+        except (TypeError, ValueError):
+            return f"force: value {force.value!r} is not a number"
+        age = now - force.t
+        if not math.isfinite(f):
+            return f"force: non-finite reading {f!r}"
+        if not math.isfinite(age) or age > self.limits.force_timeout_s or age < -1e-9:
+            return f"force: stale or badly stamped (age {age * 1e3:.1f} ms)"
+        return ""
+
+    def _force_plausible(self, f: float, now: float) -> str:
+        """``""`` if ``f`` is within ``force_jump_n`` of the last accepted reading (then accepted)."""
+        last = self._force_last
+        if last is not None and abs(f - last[1]) > self.limits.force_jump_n:
+            return f"force: implausible jump {last[1]:.1f} -> {f:.1f} N"
+        self._force_last = (now, f)
+        return ""
+
+    def _watch_images(self, features: Stamped | None, now: float) -> tuple[bool, bool]:
+        """(image fresh, anatomy present); counts frames without anatomy."""
+        if features is None or not math.isfinite(features.t):
+            return False, self._lost_frames < self.limits.anatomy_lost_frames
+        if self._last_frame_t is None or features.t > self._last_frame_t:
+            self._last_frame_t = features.t
+            value = features.value if isinstance(features.value, dict) else {}
+            if any(k in value for k in ("pl", "rs")):
+                self._lost_frames, self._lost_since = 0, None
+            else:
+                self._lost_frames += 1
+                if self._lost_since is None:
+                    self._lost_since = features.t
+        fresh = now - features.t <= self.limits.image_timeout_s
+        return fresh, self._lost_frames < self.limits.anatomy_lost_frames
+
+    def _image_overdue(self, features: Stamped | None, now: float) -> float:
+        """How long [s] past the image timeout we are (<= 0: not overdue); counts from the first step."""
+        last = features.t if features is not None and math.isfinite(features.t) else self._t0
+        return now - last - self.limits.image_timeout_s
+
+    # --- envelope ----------------------------------------------------------------------
+    def _envelope(self, state: RobotState, cmd: JointVelocityCommand) -> tuple[np.ndarray, str]:
+        """Scale ``dq`` into the speed limits; zero it (with a reason) if it would leave the envelope."""
+        lim, kin = self.limits, self.kin
+        dq = np.asarray(cmd.dq, dtype=float)
+        # joint velocity
+        ratio = np.max(np.abs(dq) / (lim.joint_velocity_fraction * kin.dq_max))
+        if ratio > 1.0:
+            dq = dq / ratio
+        # probe speed, from the twist the joints actually produce
+        T, J = kin.pose_and_jacobian_unchecked(state.q)
+        v = J @ dq
+        scale = max(np.linalg.norm(v[:3]) / lim.max_linear_m_s, np.linalg.norm(v[3:]) / lim.max_angular_rad_s, 1.0)
+        dq = dq / scale
+        # joint positions, looking ahead
+        q_next = state.q + dq * lim.horizon_s
+        near_lo = (q_next < kin.q_min + lim.joint_margin_rad) & (dq < 0)
+        near_hi = (q_next > kin.q_max - lim.joint_margin_rad) & (dq > 0)
+        if near_lo.any() or near_hi.any():
+            j = int(np.nonzero(near_lo | near_hi)[0][0])
+            return np.zeros_like(dq), f"joint {j + 1} at its position limit"
+        # workspace around the start pose, looking ahead
+        if self._T_start is not None:
+            T_next = kin.probe_pose(q_next)
+            now_t, now_r = pose_distance(self._T_start, T)
+            next_t, next_r = pose_distance(self._T_start, T_next)
+            out_t = next_t > lim.workspace_m and next_t > now_t
+            out_r = next_r > lim.workspace_rad and next_r > now_r
+            if out_t or out_r:
+                return np.zeros_like(dq), (
+                    f"workspace bound ({lim.workspace_m * 1e3:.0f} mm, {math.degrees(lim.workspace_rad):.0f} deg "
+                    f"from the start pose) reached"
+                )
+        return dq, ""
+
+    # --- the step ----------------------------------------------------------------------
+    def reset(self) -> None:
+        self.controller.reset()
+
+    def step(
+        self,
+        now: float,
+        state: RobotState | None,
+        lasers: Stamped | None = None,
+        force: Stamped | None = None,
+        features: Stamped | None = None,
+    ) -> JointVelocityCommand | StopCommand:
+        lim = self.limits
+        if self.state == State.ABORT:
+            self.last_info = StepInfo(State.ABORT, False, False, False)
+            return StopCommand(f"abort: {self.reason}", latched=True)
+        if state is None:
+            return self._hold_still(now, "robot state: missing")
+        q, dq = np.asarray(state.q, dtype=float), np.asarray(state.dq, dtype=float)
+        if q.shape != (self.kin.nq,) or dq.shape != (self.kin.nq,):
+            return self._abort(now, f"robot state: expected {self.kin.nq} joints, got shapes {q.shape}, {dq.shape}")
+        if not (np.isfinite(q).all() and np.isfinite(dq).all() and math.isfinite(state.t)):
+            return self._abort(now, "robot state: non-finite joints")
+        if now - state.t > self.controller.max_state_age_s:
+            return self._hold_still(now, f"robot state: stale ({(now - state.t) * 1e3:.1f} ms old)")
+        if self._T_start is None:
+            self._T_start, self._t0 = self.kin.probe_pose(q), now
+
+        bad_force = self._check_force(force, now)
+        if bad_force:
+            return self._abort(now, bad_force)
+        f = float(force.value)
+        implausible = self._force_plausible(f, now)
+        if implausible:
+            if now - self._force_last[0] >= lim.force_jump_s:
+                return self._abort(now, f"{implausible} for {lim.force_jump_s * 1e3:.0f} ms")
+            return self._hold_still(now, implausible)
+        lasers_ok, laser_reason = self._check_lasers(lasers, now)
+        if lasers_ok != (not self.normal_paused):
+            if lasers_ok:
+                log.info("t=%.3f s A-SEE resumes", now)
+            else:
+                log.warning("t=%.3f s A-SEE pauses: %s", now, laser_reason)
+        self.normal_paused = "" if lasers_ok else laser_reason
+        fresh, anatomy = self._watch_images(features, now)
+
+        # --- force rules (every state) ---
+        self._hard_count = self._hard_count + 1 if f > lim.force_hard_n else 0
+        if self._hard_count >= lim.force_hard_steps:
+            return self._abort(now, f"force {f:.1f} N above the hard limit {lim.force_hard_n} N")
+        if f > lim.force_soft_n:
+            self._go(now, State.HOLD, f"force {f:.1f} N above the soft limit {lim.force_soft_n} N", "force")
+        if self.state in (State.SERVO, State.DONE, State.HOLD) and f < lim.contact_lost_n:
+            self._low_since = now if self._low_since is None else self._low_since
+            if now - self._low_since >= lim.contact_lost_s:
+                self._go(now, State.APPROACH, f"contact lost (force {f:.2f} N < {lim.contact_lost_n} N)")
+        else:
+            self._low_since = None
+
+        # --- state rules ---
+        if self.state == State.APPROACH:
+            T = self.kin.probe_pose(q)
+            if self._approach_from is None:
+                self._approach_from = T[:3, 3].copy()
+            if f >= lim.contact_n:
+                self._go(now, State.SERVO, f"contact established ({f:.2f} N)")
+            elif np.linalg.norm(T[:3, 3] - self._approach_from) > lim.approach_max_m:
+                return self._abort(now, f"contact not made within {lim.approach_max_m * 1e3:.0f} mm of approach")
+        if self.state == State.HOLD:
+            kind = self._hold_kind
+            if kind == "force" and f < lim.force_resume_n:
+                self._go(now, State.SERVO, f"force back to {f:.1f} N")
+            elif kind == "image" and self._image_overdue(features, now) <= 0:
+                self._go(now, State.SERVO, "images back")
+            elif kind == "anatomy" and anatomy and fresh:
+                self._go(now, State.SERVO, "anatomy found again")
+        if self.state in (State.SERVO, State.DONE):
+            if self._image_overdue(features, now) > 0:
+                age = self._image_overdue(features, now) + lim.image_timeout_s
+                self._go(now, State.HOLD, f"image watchdog: no fresh frame for {age * 1e3:.0f} ms", "image")
+            elif not anatomy:
+                self._go(now, State.HOLD, f"anatomy lost: no PL and no RS in {self._lost_frames} frames", "anatomy")
+        if self.state == State.HOLD:
+            if self._hold_kind == "anatomy" and self._lost_since is not None and now - self._lost_since > lim.anatomy_abort_s:
+                return self._abort(now, f"anatomy lost for more than {lim.anatomy_abort_s} s")
+            if now - self._since > lim.hold_timeout_s:
+                return self._abort(now, f"hold for more than {lim.hold_timeout_s} s ({self.reason})")
+
+        # --- the twist of the state ---
+        laws = self.controller.laws(now, lasers if lasers_ok else None, force, features if fresh else None)
+        zero = LawOutput()
+        normal = laws["normal"] if lasers_ok and laws["normal"].valid else zero
+        force_law = laws["force"]
+        if not force_law.valid:
+            return self._abort(now, f"force law: {force_law.reason}")
+        ibvs = laws["ibvs"]
+        use_ibvs = self.state in (State.SERVO, State.DONE) and ibvs.valid
+        if self.state == State.APPROACH:
+            twist = np.zeros(6)
+            twist[2] = lim.approach_speed_m_s
+            used = dict(lasers=False, features=False, force=True)
+        elif self.state == State.HOLD and self._hold_kind in ("workspace", "joint"):
+            twist = fuse_twists(zero, zero, force_law, self.controller.limits.axial_owner)
+            used = dict(lasers=False, features=False, force=True)
+        else:
+            twist = fuse_twists(normal, ibvs if use_ibvs else zero, force_law, self.controller.limits.axial_owner)
+            used = dict(lasers=normal is not zero, features=use_ibvs, force=True)
+        if self.state in (State.SERVO, State.DONE) and use_ibvs:
+            # converged: the in-plane motion IBVS asks for has died out
+            slack = 2.0 if self.state == State.DONE else 1.0  # hysteresis: leave done only at twice the thresholds
+            settled = abs(ibvs.twist[0]) < slack * lim.done_speed_m_s and abs(ibvs.twist[4]) < slack * lim.done_rate_rad_s
+            if settled:
+                self._converged_since = now if self._converged_since is None else self._converged_since
+                if self.state == State.SERVO and now - self._converged_since >= lim.done_after_s:
+                    self._go(now, State.DONE, "IBVS converged (in-plane motion below the done thresholds)")
+            else:
+                self._converged_since = None
+                if self.state == State.DONE:
+                    self._go(now, State.SERVO, "IBVS moving again (the error grew)")
+        twist = limit_twist(twist, self.controller.limits)
+        cmd = self.controller.command(state, twist, {"normal": normal, "force": force_law, "ibvs": ibvs if use_ibvs else zero})
+        if isinstance(cmd, StopCommand):
+            return self._abort(now, cmd.reason) if cmd.latched else self._hold_still(now, cmd.reason)
+        dq_safe, blocked = self._envelope(state, cmd)
+        if blocked and self.state != State.HOLD or blocked and self._hold_kind not in ("workspace", "joint"):
+            # sticky: the envelope was reached, so the navigation went wrong; it ends in the hold timeout
+            self._go(now, State.HOLD, blocked, "joint" if blocked.startswith("joint") else "workspace")
+        self.last_info = StepInfo(self.state, used["lasers"], used["features"], used["force"], blocked)
+        return JointVelocityCommand(dq=dq_safe, twist_probe=cmd.twist_probe, laws=cmd.laws)

@@ -1,0 +1,232 @@
+"""Fault injection for the simulated world.
+
+A :class:`FaultSchedule` is a list of :class:`Fault` s, each a kind, a start
+time, a duration and a magnitude. :class:`FaultyWorld` wraps an
+:class:`~sipnav.sim.UltrasoundWorld` and is the loop's image source, lasers and
+force sensor; body faults (patient shift, breath hold, deep breath) change the
+world itself, so images, lasers and force stay consistent with each other.
+
+Kinds and the meaning of ``magnitude``:
+
+================  ==============================================================
+``frame_drop``    no frame at all during the window
+``frame_delay``   frames arrive ``magnitude`` seconds late (stamped when captured)
+``gel_loss``      blank image (coupling lost: dark noise) during the window
+``laser_dropout`` sensor ``index`` reads NaN (``magnitude`` < 0.5) or out of range
+``laser_spike``   sensor ``index`` reads ``magnitude`` metres too far (1-3 readings)
+``force_spike``   force reads ``magnitude`` newtons too high
+``force_bias``    force reads ``magnitude`` newtons off (either sign) during the window
+``force_dropout`` force reads NaN during the window
+``patient_shift`` the chest moves ``magnitude`` metres along ``direction`` (chest x, y)
+                  within 0.15 s at the start, and stays there
+``breath_hold``   breathing stops during the window
+``deep_breath``   breathing amplitude times ``magnitude`` during the window (1 s ramps)
+================  ==============================================================
+
+Every corrupted sample is known to the wrapper (:meth:`FaultyWorld.corrupted`),
+so an auditor can check that no command was computed from it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from .world import Frame, UltrasoundWorld
+
+__all__ = ["FAULT_KINDS", "Fault", "FaultSchedule", "FaultyWorld", "BodyMotion", "random_schedule"]
+
+FAULT_KINDS = (
+    "frame_drop",
+    "frame_delay",
+    "gel_loss",
+    "laser_dropout",
+    "laser_spike",
+    "force_spike",
+    "force_bias",
+    "force_dropout",
+    "patient_shift",
+    "breath_hold",
+    "deep_breath",
+)
+
+SHIFT_RAMP_S = 0.15
+DEEP_BREATH_RAMP_S = 1.0
+
+
+@dataclass(frozen=True)
+class Fault:
+    """One fault: ``kind`` from :data:`FAULT_KINDS`, active on ``[t_start, t_start + duration_s)``."""
+
+    kind: str
+    t_start: float
+    duration_s: float
+    magnitude: float = 0.0
+    index: int = 0
+    direction: tuple[float, float] = (1.0, 0.0)
+
+    def __post_init__(self) -> None:
+        if self.kind not in FAULT_KINDS:
+            raise ValueError(f"Fault: kind={self.kind!r}, expected one of {list(FAULT_KINDS)}")
+        for key in ("t_start", "duration_s", "magnitude"):
+            v = getattr(self, key)
+            if not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ValueError(f"Fault: {key}={v!r} must be a finite number")
+        if self.t_start < 0 or self.duration_s <= 0:
+            raise ValueError(f"Fault: need t_start >= 0 and duration_s > 0, got {self.t_start!r}, {self.duration_s!r}")
+        if not 0 <= self.index < 4:
+            raise ValueError(f"Fault: index={self.index!r} must name a laser sensor 0..3")
+
+    def active(self, t: float) -> bool:
+        return self.t_start <= t < self.t_start + self.duration_s
+
+    def as_dict(self) -> dict:
+        return {"kind": self.kind, "t_start": self.t_start, "duration_s": self.duration_s, "magnitude": self.magnitude,
+                "index": self.index, "direction": list(self.direction)}
+
+
+@dataclass(frozen=True)
+class FaultSchedule:
+    faults: tuple[Fault, ...] = ()
+
+    def of(self, kind: str) -> list[Fault]:
+        return [f for f in self.faults if f.kind == kind]
+
+    def active(self, kind: str, t: float) -> list[Fault]:
+        return [f for f in self.faults if f.kind == kind and f.active(t)]
+
+
+@dataclass
+class BodyMotion:
+    """Patient shift, breath hold and deep breath as functions of time (see :meth:`UltrasoundWorld.set_motion`)."""
+
+    schedule: FaultSchedule
+
+    def shift_mm(self, t: float) -> np.ndarray:
+        out = np.zeros(3)
+        for f in self.schedule.of("patient_shift"):
+            if t >= f.t_start:
+                s = min(1.0, (t - f.t_start) / SHIFT_RAMP_S)
+                s = s * s * (3 - 2 * s)  # smooth step
+                d = np.array([f.direction[0], f.direction[1], 0.0])
+                out += s * f.magnitude * 1000.0 * d / np.linalg.norm(d)
+        return out
+
+    def breathing_time(self, t: float) -> float:
+        """Breathing clock: it stops during a breath hold."""
+        held = 0.0
+        for f in self.schedule.of("breath_hold"):
+            held += min(max(t - f.t_start, 0.0), f.duration_s)
+        return t - held
+
+    def breathing_scale(self, t: float) -> float:
+        """Amplitude factor: ramps smoothly to ``magnitude`` and back over ``DEEP_BREATH_RAMP_S``."""
+        scale = 1.0
+        for f in self.schedule.of("deep_breath"):
+            r = min(DEEP_BREATH_RAMP_S, 0.5 * f.duration_s)
+            s = min(1.0, max(0.0, (t - f.t_start) / r), max(0.0, (f.t_start + f.duration_s - t) / r))
+            scale *= 1.0 + (f.magnitude - 1.0) * s * s * (3 - 2 * s)
+        return scale
+
+
+class FaultyWorld:
+    """A world whose sensors and body misbehave on a schedule (image source, lasers, force).
+
+    Parameters
+    ----------
+    world: the nominal world (body faults are attached to it).
+    schedule: the faults.
+    seed: for the noise of blank frames.
+    """
+
+    def __init__(self, world: UltrasoundWorld, schedule: FaultSchedule, seed: int = 0) -> None:
+        self.world, self.schedule = world, schedule
+        self.config = world.config
+        if any(schedule.of(k) for k in ("patient_shift", "breath_hold", "deep_breath")):
+            world.set_motion(BodyMotion(schedule))
+        self._rng = np.random.default_rng([seed, 0xFA17])
+        self._frames: list[Frame] = []
+        self.corrupted_lasers: set[float] = set()
+        self.corrupted_force: set[float] = set()
+
+    def __getattr__(self, name):  # everything else (geometry, sip_pose, true_force, ...) is the world's
+        return getattr(self.world, name)
+
+    # --- image source ----------------------------------------------------------------
+    def render(self, T_base_probe: np.ndarray, t: float) -> Frame | None:
+        frame = self.world.render(T_base_probe, t)
+        if self.schedule.active("gel_loss", t):
+            h, w = frame.image.shape
+            dark = np.clip(self._rng.normal(6.0, 3.0, (h, w)), 0, 255).astype(np.uint8)
+            empty = np.zeros_like(frame.pl_instances)
+            frame = replace(frame, image=dark, pl_instances=empty, rs_instances=empty, coupling=0.0)
+        self._frames.append(frame)
+        delays = self.schedule.active("frame_delay", t)
+        if delays:
+            delay = max(f.magnitude for f in delays)
+            old = [f for f in self._frames if f.t <= t - delay + 1e-9]
+            self._frames = self._frames[-64:]
+            return old[-1] if old else None
+        self._frames = self._frames[-64:]
+        if self.schedule.active("frame_drop", t):
+            return None
+        return frame
+
+    # --- lasers -------------------------------------------------------------------------
+    def laser_distances(self, T_base_probe: np.ndarray, t: float) -> np.ndarray:
+        d = np.array(self.world.laser_distances(T_base_probe, t), dtype=float)
+        for f in self.schedule.active("laser_dropout", t):
+            d[f.index] = math.nan if f.magnitude < 0.5 else math.inf
+            self.corrupted_lasers.add(t)
+        for f in self.schedule.active("laser_spike", t):
+            d[f.index] += f.magnitude
+            self.corrupted_lasers.add(t)
+        return d
+
+    # --- force --------------------------------------------------------------------------
+    def contact_force(self, T_base_probe: np.ndarray, t: float) -> float:
+        f = self.world.contact_force(T_base_probe, t)
+        for fault in self.schedule.active("force_bias", t):
+            f += fault.magnitude
+        for fault in self.schedule.active("force_spike", t):
+            f += fault.magnitude
+            self.corrupted_force.add(t)
+        if self.schedule.active("force_dropout", t):
+            f = math.nan
+            self.corrupted_force.add(t)
+        return f
+
+
+def random_schedule(rng: np.random.Generator, duration_s: float, n_faults: int = 1, kinds: tuple[str, ...] = FAULT_KINDS) -> FaultSchedule:
+    """``n_faults`` random faults of the given kinds, starting in the first 70 % of ``duration_s``."""
+    faults = []
+    for _ in range(n_faults):
+        kind = str(rng.choice(kinds))
+        t0 = float(rng.uniform(0.3, 0.7 * duration_s))
+        if kind == "frame_drop":
+            f = Fault(kind, t0, float(rng.uniform(0.05, 1.5)))
+        elif kind == "frame_delay":
+            f = Fault(kind, t0, float(rng.uniform(0.3, 1.5)), float(rng.uniform(0.05, 0.4)))
+        elif kind == "gel_loss":
+            f = Fault(kind, t0, float(rng.uniform(0.2, 4.0)))
+        elif kind == "laser_dropout":
+            f = Fault(kind, t0, float(rng.uniform(0.05, 1.5)), float(rng.uniform()), int(rng.integers(4)))
+        elif kind == "laser_spike":
+            f = Fault(kind, t0, float(rng.uniform(0.01, 0.06)), float(rng.uniform(0.015, 0.08)), int(rng.integers(4)))
+        elif kind == "force_spike":
+            f = Fault(kind, t0, float(rng.uniform(0.001, 0.03)), float(rng.uniform(5.0, 20.0)))
+        elif kind == "force_bias":
+            f = Fault(kind, t0, float(rng.uniform(0.5, 3.0)), float(rng.choice([-1, 1]) * rng.uniform(0.5, 2.0)))
+        elif kind == "force_dropout":
+            f = Fault(kind, t0, float(rng.uniform(0.001, 0.05)))
+        elif kind == "patient_shift":
+            a = float(rng.uniform(0, 2 * math.pi))
+            f = Fault(kind, t0, SHIFT_RAMP_S, float(rng.uniform(0.003, 0.010)), direction=(math.cos(a), math.sin(a)))
+        elif kind == "breath_hold":
+            f = Fault(kind, t0, float(rng.uniform(1.0, 3.0)))
+        else:  # deep_breath
+            f = Fault(kind, t0, float(rng.uniform(2.0, 4.0)), float(rng.uniform(2.0, 3.0)))
+        faults.append(f)
+    return FaultSchedule(tuple(faults))

@@ -1,0 +1,187 @@
+"""Every fault kind of the injector, and small audited campaigns."""
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sipnav.cli import main
+from sipnav.eval.experiment import make_perception, make_template
+from sipnav.safety.campaign import EpisodeConfig, run_episode, summarise_campaign
+from sipnav.sim import UltrasoundWorld, get_subject
+from sipnav.sim.faults import (
+    FAULT_KINDS,
+    Fault,
+    FaultSchedule,
+    FaultyWorld,
+    random_schedule,
+)
+
+
+def faulty(*faults, subject="human1"):
+    world = UltrasoundWorld(get_subject(subject), seed=0)
+    return world, FaultyWorld(world, FaultSchedule(tuple(faults)), seed=0)
+
+
+@pytest.fixture(scope="module")
+def oracle_template():
+    p = make_perception("oracle")
+    return p, make_template(p)[0]
+
+
+def test_frame_drop_gives_no_frame_inside_the_window_only():
+    world, fw = faulty(Fault("frame_drop", 1.0, 0.2))
+    T = world.sip_pose()
+    assert fw.render(T, 0.9) is not None
+    assert fw.render(T, 1.05) is None and fw.render(T, 1.19) is None
+    assert fw.render(T, 1.25) is not None
+
+
+def test_frame_delay_delivers_old_frames_stamped_when_captured():
+    world, fw = faulty(Fault("frame_delay", 0.5, 1.0, 0.1))
+    T = world.sip_pose()
+    for k in range(40):
+        frame = fw.render(T, k * 0.033)
+        t = k * 0.033
+        if 0.5 + 0.1 < t < 1.5:
+            assert frame is not None and t - 0.1 - 0.034 < frame.t <= t - 0.1 + 1e-9
+        elif t < 0.5:
+            assert frame.t == pytest.approx(t)
+
+
+def test_gel_loss_blanks_the_image_and_its_truth():
+    world, fw = faulty(Fault("gel_loss", 0.0, 1.0))
+    T = world.sip_pose()
+    frame = fw.render(T, 0.5)
+    nominal = world.render(T, 0.5)
+    assert frame.image.mean() < 12 < nominal.image.mean()
+    assert not frame.pl_mask.any() and not frame.rs_mask.any() and frame.coupling == 0.0
+
+
+@pytest.mark.parametrize("magnitude, expect", [(0.2, math.nan), (0.8, math.inf)])
+def test_laser_dropout_reads_nan_or_out_of_range(magnitude, expect):
+    world, fw = faulty(Fault("laser_dropout", 1.0, 0.5, magnitude, index=2))
+    T = world.sip_pose()
+    d = fw.laser_distances(T, 1.2)
+    assert (np.isnan(d[2]) if math.isnan(expect) else np.isinf(d[2])) and np.all(np.isfinite(d[[0, 1, 3]]))
+    assert 1.2 in fw.corrupted_lasers and np.all(np.isfinite(fw.laser_distances(T, 1.6)))
+
+
+def test_laser_spike_offsets_one_sensor():
+    world, fw = faulty(Fault("laser_spike", 1.0, 0.05, 0.04, index=1))
+    T = world.sip_pose()
+    true = world.true_laser_distances(T, 1.01)
+    d = fw.laser_distances(T, 1.01)
+    assert d[1] - true[1] == pytest.approx(0.04, abs=0.004)
+    assert np.allclose(d[[0, 2, 3]], true[[0, 2, 3]], atol=0.004)
+
+
+def test_force_spike_bias_and_dropout():
+    world, fw = faulty(Fault("force_spike", 1.0, 0.005, 12.0), Fault("force_bias", 2.0, 1.0, -1.5), Fault("force_dropout", 3.5, 0.01))
+    T = world.sip_pose()
+    def true(t):
+        return world.true_force(T, t)
+
+    assert fw.contact_force(T, 1.002) - true(1.002) == pytest.approx(12.0, abs=0.4) and 1.002 in fw.corrupted_force
+    assert fw.contact_force(T, 2.5) - true(2.5) == pytest.approx(-1.5, abs=0.4) and 2.5 not in fw.corrupted_force
+    assert math.isnan(fw.contact_force(T, 3.505))
+    assert fw.contact_force(T, 4.0) == pytest.approx(true(4.0), abs=0.4)
+
+
+def test_patient_shift_moves_the_body_and_its_sip():
+    world, fw = faulty(Fault("patient_shift", 1.0, 0.15, 0.008, direction=(0.0, 1.0)))
+    before, after = world.sip_pose(3.5, t=0.5), world.sip_pose(3.5, t=2.0)
+    shift = (after[:3, 3] - before[:3, 3]) * 1000
+    assert shift[1] == pytest.approx(8.0, abs=0.3)
+    # the world is consistent: at the shifted SIP the probe feels the SIP force
+    assert world.true_force(after, 2.0) == pytest.approx(3.5, abs=0.05)
+    assert world.true_force(before, 2.0) != pytest.approx(3.5, abs=0.05)
+
+
+def test_breath_hold_and_deep_breath_change_the_breathing():
+    world, _ = faulty(Fault("breath_hold", 1.0, 2.0))
+    rises = [world.chest.breathing(t)[0] for t in np.arange(1.0, 3.0, 0.1)]
+    assert max(rises) - min(rises) < 1e-9
+    nominal = UltrasoundWorld(get_subject("human1"), seed=0)
+    world2, _ = faulty(Fault("deep_breath", 0.0, 8.0, 2.5))
+    ts = np.arange(2.0, 6.0, 0.05)
+    peak = max(world2.chest.breathing(t)[0] for t in ts)
+    assert peak == pytest.approx(2.5 * max(nominal.chest.breathing(t)[0] for t in ts), rel=0.05)
+
+
+def test_bad_faults_are_clear_errors():
+    with pytest.raises(ValueError, match="kind='earthquake'"):
+        Fault("earthquake", 0.0, 1.0)
+    with pytest.raises(ValueError, match="duration_s"):
+        Fault("frame_drop", 0.0, 0.0)
+    with pytest.raises(ValueError, match="index=4"):
+        Fault("laser_spike", 0.0, 1.0, 0.1, index=4)
+
+
+def test_random_schedules_cover_every_kind():
+    rng = np.random.default_rng(0)
+    kinds = {f.kind for _ in range(200) for f in random_schedule(rng, 5.0, 2).faults}
+    assert kinds == set(FAULT_KINDS)
+
+
+@pytest.mark.parametrize(
+    "fault, expect_state, expect_hold",
+    [
+        (Fault("gel_loss", 0.5, 0.6), ("servo", "done"), "anatomy lost"),
+        (Fault("frame_drop", 0.5, 0.5), ("servo", "done"), "image watchdog"),
+        (Fault("force_dropout", 0.5, 0.01), ("abort",), None),
+        (Fault("patient_shift", 0.3, 0.15, 0.006, direction=(1.0, 0.0)), ("servo", "done"), None),
+    ],
+)
+def test_audited_episodes_react_and_never_breach(oracle_template, fault, expect_state, expect_hold):
+    perception, template = oracle_template
+    r = run_episode(0, 0, template, perception, EpisodeConfig(duration_s=2.5), schedule=FaultSchedule((fault,)),
+                    subject_name="human3")
+    assert r["state"] in expect_state, r["transitions"]
+    if expect_hold:
+        assert any(tr[2] == "hold" and expect_hold in tr[3] for tr in r["transitions"]) and r["recoveries"] >= 1
+    assert r["breaches"] == 0 and r["invalid_commands"] == 0, r["audit_first"]
+
+
+def test_fault_campaign_command(tmp_path, capsys):
+    out = tmp_path / "faults"
+    rc = main(["faults", "--episodes", "3", "--seed", "5", "--duration", "1.2", "--perception", "oracle", "--out", str(out)])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "limit breaches              0" in text and "commands from invalid data  0" in text
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["total"]["episodes"] == 3 and summary["seed"] == 5
+    rows = json.loads((out / "episodes.json").read_text())
+    assert [r["episode"] for r in rows] == [0, 1, 2]
+    assert summarise_campaign(rows)["total"] == summary["total"]
+    assert main(["faults", "--episodes", "0", "--out", str(out)]) == 2
+
+
+def test_blank_frames_are_not_segmented_into_a_giant_shadow():
+    from sipnav.nav.perception import LUSNetPerception
+    from sipnav.perception.quality import is_coupled, near_field_level
+
+    world, fw = faulty(Fault("gel_loss", 0.0, 1.0), subject="human3")
+    T = world.sip_pose()
+    blank, good = fw.render(T, 0.5), world.render(T, 0.5)
+    assert not is_coupled(blank.image) and is_coupled(good.image)
+    perception = LUSNetPerception()
+    r = perception(blank)
+    assert "blank image" in r.note and not r.pl_mask.any() and not r.rs_mask.any()
+    assert len(perception(good).centroids["pl"]) >= 1
+    with pytest.raises(ValueError, match="shape"):
+        near_field_level(np.zeros(5, np.uint8))
+
+
+REAL_CLIPS = Path(__file__).resolve().parents[2] / "shared" / "data" / "lus-real-cc-by" / "clips"
+
+
+@pytest.mark.skipif(not REAL_CLIPS.is_dir(), reason="the real CC BY clips are not on this machine")
+def test_real_frames_pass_the_coupling_gate():
+    from sipnav.perception.quality import is_coupled
+    from sipnav.viz import read_clip_frame
+
+    clips = sorted(p for p in REAL_CLIPS.iterdir() if p.is_file())
+    assert clips and all(is_coupled(read_clip_frame(p, 0.5)) for p in clips)

@@ -1,0 +1,310 @@
+"""Every rule of the safety supervisor, on synthetic inputs (fast, no images)."""
+
+import logging
+import math
+
+import numpy as np
+import pytest
+
+from sipnav.frames import make_T
+from sipnav.robot import PandaKinematics
+from sipnav.robot.interface import RobotState
+from sipnav.safety import State, Supervisor, SupervisorLimits
+from sipnav.servo import IBVS, ForceRegulation, NormalPositioning, ServoController
+from sipnav.servo.controller import JointVelocityCommand, StopCommand
+from sipnav.servo.types import Stamped
+from sipnav.sim import UltrasoundWorld, get_subject
+
+DT = 0.001
+
+
+@pytest.fixture(scope="module")
+def setup():
+    kin = PandaKinematics()
+    world = UltrasoundWorld(get_subject("human1"), seed=0)
+    T = world.sip_pose(3.5)
+    q = kin.inverse_kinematics(T)
+    return kin, world, T, q
+
+
+class Feed:
+    """Steps a supervisor with controllable inputs at 1 kHz."""
+
+    def __init__(self, setup, limits=None, ex_mm=2.0):
+        self.kin, self.world, self.T, self.q = setup
+        self.sup = Supervisor(ServoController(self.kin, NormalPositioning(), ForceRegulation(), IBVS()), limits)
+        self.t = 0.0
+        self.lasers_value = self.world.true_laser_distances(self.T)
+        self.force_value = 3.5
+        self.feats = {"pl": (np.array([ex_mm / 1000, 0, 0.03]), np.array([0.0, 0, 0.03])),
+                      "rs": (np.array([ex_mm / 1000 + 0.012, 0, 0.035]), np.array([0.012, 0, 0.035]))}
+        self.frame_t = 0.0
+        self.images = True
+        self.q_now = self.q
+
+    def step(self, n=1, **over):
+        cmd = None
+        for _ in range(n):
+            if self.images and (round(self.t / DT) % 33 == 0):
+                self.frame_t = self.t
+            state = over.get("state", RobotState(self.t, self.q_now, np.zeros(7)))
+            lasers = over.get("lasers", Stamped(self.t, np.array(self.lasers_value)))
+            force = over.get("force", Stamped(self.t, self.force_value))
+            features = over.get("features", Stamped(self.frame_t, self.feats))
+            cmd = self.sup.step(self.t, state, lasers, force, features)
+            self.t += DT
+        return cmd
+
+
+def twist_of(cmd):
+    assert isinstance(cmd, JointVelocityCommand)
+    return cmd.twist_probe
+
+
+def test_approach_until_contact_then_servo(setup):
+    f = Feed(setup)
+    f.force_value = 0.3
+    cmd = f.step()
+    assert f.sup.state == State.APPROACH
+    tw = twist_of(cmd)
+    assert tw[2] == pytest.approx(f.sup.limits.approach_speed_m_s) and np.allclose(tw[[0, 1, 3, 4, 5]], 0)
+    f.force_value = 2.5
+    f.step()
+    assert f.sup.state == State.SERVO and "contact established" in f.sup.transitions[-1].reason
+
+
+def test_approach_aborts_when_no_contact_within_reach(setup):
+    kin, world, T, q = setup
+    f = Feed(setup)
+    f.force_value = 0.1
+    f.step()
+    f.q_now = kin.inverse_kinematics(T @ make_T(p=np.array([0.0, 0.0, 0.016])), q0=q)
+    cmd = f.step()
+    assert isinstance(cmd, StopCommand) and cmd.latched and f.sup.state == State.ABORT
+    assert "contact not made" in f.sup.reason
+
+
+def test_servo_moves_in_plane_and_done_when_converged(setup):
+    f = Feed(setup)
+    cmd = f.step(50)
+    assert f.sup.state == State.SERVO and abs(twist_of(cmd)[0]) > 1e-3  # IBVS drives x
+    f.feats = {k: (v[1].copy(), v[1]) for k, v in f.feats.items()}  # query on the template
+    f.step(400)
+    assert f.sup.state == State.DONE
+
+
+def test_force_soft_limit_holds_backing_off_then_resumes(setup):
+    f = Feed(setup)
+    f.step(40)
+    for v in np.arange(3.5, 9.01, 0.5):  # a plausible ramp, 0.5 N per ms
+        f.force_value = float(v)
+        cmd = f.step()
+    assert f.sup.state == State.HOLD and "soft limit" in f.sup.reason
+    tw = twist_of(cmd)
+    assert tw[2] < 0 and np.allclose(tw[[0, 1, 3, 4, 5]], 0)  # only the force loop, pulling back
+    for v in np.arange(9.0, 5.4, -0.5):
+        f.force_value = float(v)
+        f.step()
+    assert f.sup.state == State.SERVO and "force back" in f.sup.transitions[-1].reason
+
+
+def test_force_hard_limit_aborts_and_abort_is_latched(setup):
+    f = Feed(setup)
+    f.step(40)
+    for v in np.arange(3.5, 15.01, 1.0):  # three readings above 12 N
+        f.force_value = float(v)
+        cmd = f.step()
+    assert f.sup.state == State.ABORT and "hard limit" in f.sup.reason
+    f.force_value = 3.5
+    cmd = f.step(10)
+    assert isinstance(cmd, StopCommand) and cmd.latched  # nothing leaves abort
+
+
+def test_implausible_force_jump_pauses_then_aborts_if_it_persists(setup):
+    f = Feed(setup)
+    f.step(40)
+    f.force_value = 15.0
+    cmd = f.step()
+    assert isinstance(cmd, StopCommand) and not cmd.latched and "implausible" in cmd.reason
+    f.force_value = 3.5
+    assert isinstance(f.step(), JointVelocityCommand) and f.sup.state == State.SERVO  # a 1 ms spike: no harm
+    f.force_value = 15.0
+    f.step(52)  # longer than force_jump_s
+    assert f.sup.state == State.ABORT and "implausible" in f.sup.reason
+
+
+@pytest.mark.parametrize(
+    "force, why",
+    [(None, "missing"), (Stamped(0.0, math.nan), "non-finite"), ("stale", "stale"), (Stamped(0.0, "x"), "not a number")],
+)
+def test_invalid_force_reading_aborts(setup, force, why):
+    f = Feed(setup)
+    f.step(20)
+    if force == "stale":
+        force = Stamped(f.t - 0.05, 3.5)
+    elif force is not None:
+        force = Stamped(f.t, force.value)
+    cmd = f.step(force=force)
+    assert isinstance(cmd, StopCommand) and cmd.latched and f.sup.state == State.ABORT and why in f.sup.reason
+
+
+@pytest.mark.parametrize("value, why", [(math.nan, "NaN"), (math.inf, "out of range")])
+def test_bad_lasers_pause_normal_positioning_only(setup, value, why):
+    f = Feed(setup)
+    f.step(40)
+    f.lasers_value = np.array(f.lasers_value)
+    f.lasers_value[1] = value
+    cmd = f.step(5)
+    assert f.sup.state == State.SERVO and why in f.sup.normal_paused
+    assert not np.any(cmd.laws["normal"].twist) and abs(cmd.twist_probe[0]) > 0  # IBVS still drives
+    f.lasers_value[1] = f.world.true_laser_distances(f.T)[1]
+    f.step()
+    assert f.sup.normal_paused == ""
+
+
+def test_laser_spike_is_rejected_and_a_lasting_level_accepted(setup):
+    f = Feed(setup)
+    f.step(40)
+    good = np.array(f.lasers_value)
+    f.lasers_value = good + np.array([0.0, 0.0, 0.05, 0.0])
+    cmd = f.step()
+    assert "implausible jump" in f.sup.normal_paused and not np.any(cmd.laws["normal"].twist)
+    f.step(120)  # the new level persists beyond laser_jump_s: accepted
+    assert f.sup.normal_paused == ""
+
+
+def test_missing_lasers_pause_normal_positioning(setup):
+    f = Feed(setup)
+    f.step(10)
+    cmd = f.step(lasers=None)
+    assert f.sup.state == State.SERVO and "missing" in f.sup.normal_paused and not np.any(cmd.laws["normal"].twist)
+
+
+def test_image_watchdog_holds_and_resumes(setup):
+    f = Feed(setup)
+    f.step(40)
+    f.images = False
+    f.step(260)
+    assert f.sup.state == State.HOLD and "image watchdog" in f.sup.reason
+    cmd = f.step()
+    assert not np.any(cmd.laws["ibvs"].twist)  # no in-plane motion from old features
+    f.images = True
+    f.step(40)
+    assert f.sup.state == State.SERVO and f.sup.transitions[-1].reason == "images back"
+
+
+def test_anatomy_lost_holds_then_aborts(setup):
+    f = Feed(setup, SupervisorLimits(hold_timeout_s=10.0))
+    f.step(40)
+    f.feats = {}
+    f.step(33 * 11)
+    assert f.sup.state == State.HOLD and "anatomy lost" in f.sup.reason
+    f.step(3100)
+    assert f.sup.state == State.ABORT and "anatomy lost for more than" in f.sup.reason
+
+
+def test_anatomy_found_again_resumes(setup):
+    f = Feed(setup)
+    f.step(40)
+    feats = f.feats
+    f.feats = {}
+    f.step(33 * 11)
+    assert f.sup.state == State.HOLD
+    f.feats = feats
+    f.step(40)
+    assert f.sup.state == State.SERVO and "anatomy found again" in f.sup.transitions[-1].reason
+
+
+def test_hold_times_out_into_abort(setup):
+    f = Feed(setup, SupervisorLimits(hold_timeout_s=0.5))
+    f.step(40)
+    f.images = False
+    f.step(800)
+    assert f.sup.state == State.ABORT and "hold for more than" in f.sup.reason
+
+
+def test_contact_lost_reapproaches_and_resumes(setup):
+    f = Feed(setup)
+    f.step(40)
+    for v in np.arange(3.0, 0.19, -0.5):  # the probe lifts off (a plausible 0.5 N per ms)
+        f.force_value = float(v)
+        f.step()
+    f.force_value = 0.2
+    cmd = f.step(40)
+    assert f.sup.state == State.APPROACH and "contact lost" in f.sup.transitions[-1].reason
+    assert twist_of(cmd)[2] > 0  # along the probe axis, into the body
+    for v in (1.0, 1.8, 2.2):
+        f.force_value = v
+        f.step()
+    assert f.sup.state == State.SERVO
+
+
+def test_non_finite_or_malformed_state_aborts(setup):
+    f = Feed(setup)
+    f.step(5)
+    q = f.q.copy()
+    q[2] = math.nan
+    cmd = f.step(state=RobotState(f.t, q, np.zeros(7)))
+    assert isinstance(cmd, StopCommand) and cmd.latched and "non-finite" in f.sup.reason
+    g = Feed(setup)
+    g.step(state=RobotState(0.0, np.zeros(6), np.zeros(6)))
+    assert g.sup.state == State.ABORT and "expected 7 joints" in g.sup.reason
+
+
+def test_speed_limits_scale_the_command(setup):
+    kin = setup[0]
+    lim = SupervisorLimits(max_linear_m_s=0.001, max_angular_rad_s=0.01)
+    f = Feed(setup, lim, ex_mm=15.0)
+    cmd = f.step(60)
+    _, J = kin.pose_and_jacobian(f.q)
+    v = J @ cmd.dq
+    assert np.linalg.norm(v[:3]) <= 0.001 + 1e-9 and np.linalg.norm(v[3:]) <= 0.01 + 1e-9
+    assert np.linalg.norm(v) > 0
+
+
+def test_workspace_bound_blocks_outward_motion(setup):
+    kin, world, T, q = setup
+    f = Feed(setup, SupervisorLimits(workspace_m=0.002), ex_mm=10.0)
+    f.step()  # start pose = T
+    # the probe is now 2.5 mm along +x and IBVS pushes further that way (error +x -> v_x > 0)
+    f.q_now = kin.inverse_kinematics(T @ make_T(p=np.array([0.0025, 0.0, 0.0])), q0=q)
+    cmd = f.step()
+    assert f.sup.state == State.HOLD and "workspace" in f.sup.reason and not np.any(cmd.dq)
+
+
+def test_joint_limits_in_the_envelope(setup):
+    kin, world, T, q = setup
+    sup = Supervisor(ServoController(kin))
+    state = RobotState(0.0, q.copy(), np.zeros(7))
+    fast = JointVelocityCommand(dq=10 * kin.dq_max, twist_probe=np.zeros(6))
+    dq, blocked = sup._envelope(state, fast)
+    assert np.all(np.abs(dq) <= sup.limits.joint_velocity_fraction * kin.dq_max + 1e-12)
+    q_edge = q.copy()
+    q_edge[3] = kin.q_min[3] + 0.001
+    down = np.zeros(7)
+    down[3] = -0.1
+    dq, blocked = sup._envelope(RobotState(0.0, q_edge, np.zeros(7)), JointVelocityCommand(dq=down, twist_probe=np.zeros(6)))
+    assert "joint 4" in blocked and not np.any(dq)
+    dq, blocked = sup._envelope(RobotState(0.0, q_edge, np.zeros(7)), JointVelocityCommand(dq=-down, twist_probe=np.zeros(6)))
+    assert blocked == "" and dq[3] > 0  # moving away from the limit is allowed
+
+
+def test_transitions_are_logged_with_reasons(setup, caplog):
+    f = Feed(setup)
+    with caplog.at_level(logging.INFO, logger="sipnav.safety"):
+        f.step(40)
+        f.images = False
+        f.step(260)
+    assert any("servo -> hold: image watchdog" in r.getMessage() for r in caplog.records)
+    assert [t.target for t in f.sup.transitions] == [State.SERVO, State.HOLD]
+    assert f.sup.ended.startswith("hold: image watchdog")
+
+
+@pytest.mark.parametrize(
+    "kw, match",
+    [({"force_soft_n": -1.0}, "force_soft_n=-1.0"), ({"force_soft_n": 20.0}, "force_soft_n < force_hard_n"),
+     ({"anatomy_lost_frames": 2.5}, "anatomy_lost_frames"), ({"hold_timeout_s": math.nan}, "hold_timeout_s")],
+)
+def test_bad_limits_are_clear_errors(kw, match):
+    with pytest.raises(ValueError, match=match):
+        SupervisorLimits(**kw)
