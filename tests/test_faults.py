@@ -147,8 +147,10 @@ def test_audited_episodes_react_and_never_breach(oracle_template, fault, expect_
 
 def test_fault_campaign_command(tmp_path, capsys):
     out = tmp_path / "faults"
-    rc = main(["faults", "--episodes", "3", "--seed", "5", "--duration", "1.2", "--perception", "oracle", "--out", str(out)])
+    rc = main(["faults", "--episodes", "3", "--seed", "5", "--duration", "1.2", "--perception", "oracle", "--out", str(out),
+               "--record"])
     assert rc == 0
+    assert sorted(p.name for p in (out / "recordings").iterdir()) == ["episode0000.mcap", "episode0001.mcap", "episode0002.mcap"]
     text = capsys.readouterr().out
     assert "limit breaches              0" in text and "commands from invalid data  0" in text
     summary = json.loads((out / "summary.json").read_text())

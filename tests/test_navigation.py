@@ -62,8 +62,13 @@ def test_experiment_command_writes_table2(tmp_path):
         "[tiny]\nbmi = 24.0\nchest_wall_thickness_mm = 15.0\nrib_spacing_mm = 30.0\nrib_width_mm = 15.0\n"
     )
     out = tmp_path / "exp"
-    rc = main(["experiment", "--subjects", str(subjects), "--trials", "2", "--duration", "0.6", "--out", str(out), "--perception", "oracle"])
+    rc = main(["experiment", "--subjects", str(subjects), "--trials", "2", "--duration", "0.6", "--out", str(out), "--perception", "oracle",
+               "--record"])
     assert rc == 0
+    from sipnav.record import read_recording
+
+    recorded = read_recording(out / "recordings" / "tiny_trial1.mcap")
+    assert recorded.complete and recorded.metadata["trial"] == "1" and recorded.duration_s > 0.5
     rows = list(csv.DictReader(open(out / "table2.csv")))
     assert len(rows) == 1 and rows[0]["subject"] == "tiny" and "+-" in rows[0]["trans [mm]"]
     assert rows[0]["within 2 mm / 2 deg"].endswith("/2") and rows[0]["at the next SIP"].endswith("/2")

@@ -298,7 +298,9 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     by_subject: dict[str, dict[int, object]] = {n: {} for n in names}
     all_rows, table_rows = [], []
     bar = tqdm(total=len(jobs), desc=f"trials ({workers} worker{'s' if workers > 1 else ''})", unit="trial")
-    for r in run_trials(jobs, args.seed, template, template_image, cfg, workers, perception if workers == 1 else None):
+    record_dir = out / "recordings" if args.record else None
+    for r in run_trials(jobs, args.seed, template, template_image, cfg, workers, perception if workers == 1 else None,
+                        record_dir=record_dir):
         by_subject[r.subject][r.trial] = r
         bar.set_postfix(subject=r.subject, trans_mm=f"{r.summary['final_trans_mm_breathing']:.2f}")
         bar.update()
@@ -382,7 +384,8 @@ def cmd_faults(args: argparse.Namespace) -> int:
     workers = min(args.workers, args.episodes)
     cfg = EpisodeConfig(duration_s=args.duration)
     with tqdm(total=args.episodes, desc=f"episodes ({workers} workers)", unit="ep") as bar:
-        for row in run_campaign(args.episodes, args.seed, args.perception, workers, cfg):
+        for row in run_campaign(args.episodes, args.seed, args.perception, workers, cfg,
+                                record_dir=out / "recordings" if args.record else None):
             rows.append(row)
             bar.set_postfix(aborts=sum(r["aborted"] for r in rows), breaches=sum(r["breaches"] for r in rows))
             bar.update()
@@ -554,6 +557,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--workers", type=int, default=os.cpu_count() or 1, help="trials run in this many processes (default: one per core)"
     )
+    p.add_argument("--record", action="store_true", help="record every trial to OUT/recordings/<subject>_trial<k>.mcap")
     nav_args(p)
     p.set_defaults(func=cmd_experiment)
 
@@ -565,6 +569,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="lusnet (default) or oracle: ground-truth masks, an ablation")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="episodes run in this many processes")
     p.add_argument("--out", default="results/faults")
+    p.add_argument("--record", action="store_true", help="record every episode to OUT/recordings/episode<k>.mcap")
     p.set_defaults(func=cmd_faults)
 
     bench = sub.add_parser("bench", help="speed and memory benchmarks").add_subparsers(dest="bench_command", required=True)

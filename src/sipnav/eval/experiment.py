@@ -23,6 +23,7 @@ import multiprocessing
 from collections.abc import Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -164,8 +165,12 @@ def run_trial(
     keep_frames: bool = True,
     template_image: np.ndarray | None = None,
     observers: list | None = None,
+    record_path: str | Path | None = None,
 ) -> TrialResult:
-    """One navigation: deviation of d_rib/2 from the SIP, then ``duration_s`` of servoing."""
+    """One navigation: deviation of d_rib/2 from the SIP, then ``duration_s`` of servoing.
+
+    ``observers`` see every step and frame; ``record_path`` records the trial to an MCAP file.
+    """
     cfg = config or ExperimentConfig()
     rng = np.random.default_rng([seed, trial, 0x7A1])
     world = UltrasoundWorld(
@@ -184,10 +189,22 @@ def run_trial(
         from ..safety import Supervisor
 
         ctl = Supervisor(ctl)
+    observers = list(observers or [])
+    recorder = None
+    if record_path is not None:
+        from ..record import McapRecorder
+
+        recorder = McapRecorder(record_path, {"subject": subject.name, "trial": trial, "seed": seed, "offset_mm": offset,
+                                              "perception": perception.name, "duration_s": cfg.duration_s})
+        observers.append(recorder)
     loop = ClosedLoop(
         world, kin, robot, ctl, features=perception, template=template, keep_frames=True, record_every=33, observers=observers
     )
-    trace = loop.run(cfg.duration_s)
+    try:
+        trace = loop.run(cfg.duration_s)
+    finally:
+        if recorder is not None:
+            recorder.close()
 
     fan = world.bmode.converter.fan_mask
     images = [f.image for f in trace.frames]
@@ -245,9 +262,10 @@ def _init_worker(perception_kind: str, template: AnatomicalFeatureMap, template_
     _WORKER["kin"] = PandaKinematics()
 
 
-def _worker_trial(subject: Subject, trial: int, seed: int, cfg: ExperimentConfig, keep_frames: bool) -> TrialResult:
+def _worker_trial(subject: Subject, trial: int, seed: int, cfg: ExperimentConfig, keep_frames: bool, record) -> TrialResult:
     w = _WORKER
-    return run_trial(subject, trial, seed, w["template"], w["perception"], cfg, w["kin"], keep_frames, w["image"])
+    return run_trial(subject, trial, seed, w["template"], w["perception"], cfg, w["kin"], keep_frames, w["image"],
+                     record_path=record)
 
 
 def run_trials(
@@ -259,6 +277,7 @@ def run_trials(
     workers: int = 1,
     perception=None,
     keep_frames_of_first: bool = True,
+    record_dir: str | Path | None = None,
 ) -> Iterator[TrialResult]:
     """Run ``(subject, trial)`` jobs, yielding results as they finish (in any order).
 
@@ -266,8 +285,13 @@ def run_trials(
     with its own one-thread perception); every trial is seeded by
     ``(seed, trial)`` alone, so the results do not depend on ``workers``.
     Frames are kept only for trial 0 of each subject (the image strip) when
-    ``keep_frames_of_first``.
+    ``keep_frames_of_first``. With ``record_dir`` every trial is recorded to
+    ``<record_dir>/<subject>_trial<k>.mcap``.
     """
+
+    def rec(subject: Subject, k: int) -> Path | None:
+        return None if record_dir is None else Path(record_dir) / f"{subject.name}_trial{k}.mcap"
+
     cfg = config or ExperimentConfig()
     if not isinstance(workers, int) or workers < 1:
         raise ValueError(f"run_trials: workers={workers!r} must be an integer >= 1")
@@ -275,11 +299,12 @@ def run_trials(
         perception = perception or make_perception(cfg.perception)
         kin = PandaKinematics()
         for subject, k in jobs:
-            yield run_trial(subject, k, seed, template, perception, cfg, kin, keep_frames_of_first and k == 0, template_image)
+            yield run_trial(subject, k, seed, template, perception, cfg, kin, keep_frames_of_first and k == 0, template_image,
+                            record_path=rec(subject, k))
         return
     ctx = multiprocessing.get_context("spawn")  # no fork after torch / ONNX Runtime threads exist
     with ProcessPoolExecutor(workers, ctx, _init_worker, (cfg.perception, template, template_image)) as pool:
-        futures = [pool.submit(_worker_trial, s, k, seed, cfg, keep_frames_of_first and k == 0) for s, k in jobs]
+        futures = [pool.submit(_worker_trial, s, k, seed, cfg, keep_frames_of_first and k == 0, rec(s, k)) for s, k in jobs]
         for fut in as_completed(futures):
             yield fut.result()
 

@@ -165,7 +165,7 @@ class ClosedLoop:
         world, k = self.world, self._step
         t = self.robot.t
         state = self.robot.read_state()
-        T = self.kin.probe_pose(state.q)
+        T = self.kin.pose_and_jacobian(state.q)[0]  # cached: the controller asks for the same q
         force = Stamped(t, self.force_sensor.contact_force(T, t))
         if k % self.laser_every == 0:
             self._lasers = Stamped(t, self.laser_sensors.laser_distances(T, t))

@@ -81,6 +81,7 @@ class PandaKinematics:
         self.q_max = self.model.upperPositionLimit.copy()
         self.dq_max = self.model.velocityLimit.copy()
         self.ddq_max = PANDA_ACCEL_LIMITS.copy()
+        self._cache: tuple[bytes, np.ndarray, np.ndarray] | None = None
 
     def check_q(self, q: np.ndarray) -> np.ndarray:
         """Validate a joint vector ``(7,)`` [rad]."""
@@ -111,10 +112,22 @@ class PandaKinematics:
         return self.pose_and_jacobian_unchecked(self.check_q(q))
 
     def pose_and_jacobian_unchecked(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`pose_and_jacobian` for a ``q`` the caller has already validated."""
+        """:meth:`pose_and_jacobian` for a ``q`` the caller has already validated.
+
+        The last result is cached (one entry, keyed by the exact joint values):
+        the loop, the controller and the supervisor ask for the same ``q`` in one
+        step. The arrays returned are read-only.
+        """
+        key = np.asarray(q, dtype=float).tobytes()
+        if self._cache is not None and self._cache[0] == key:
+            return self._cache[1], self._cache[2]
         J = pin.computeFrameJacobian(self.model, self.data, q, self.probe_frame, pin.LOCAL_WORLD_ALIGNED)
         pin.updateFramePlacement(self.model, self.data, self.probe_frame)
-        return self.data.oMf[self.probe_frame].homogeneous, J
+        T = self.data.oMf[self.probe_frame].homogeneous.copy()
+        T.setflags(write=False)
+        J.setflags(write=False)
+        self._cache = (key, T, J)
+        return T, J
 
     def inverse_kinematics(
         self,

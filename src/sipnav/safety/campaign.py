@@ -111,8 +111,12 @@ class EpisodeConfig:
 def run_episode(
     episode: int, seed: int, template, perception, cfg: EpisodeConfig | None = None, kin: PandaKinematics | None = None,
     schedule: FaultSchedule | None = None, subject_name: str | None = None, observers: list | None = None,
+    record_path=None,
 ) -> dict:
-    """One audited, supervised navigation with random (or given) faults; returns its row."""
+    """One audited, supervised navigation with random (or given) faults; returns its row.
+
+    ``record_path``: record the episode to this MCAP file.
+    """
     cfg = cfg or EpisodeConfig()
     rng = np.random.default_rng([seed, episode, 0xFA])
     name = subject_name or str(rng.choice(CAMPAIGN_SUBJECTS))
@@ -128,9 +132,20 @@ def run_episode(
     robot = SimulatedRobot(kin, kin.inverse_kinematics(T_ref @ make_T(p=np.array([offset_mm / 1000.0, 0.0, 0.0]))))
     sup = Supervisor(ServoController(kin, NormalPositioning(), ForceRegulation(), IBVS()), cfg.limits)
     auditor = Auditor(fworld, kin, cfg.limits)
-    loop = ClosedLoop(fworld, kin, robot, sup, features=perception, template=template, record_every=50,
-                      observers=[auditor, *(observers or [])])
-    loop.run(cfg.duration_s)
+    observers = [auditor, *(observers or [])]
+    recorder = None
+    if record_path is not None:
+        from ..record import McapRecorder
+
+        recorder = McapRecorder(record_path, {"episode": episode, "seed": seed, "subject": name, "offset_mm": offset_mm,
+                                              "faults": "; ".join(str(f.as_dict()) for f in schedule.faults)})
+        observers.append(recorder)
+    loop = ClosedLoop(fworld, kin, robot, sup, features=perception, template=template, record_every=50, observers=observers)
+    try:
+        loop.run(cfg.duration_s)
+    finally:
+        if recorder is not None:
+            recorder.close()
     t_end = loop.t
     T_end = kin.probe_pose(robot.read_state().q)
     # The SIP of this intercostal space at the probe's lateral position: in-plane servoing cannot see (and a
@@ -183,13 +198,21 @@ def _init(perception_kind: str, template) -> None:
     _W.update(perception=make_perception(perception_kind, threads=1), template=template, kin=PandaKinematics())
 
 
-def _episode(episode: int, seed: int, cfg: EpisodeConfig) -> dict:
-    return run_episode(episode, seed, _W["template"], _W["perception"], cfg, _W["kin"])
+def _episode(episode: int, seed: int, cfg: EpisodeConfig, record_path) -> dict:
+    return run_episode(episode, seed, _W["template"], _W["perception"], cfg, _W["kin"], record_path=record_path)
 
 
 def run_campaign(n_episodes: int, seed: int, perception_kind: str = "lusnet", workers: int = 1, cfg: EpisodeConfig | None = None,
-                 progress=None):
-    """Yield the rows of ``n_episodes`` episodes (any order), ``workers`` processes."""
+                 record_dir=None):
+    """Yield the rows of ``n_episodes`` episodes (any order), ``workers`` processes.
+
+    With ``record_dir`` each episode is recorded to ``<record_dir>/episode<k>.mcap``.
+    """
+    from pathlib import Path
+
+    def rec(k: int):
+        return None if record_dir is None else Path(record_dir) / f"episode{k:04d}.mcap"
+
     from ..eval.experiment import make_perception, make_template
 
     if not isinstance(n_episodes, int) or n_episodes < 1:
@@ -200,11 +223,11 @@ def run_campaign(n_episodes: int, seed: int, perception_kind: str = "lusnet", wo
     if workers <= 1:
         kin = PandaKinematics()
         for k in range(n_episodes):
-            yield run_episode(k, seed, template, perception, cfg, kin)
+            yield run_episode(k, seed, template, perception, cfg, kin, record_path=rec(k))
         return
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(workers, ctx, _init, (perception_kind, template)) as pool:
-        futures = [pool.submit(_episode, k, seed, cfg) for k in range(n_episodes)]
+        futures = [pool.submit(_episode, k, seed, cfg, rec(k)) for k in range(n_episodes)]
         from concurrent.futures import as_completed
 
         for fut in as_completed(futures):

@@ -320,11 +320,13 @@ class Supervisor:
         if near_lo.any() or near_hi.any():
             j = int(np.nonzero(near_lo | near_hi)[0][0])
             return np.zeros_like(dq), f"joint {j + 1} at its position limit"
-        # workspace around the start pose, looking ahead
+        # workspace around the start pose, looking ahead (first-order prediction from the twist)
         if self._T_start is not None:
-            T_next = kin.probe_pose(q_next)
-            now_t, now_r = pose_distance(self._T_start, T)
-            next_t, next_r = pose_distance(self._T_start, T_next)
+            v = J @ dq
+            now_t, now_r, axis = _offset(self._T_start, T)
+            next_t = float(np.linalg.norm(T[:3, 3] - self._T_start[:3, 3] + v[:3] * lim.horizon_s))
+            rate = float(axis @ v[3:]) if now_r > 1e-9 else float(np.linalg.norm(v[3:]))
+            next_r = now_r + rate * lim.horizon_s
             out_t = next_t > lim.workspace_m and next_t > now_t
             out_r = next_r > lim.workspace_rad and next_r > now_r
             if out_t or out_r:
@@ -395,7 +397,7 @@ class Supervisor:
 
         # --- state rules ---
         if self.state == State.APPROACH:
-            T = self.kin.probe_pose(q)
+            T = self.kin.pose_and_jacobian_unchecked(q)[0]
             if self._approach_from is None:
                 self._approach_from = T[:3, 3].copy()
             if f >= lim.contact_n:
@@ -463,3 +465,12 @@ class Supervisor:
             self._go(now, State.HOLD, blocked, "joint" if blocked.startswith("joint") else "workspace")
         self.last_info = StepInfo(self.state, used["lasers"], used["features"], used["force"], blocked)
         return JointVelocityCommand(dq=dq_safe, twist_probe=cmd.twist_probe, laws=cmd.laws)
+
+
+def _offset(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float, np.ndarray]:
+    """Translation [m], rotation angle [rad] and rotation axis (base frame) of ``T_b`` from ``T_a``."""
+    R = T_b[:3, :3] @ T_a[:3, :3].T
+    dp, angle = pose_distance(T_a, T_b)
+    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    n = np.linalg.norm(w)
+    return dp, angle, (w / n if n > 1e-12 else np.zeros(3))
