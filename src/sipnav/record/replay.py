@@ -92,7 +92,8 @@ def _plot(rec: Recording, force, states, path: Path, desired: float) -> None:
     if states:
         ts = [t for t, _ in states]
         ys = [names.index(m["state"]) if m["state"] in names else -1 for _, m in states]
-        b.step(ts, ys, where="post")
+        end = max((t for v in rec.messages.values() for t, _ in v), default=ts[-1])
+        b.step([*ts, end], [*ys, ys[-1]], where="post")
     b.set_yticks(range(len(names)), names, fontsize=7)
     b.set_xlabel("time [s]")
     title = rec.path.name + ("" if rec.complete else "  (TRUNCATED: readable part only)")
