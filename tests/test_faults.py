@@ -187,3 +187,15 @@ def test_real_frames_pass_the_coupling_gate():
 
     clips = sorted(p for p in REAL_CLIPS.iterdir() if p.is_file())
     assert clips and all(is_coupled(read_clip_frame(p, 0.5)) for p in clips)
+
+
+def test_patient_moving_away_breaks_contact_and_the_supervisor_reapproaches(oracle_template):
+    perception, template = oracle_template
+    shift = Fault("patient_shift", 0.5, 0.15, 0.010, direction=(0.0, 0.0, -1.0))
+    world, _ = faulty(shift, subject="human1")
+    assert (world.sip_pose(3.5, 1.0)[:3, 3] - world.sip_pose(3.5, 0.0)[:3, 3])[2] == pytest.approx(-0.010, abs=0.0015)
+    r = run_episode(0, 0, template, perception, EpisodeConfig(duration_s=4.0), schedule=FaultSchedule((shift,)),
+                    subject_name="human1")
+    targets = [tr[2] for tr in r["transitions"]]
+    assert r["contact_losses"] >= 1 and "approach" in targets[1:], r["transitions"]
+    assert r["state"] in ("servo", "done") and r["recoveries"] >= 1 and r["breaches"] == 0 and r["invalid_commands"] == 0

@@ -17,7 +17,8 @@ Kinds and the meaning of ``magnitude``:
 ``force_spike``   force reads ``magnitude`` newtons too high
 ``force_bias``    force reads ``magnitude`` newtons off (either sign) during the window
 ``force_dropout`` force reads NaN during the window
-``patient_shift`` the chest moves ``magnitude`` metres along ``direction`` (chest x, y)
+``patient_shift`` the chest moves ``magnitude`` metres along ``direction`` (chest x, y
+                  and optionally z: negative z moves the body away from the probe)
                   within 0.15 s at the start, and stays there
 ``breath_hold``   breathing stops during the window
 ``deep_breath``   breathing amplitude times ``magnitude`` during the window (1 s ramps)
@@ -65,7 +66,7 @@ class Fault:
     duration_s: float
     magnitude: float = 0.0
     index: int = 0
-    direction: tuple[float, float] = (1.0, 0.0)
+    direction: tuple[float, ...] = (1.0, 0.0)
 
     def __post_init__(self) -> None:
         if self.kind not in FAULT_KINDS:
@@ -78,6 +79,9 @@ class Fault:
             raise ValueError(f"Fault: need t_start >= 0 and duration_s > 0, got {self.t_start!r}, {self.duration_s!r}")
         if not 0 <= self.index < 4:
             raise ValueError(f"Fault: index={self.index!r} must name a laser sensor 0..3")
+        d = np.asarray(self.direction, dtype=float)
+        if d.shape not in ((2,), (3,)) or not np.all(np.isfinite(d)) or np.linalg.norm(d) == 0:
+            raise ValueError(f"Fault: direction={self.direction!r} must be a non-zero (x, y) or (x, y, z) vector")
 
     def active(self, t: float) -> bool:
         return self.t_start <= t < self.t_start + self.duration_s
@@ -110,7 +114,8 @@ class BodyMotion:
             if t >= f.t_start:
                 s = min(1.0, (t - f.t_start) / SHIFT_RAMP_S)
                 s = s * s * (3 - 2 * s)  # smooth step
-                d = np.array([f.direction[0], f.direction[1], 0.0])
+                d = np.zeros(3)
+                d[: len(f.direction)] = f.direction
                 out += s * f.magnitude * 1000.0 * d / np.linalg.norm(d)
         return out
 
@@ -222,8 +227,12 @@ def random_schedule(rng: np.random.Generator, duration_s: float, n_faults: int =
         elif kind == "force_dropout":
             f = Fault(kind, t0, float(rng.uniform(0.001, 0.05)))
         elif kind == "patient_shift":
+            # along the skin, or (one in three) away from the probe, which can break contact. Not into the
+            # probe: a body pushing into the arm faster than it can yield needs mechanical compliance.
             a = float(rng.uniform(0, 2 * math.pi))
-            f = Fault(kind, t0, SHIFT_RAMP_S, float(rng.uniform(0.003, 0.010)), direction=(math.cos(a), math.sin(a)))
+            away = bool(rng.uniform() < 1 / 3)
+            direction = (0.3 * math.cos(a), 0.3 * math.sin(a), -1.0) if away else (math.cos(a), math.sin(a))
+            f = Fault(kind, t0, SHIFT_RAMP_S, float(rng.uniform(0.003, 0.010)), direction=direction)
         elif kind == "breath_hold":
             f = Fault(kind, t0, float(rng.uniform(1.0, 3.0)))
         else:  # deep_breath
