@@ -65,3 +65,22 @@ def test_instances_from_mask():
     assert ins[0].centroid_px == pytest.approx((9.5, 34.5)) and ins[1].centroid_px == pytest.approx((54.5, 14.5))
     with pytest.raises(ValueError, match="mask"):
         instances_from_mask(np.zeros(5))
+
+
+def test_near_ties_go_to_the_most_rigid_pairing():
+    # The phantom at d_rib/2: two PL instances straddle the template's centre one.
+    template = np.array([[-31.3, 16.2], [-0.2, 15.4], [31.9, 17.1]])
+    query = np.array([[-19.0, 16.0], [16.3, 16.0]])
+    literal = match_instances(query, template)  # Eq. 5's optimum: the two outer instances
+    assert literal == [(0, 0), (1, 2)]
+    q, t = class_feature(query, template)
+    assert abs(q[0] - t[0]) < 2.0  # a false equilibrium: the centres agree, the anatomy does not
+    rigid = match_instances(query, template, tie_mm=3.0)
+    assert rigid in ([(0, 0), (1, 1)], [(0, 1), (1, 2)])  # neighbours matched to neighbours
+    q, t = class_feature(query, template, tie_mm=3.0)
+    assert abs(q[0] - t[0]) > 10.0  # the probe is driven to a real SIP
+    # far from a tie nothing changes
+    far = np.array([[-30.0, 16.0], [1.0, 16.0]])
+    assert match_instances(far, template, tie_mm=3.0) == match_instances(far, template) == [(0, 0), (1, 1)]
+    with pytest.raises(ValueError, match="tie_mm=-1"):
+        match_instances(query, template, tie_mm=-1)

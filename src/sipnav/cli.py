@@ -209,6 +209,7 @@ def _experiment_config(args: argparse.Namespace):
         offset_frac=getattr(args, "offset_frac", 0.5),
         perception=args.perception,
         offset_sign=1.0 if args.offset_sign >= 0 else -1.0,
+        tie_mm=args.tie_mm,
     )
 
 
@@ -222,7 +223,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     subject = _load_subject(args)
     cfg = _experiment_config(args)
     perception = make_perception(cfg.perception)
-    template, template_image = make_template(perception, cfg.template_space)
+    template, template_image = make_template(perception, cfg.template_space, tie_mm=cfg.tie_mm)
     out = Path(args.out)
     recorder = None
     if not args.no_record:
@@ -292,7 +293,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     perception = make_perception(cfg.perception)
-    template, template_image = make_template(perception, cfg.template_space)
+    template, template_image = make_template(perception, cfg.template_space, tie_mm=cfg.tie_mm)
     jobs = [(subjects[n], k) for n in names for k in range(args.trials)]
     workers = min(args.workers, len(jobs))
     by_subject: dict[str, dict[int, object]] = {n: {} for n in names}
@@ -530,6 +531,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--perception", choices=("lusnet", "oracle"), default="lusnet",
                        help="lusnet (default) or oracle: ground-truth masks, an ablation")
         p.add_argument("--offset-sign", type=float, default=1.0, help="direction of the offset along probe x")
+        p.add_argument("--tie-mm", type=float, default=3.0,
+                       help="Eq. 5 near-ties within this cost [mm] go to the most rigid pairing (0: Eq. 5 as printed)")
 
     p = sub.add_parser("demo", help="one simulated SIP navigation with a report (the main job)")
     _add_subject_args(p)

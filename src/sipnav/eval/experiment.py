@@ -73,6 +73,7 @@ class ExperimentConfig:
     perception: ``"lusnet"`` (default) or ``"oracle"`` (ablation with ground-truth masks).
     mi_bins: histogram bins of the mutual information.
     supervised: run under the safety supervisor (:class:`sipnav.safety.Supervisor`, default).
+    tie_mm: near-tie width of the instance matching (0: Eq. 5's first optimum).
     """
 
     duration_s: float = 5.0
@@ -84,6 +85,7 @@ class ExperimentConfig:
     perception: str = "lusnet"
     mi_bins: int = 32
     supervised: bool = True
+    tie_mm: float = 3.0
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.duration_s) and self.duration_s > 0):
@@ -92,6 +94,8 @@ class ExperimentConfig:
             raise ValueError(f"ExperimentConfig: perception={self.perception!r}, expected 'lusnet' or 'oracle'")
         if not 0.0 <= self.offset_frac <= 1.0:
             raise ValueError(f"ExperimentConfig: offset_frac={self.offset_frac!r} must lie in [0, 1]")
+        if not (math.isfinite(self.tie_mm) and self.tie_mm >= 0):
+            raise ValueError(f"ExperimentConfig: tie_mm={self.tie_mm!r} must be >= 0")
         if self.offset_sign not in (-1.0, 1.0):
             raise ValueError(f"ExperimentConfig: offset_sign={self.offset_sign!r} must be +1 or -1")
 
@@ -133,8 +137,14 @@ def make_perception(kind: str, segmenter=None, threads: int = 2):
     return LUSNetPerception(segmenter)
 
 
-def make_template(perception, template_space: int = 1, seed: int = 0) -> tuple[AnatomicalFeatureMap, np.ndarray]:
-    """Template feature map from the phantom's SIP at intercostal space ``template_space``."""
+def make_template(
+    perception, template_space: int = 1, seed: int = 0, tie_mm: float = 3.0
+) -> tuple[AnatomicalFeatureMap, np.ndarray]:
+    """Template feature map from the phantom's SIP at intercostal space ``template_space``.
+
+    ``tie_mm``: Eq. 5 near-ties within this cost go to the most rigid pairing
+    (:func:`sipnav.perception.match_instances`); 0 is Eq. 5 as printed.
+    """
     phantom = UltrasoundWorld(get_subject("phantom"), seed=seed)
     u = template_space * phantom.subject.rib_spacing_mm
     T = phantom.surface_pose(u, 0.0, phantom.indentation_for_force(3.5, u))
@@ -142,7 +152,7 @@ def make_template(perception, template_space: int = 1, seed: int = 0) -> tuple[A
     result = perception(frame)
     if not any(len(v) for v in result.centroids.values()):
         raise RuntimeError("template: the perception found no anatomy in the phantom's SIP image")
-    return AnatomicalFeatureMap(result.centroids), frame.image
+    return AnatomicalFeatureMap(result.centroids, tie_mm=tie_mm), frame.image
 
 
 def _feature_px(world: UltrasoundWorld, feats: dict, idx: int) -> dict[str, np.ndarray]:
@@ -286,7 +296,9 @@ def run_trials(
     ``(seed, trial)`` alone, so the results do not depend on ``workers``.
     Frames are kept only for trial 0 of each subject (the image strip) when
     ``keep_frames_of_first``. With ``record_dir`` every trial is recorded to
-    ``<record_dir>/<subject>_trial<k>.mcap``.
+    ``<record_dir>/<subject>_trial<k>.mcap``. Worker processes are spawned: a
+    script that calls this with ``workers > 1`` needs the usual
+    ``if __name__ == "__main__":`` guard.
     """
 
     def rec(subject: Subject, k: int) -> Path | None:

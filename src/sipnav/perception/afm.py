@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass
 from typing import Mapping
 
@@ -11,7 +12,7 @@ import numpy as np
 __all__ = ["match_instances", "class_feature", "AnatomicalFeatureMap", "to_probe_point"]
 
 
-def match_instances(query: np.ndarray, template: np.ndarray) -> list[tuple[int, int]]:
+def match_instances(query: np.ndarray, template: np.ndarray, tie_mm: float = 0.0) -> list[tuple[int, int]]:
     """Optimal one-to-one pairing of query and template centroids (Eq. 5).
 
     ``query (n, 2)`` and ``template (N, 2)`` are centroids in one image space.
@@ -19,37 +20,49 @@ def match_instances(query: np.ndarray, template: np.ndarray) -> list[tuple[int, 
     tried; for ``n > N`` (more detections than template instances) all
     ``P(n, N)`` choices of query instances, so the best subset is used instead
     of failing. Returns ``[(i_query, j_template), ...]`` minimising the sum of
-    Euclidean distances (ties: first in enumeration order), sorted by
-    ``i_query``. An empty side gives an empty list.
+    Euclidean distances, sorted by ``i_query``. An empty side gives an empty list.
+
+    Ties: with ``tie_mm = 0`` the first optimum in enumeration order (Eq. 5 as
+    printed). With ``tie_mm > 0``, among the pairings whose cost is within
+    ``tie_mm`` of the optimum the most *rigid* one wins: the one whose pairs are
+    displaced most alike (smallest spread of ``query - template`` about its
+    mean), since under a probe translation all anatomy moves together. This
+    breaks the false equilibrium of two query instances straddling the
+    template's centre and matched to its two outer instances.
     """
     query = np.asarray(query, dtype=float).reshape(-1, 2)
     template = np.asarray(template, dtype=float).reshape(-1, 2)
+    if not (math.isfinite(tie_mm) and tie_mm >= 0):
+        raise ValueError(f"match_instances: tie_mm={tie_mm!r} must be >= 0")
     n, N = len(query), len(template)
     if n == 0 or N == 0:
         return []
     dist = np.linalg.norm(query[:, None, :] - template[None, :, :], axis=2)  # (n, N)
-    best, best_cost = None, np.inf
     if n <= N:
-        for perm in itertools.permutations(range(N), n):
-            cost = dist[np.arange(n), perm].sum()
-            if cost < best_cost:
-                best, best_cost = [(i, j) for i, j in enumerate(perm)], cost
+        candidates = [list(enumerate(perm)) for perm in itertools.permutations(range(N), n)]
     else:
-        for perm in itertools.permutations(range(n), N):
-            cost = dist[list(perm), np.arange(N)].sum()
-            if cost < best_cost:
-                best, best_cost = [(i, j) for j, i in enumerate(perm)], cost
-    return sorted(best)
+        candidates = [[(i, j) for j, i in enumerate(perm)] for perm in itertools.permutations(range(n), N)]
+    costs = np.array([sum(dist[i, j] for i, j in c) for c in candidates])
+    best = int(np.argmin(costs))
+    if tie_mm > 0:
+        near = np.nonzero(costs <= costs[best] + tie_mm)[0]
+        if len(near) > 1:
+            def spread(c):
+                d = np.array([query[i] - template[j] for i, j in c])
+                return float(np.linalg.norm(d - d.mean(axis=0), axis=1).sum())
+
+            best = int(min(near, key=lambda k: (spread(candidates[k]), costs[k])))
+    return sorted(candidates[best])
 
 
-def class_feature(query: np.ndarray, template: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+def class_feature(query: np.ndarray, template: np.ndarray, tie_mm: float = 0.0) -> tuple[np.ndarray, np.ndarray] | None:
     """Location descriptor of one class: ``(query point (2,), template point (2,))``.
 
     The matched centroids are linked and their geometric centre used on both
     sides (a single match gives the centroids themselves). ``None`` when the
     class is missing on either side (it then contributes nothing).
     """
-    pairs = match_instances(query, template)
+    pairs = match_instances(query, template, tie_mm)
     if not pairs:
         return None
     qi = [i for i, _ in pairs]
@@ -64,15 +77,20 @@ def to_probe_point(xz_mm: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class AnatomicalFeatureMap:
-    """Template centroids per class, in probe-frame millimetres ``{class: (N, 2)}``."""
+    """Template centroids per class, in probe-frame millimetres ``{class: (N, 2)}``.
+
+    ``tie_mm``: near-ties of Eq. 5 within this cost [mm] go to the most rigid
+    pairing (see :func:`match_instances`); 0 keeps Eq. 5's first optimum.
+    """
 
     template: Mapping[str, np.ndarray]
+    tie_mm: float = 0.0
 
     def features(self, query: Mapping[str, np.ndarray]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         """Per class ``(p (3,), p* (3,))`` [m] for IBVS; missing classes are left out."""
         out = {}
         for name, tmpl in self.template.items():
-            feat = class_feature(query.get(name, np.zeros((0, 2))), tmpl)
+            feat = class_feature(query.get(name, np.zeros((0, 2))), tmpl, self.tie_mm)
             if feat is not None:
                 out[name] = (to_probe_point(feat[0]), to_probe_point(feat[1]))
         return out
