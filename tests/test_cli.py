@@ -26,3 +26,20 @@ def test_bench_control_prints_json_last(capsys):
     last = capsys.readouterr().out.strip().splitlines()[-1]
     result = json.loads(last)
     assert result["step_us"] > 0 and result["supervised_step_us"] > 0 and result["steps"] == 300
+
+
+def test_demo_writes_its_report_and_recording(tmp_path, capsys):
+    from sipnav.record import read_recording
+
+    out = tmp_path / "demo"
+    assert main(["demo", "--duration", "0.4", "--perception", "oracle", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "ORACLE ablation" in text and "supervisor: " in text and "final pose error" in text
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["final_trans_mm_breathing"] >= 0
+    assert (out / "curves.png").is_file() and (out / "image_strip.png").is_file()
+    rec = read_recording(out / "session.mcap")
+    assert rec.complete and rec.metadata["subject"] == "human4" and len(rec.images()) == 13
+    out2 = tmp_path / "demo2"
+    assert main(["demo", "--duration", "0.4", "--perception", "oracle", "--out", str(out2), "--no-record"]) == 0
+    assert not (out2 / "session.mcap").exists()
