@@ -19,9 +19,7 @@ chest the first includes the chest's rise.
 from __future__ import annotations
 
 import math
-import multiprocessing
 from collections.abc import Iterator
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -260,20 +258,10 @@ def run_trial(
 
 
 # --- parallel trials ----------------------------------------------------------------------
-_WORKER: dict = {}
-
-
-def _init_worker(perception_kind: str, template: AnatomicalFeatureMap, template_image: np.ndarray | None) -> None:
-    # One process per core, each with one inference thread: trials are independent.
-    import torch
-
-    torch.set_num_threads(1)
-    _WORKER.update(perception=make_perception(perception_kind, threads=1), template=template, image=template_image)
-    _WORKER["kin"] = PandaKinematics()
-
-
 def _worker_trial(subject: Subject, trial: int, seed: int, cfg: ExperimentConfig, keep_frames: bool, record) -> TrialResult:
-    w = _WORKER
+    from ..parallel import worker
+
+    w = worker()
     return run_trial(subject, trial, seed, w["template"], w["perception"], cfg, w["kin"], keep_frames, w["image"],
                      record_path=record)
 
@@ -291,14 +279,12 @@ def run_trials(
 ) -> Iterator[TrialResult]:
     """Run ``(subject, trial)`` jobs, yielding results as they finish (in any order).
 
-    With ``workers > 1`` the trials run in that many processes (spawned, each
-    with its own one-thread perception); every trial is seeded by
+    With ``workers > 1`` the trials run in that many processes
+    (:func:`sipnav.parallel.run_parallel`); every trial is seeded by
     ``(seed, trial)`` alone, so the results do not depend on ``workers``.
     Frames are kept only for trial 0 of each subject (the image strip) when
     ``keep_frames_of_first``. With ``record_dir`` every trial is recorded to
-    ``<record_dir>/<subject>_trial<k>.mcap``. Worker processes are spawned: a
-    script that calls this with ``workers > 1`` needs the usual
-    ``if __name__ == "__main__":`` guard.
+    ``<record_dir>/<subject>_trial<k>.mcap``.
     """
 
     def rec(subject: Subject, k: int) -> Path | None:
@@ -314,11 +300,10 @@ def run_trials(
             yield run_trial(subject, k, seed, template, perception, cfg, kin, keep_frames_of_first and k == 0, template_image,
                             record_path=rec(subject, k))
         return
-    ctx = multiprocessing.get_context("spawn")  # no fork after torch / ONNX Runtime threads exist
-    with ProcessPoolExecutor(workers, ctx, _init_worker, (cfg.perception, template, template_image)) as pool:
-        futures = [pool.submit(_worker_trial, s, k, seed, cfg, keep_frames_of_first and k == 0, rec(s, k)) for s, k in jobs]
-        for fut in as_completed(futures):
-            yield fut.result()
+    from ..parallel import run_parallel
+
+    args = [(s, k, seed, cfg, keep_frames_of_first and k == 0, rec(s, k)) for s, k in jobs]
+    yield from run_parallel(_worker_trial, args, workers, cfg.perception, {"template": template, "image": template_image})
 
 
 def _converge_time(t: np.ndarray, trans: np.ndarray, rot: np.ndarray) -> float:

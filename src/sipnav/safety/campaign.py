@@ -19,9 +19,7 @@ Both must be zero.
 from __future__ import annotations
 
 import math
-import multiprocessing
 from collections import Counter
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -186,20 +184,11 @@ def run_episode(
     }
 
 
-_W: dict = {}
-
-
-def _init(perception_kind: str, template) -> None:
-    import torch
-
-    from ..eval.experiment import make_perception
-
-    torch.set_num_threads(1)
-    _W.update(perception=make_perception(perception_kind, threads=1), template=template, kin=PandaKinematics())
-
-
 def _episode(episode: int, seed: int, cfg: EpisodeConfig, record_path) -> dict:
-    return run_episode(episode, seed, _W["template"], _W["perception"], cfg, _W["kin"], record_path=record_path)
+    from ..parallel import worker
+
+    w = worker()
+    return run_episode(episode, seed, w["template"], w["perception"], cfg, w["kin"], record_path=record_path)
 
 
 def run_campaign(n_episodes: int, seed: int, perception_kind: str = "lusnet", workers: int = 1, cfg: EpisodeConfig | None = None,
@@ -225,13 +214,10 @@ def run_campaign(n_episodes: int, seed: int, perception_kind: str = "lusnet", wo
         for k in range(n_episodes):
             yield run_episode(k, seed, template, perception, cfg, kin, record_path=rec(k))
         return
-    ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(workers, ctx, _init, (perception_kind, template)) as pool:
-        futures = [pool.submit(_episode, k, seed, cfg, rec(k)) for k in range(n_episodes)]
-        from concurrent.futures import as_completed
+    from ..parallel import run_parallel
 
-        for fut in as_completed(futures):
-            yield fut.result()
+    yield from run_parallel(_episode, [(k, seed, cfg, rec(k)) for k in range(n_episodes)], workers, perception_kind,
+                            {"template": template})
 
 
 def summarise_campaign(rows: list[dict]) -> dict:
