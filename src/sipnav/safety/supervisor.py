@@ -41,7 +41,7 @@ from ..frames import pose_distance
 from ..robot.interface import RobotState
 from ..servo.controller import JointVelocityCommand, ServoController, StopCommand
 from ..servo.fusion import fuse_twists, limit_twist
-from ..servo.types import LawOutput, Stamped
+from ..servo.types import LawOutput, Stamped, check_fresh
 
 __all__ = ["State", "SupervisorLimits", "Supervisor", "Transition"]
 
@@ -147,27 +147,6 @@ class Transition:
     reason: str
 
 
-@dataclass
-class _Inputs:
-    """Validity of one step's inputs, as the supervisor judged them."""
-
-    lasers_ok: bool = False
-    laser_reason: str = ""
-    image_fresh: bool = False
-    anatomy: bool = False
-
-
-@dataclass
-class StepInfo:
-    """What the supervisor decided in one step (for logs, recordings and audits)."""
-
-    state: State
-    lasers_used: bool
-    features_used: bool
-    force_used: bool
-    blocked: str = ""
-
-
 class Supervisor:
     """State machine around a :class:`~sipnav.servo.ServoController` (same ``step`` signature).
 
@@ -184,7 +163,6 @@ class Supervisor:
         self.state = State.APPROACH
         self.reason = "start: establishing contact"
         self.transitions: list[Transition] = []
-        self.last_info: StepInfo | None = None
         self.normal_paused: str = ""  # why A-SEE is paused ("" = running)
         self._T_start: np.ndarray | None = None
         self._since = 0.0  # time the current state began
@@ -223,11 +201,9 @@ class Supervisor:
 
     def _abort(self, t: float, reason: str) -> StopCommand:
         self._go(t, State.ABORT, reason)
-        self.last_info = StepInfo(State.ABORT, False, False, False)
         return StopCommand(f"abort: {reason}", latched=True)
 
     def _hold_still(self, t: float, reason: str) -> StopCommand:
-        self.last_info = StepInfo(self.state, False, False, False, blocked=reason)
         return StopCommand(reason)
 
     # --- checks ------------------------------------------------------------------------
@@ -257,17 +233,12 @@ class Supervisor:
         return True, ""
 
     def _check_force(self, force: Stamped | None, now: float) -> str:
-        if force is None:
-            return "force: missing"
-        try:
-            f = float(force.value)
-        except (TypeError, ValueError):
+        """``""`` if the force reading is present, fresh, finite and one number; else why not."""
+        bad = check_fresh("force", force, now, self.limits.force_timeout_s)
+        if bad is not None:
+            return bad.reason
+        if np.ndim(force.value) != 0:
             return f"force: value {force.value!r} is not a number"
-        age = now - force.t
-        if not math.isfinite(f):
-            return f"force: non-finite reading {f!r}"
-        if not math.isfinite(age) or age > self.limits.force_timeout_s or age < -1e-9:
-            return f"force: stale or badly stamped (age {age * 1e3:.1f} ms)"
         return ""
 
     def _force_plausible(self, f: float, now: float) -> str:
@@ -278,10 +249,10 @@ class Supervisor:
         self._force_last = (now, f)
         return ""
 
-    def _watch_images(self, features: Stamped | None, now: float) -> tuple[bool, bool]:
-        """(image fresh, anatomy present); counts frames without anatomy."""
+    def _watch_images(self, features: Stamped | None) -> bool:
+        """Anatomy present (not lost for ``anatomy_lost_frames`` frames); counts frames without anatomy."""
         if features is None or not math.isfinite(features.t):
-            return False, self._lost_frames < self.limits.anatomy_lost_frames
+            return self._lost_frames < self.limits.anatomy_lost_frames
         if self._last_frame_t is None or features.t > self._last_frame_t:
             self._last_frame_t = features.t
             value = features.value if isinstance(features.value, dict) else {}
@@ -291,8 +262,7 @@ class Supervisor:
                 self._lost_frames += 1
                 if self._lost_since is None:
                     self._lost_since = features.t
-        fresh = now - features.t <= self.limits.image_timeout_s
-        return fresh, self._lost_frames < self.limits.anatomy_lost_frames
+        return self._lost_frames < self.limits.anatomy_lost_frames
 
     def _image_overdue(self, features: Stamped | None, now: float) -> float:
         """How long [s] past the image timeout we are (<= 0: not overdue); counts from the first step."""
@@ -350,8 +320,7 @@ class Supervisor:
     ) -> JointVelocityCommand | StopCommand:
         lim = self.limits
         if self.state == State.ABORT:
-            self.last_info = StepInfo(State.ABORT, False, False, False)
-            return StopCommand(f"abort: {self.reason}", latched=True)
+                return StopCommand(f"abort: {self.reason}", latched=True)
         if state is None:
             return self._hold_still(now, "robot state: missing")
         q, dq = np.asarray(state.q, dtype=float), np.asarray(state.dq, dtype=float)
@@ -380,7 +349,8 @@ class Supervisor:
             else:
                 log.warning("t=%.3f s A-SEE pauses: %s", now, laser_reason)
         self.normal_paused = "" if lasers_ok else laser_reason
-        fresh, anatomy = self._watch_images(features, now)
+        anatomy = self._watch_images(features)
+        fresh = features is not None and math.isfinite(features.t) and self._image_overdue(features, now) <= 0
 
         # --- force rules (every state) ---
         self._hard_count = self._hard_count + 1 if f > lim.force_hard_n else 0
@@ -436,13 +406,10 @@ class Supervisor:
         if self.state == State.APPROACH:
             twist = np.zeros(6)
             twist[2] = lim.approach_speed_m_s
-            used = dict(lasers=False, features=False, force=True)
         elif self.state == State.HOLD and self._hold_kind in ("workspace", "joint"):
             twist = fuse_twists(zero, zero, force_law, self.controller.limits.axial_owner)
-            used = dict(lasers=False, features=False, force=True)
         else:
             twist = fuse_twists(normal, ibvs if use_ibvs else zero, force_law, self.controller.limits.axial_owner)
-            used = dict(lasers=normal is not zero, features=use_ibvs, force=True)
         if self.state in (State.SERVO, State.DONE) and use_ibvs:
             # converged: the in-plane motion IBVS asks for has died out
             slack = 2.0 if self.state == State.DONE else 1.0  # hysteresis: leave done only at twice the thresholds
@@ -463,7 +430,6 @@ class Supervisor:
         if blocked and self.state != State.HOLD or blocked and self._hold_kind not in ("workspace", "joint"):
             # sticky: the envelope was reached, so the navigation went wrong; it ends in the hold timeout
             self._go(now, State.HOLD, blocked, "joint" if blocked.startswith("joint") else "workspace")
-        self.last_info = StepInfo(self.state, used["lasers"], used["features"], used["force"], blocked)
         return JointVelocityCommand(dq=dq_safe, twist_probe=cmd.twist_probe, laws=cmd.laws)
 
 

@@ -63,7 +63,7 @@ def check_fresh(name: str, m: Stamped | None, now: float, max_age: float) -> Law
     try:
         v = np.asarray(m.value, dtype=float)
     except (TypeError, ValueError):
-        return LawOutput.invalid(f"{name}: value {m.value!r} is not numeric", fault=True)
+        return LawOutput.invalid(f"{name}: value {m.value!r} is not a number", fault=True)
     if not math.isfinite(float(v.sum())):  # NaN and +-inf propagate through the sum
         return LawOutput.invalid(f"{name}: non-finite value {v!r}", fault=True)
     return None
