@@ -225,18 +225,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     perception = make_perception(cfg.perception)
     template, template_image = make_template(perception, cfg.template_space, tie_mm=cfg.tie_mm)
     out = Path(args.out)
-    recorder = None
-    if not args.no_record:
-        from .record import McapRecorder
-
-        recorder = McapRecorder(out / "session.mcap", {"subject": subject.name, "seed": args.seed, "offset_mm": cfg.offset_mm,
-                                                       "perception": perception.name, "duration_s": cfg.duration_s})
-    try:
-        trial = run_trial(subject, 0, args.seed, template, perception, cfg, template_image=template_image,
-                          observers=[recorder] if recorder else None)
-    finally:
-        if recorder is not None:
-            recorder.close()
+    record_path = None if args.no_record else out / "session.mcap"
+    trial = run_trial(subject, 0, args.seed, template, perception, cfg, template_image=template_image, record_path=record_path)
 
     label = "ORACLE ablation (ground-truth masks)" if perception.oracle else "LUS-Net in the loop"
     m = write_trial_report(trial, out, f"SIP navigation on {subject.name} ({label}), {cfg.offset_mm} mm offset")
@@ -252,7 +242,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         f"{m['nssd_end']:.3f}, MI {m['mi_start']:.3f} -> {m['mi_end']:.3f}; RMS force error {m['rms_force_error_n']:.2f} N"
     )
     print(f"supervisor: {trial.summary['ended']}")
-    rec_note = ", session.mcap" if recorder else ""
+    rec_note = ", session.mcap" if record_path else ""
     print(f"report: {out}/ (curves.png, image_strip.png, metrics.json{rec_note}); wall time {wall:.1f} s")
     return 0
 

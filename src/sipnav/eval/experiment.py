@@ -197,22 +197,14 @@ def run_trial(
         from ..safety import Supervisor
 
         ctl = Supervisor(ctl)
-    observers = list(observers or [])
-    recorder = None
-    if record_path is not None:
-        from ..record import McapRecorder
+    from ..record import recording
 
-        recorder = McapRecorder(record_path, {"subject": subject.name, "trial": trial, "seed": seed, "offset_mm": offset,
-                                              "perception": perception.name, "duration_s": cfg.duration_s})
-        observers.append(recorder)
-    loop = ClosedLoop(
-        world, kin, robot, ctl, features=perception, template=template, keep_frames=True, record_every=33, observers=observers
-    )
-    try:
+    meta = {"subject": subject.name, "trial": trial, "seed": seed, "offset_mm": offset, "perception": perception.name,
+            "duration_s": cfg.duration_s}
+    with recording(record_path, meta) as recorder:
+        loop = ClosedLoop(world, kin, robot, ctl, features=perception, template=template, keep_frames=True, record_every=33,
+                          observers=[*(observers or []), *recorder])
         trace = loop.run(cfg.duration_s)
-    finally:
-        if recorder is not None:
-            recorder.close()
 
     fan = world.bmode.converter.fan_mask
     images = [f.image for f in trace.frames]

@@ -29,6 +29,8 @@ from __future__ import annotations
 import json
 import math
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -41,7 +43,7 @@ from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import register_schema
 from scipy.spatial.transform import Rotation
 
-__all__ = ["McapRecorder", "Recording", "RecordingError", "read_recording", "TOPICS"]
+__all__ = ["McapRecorder", "Recording", "RecordingError", "read_recording", "recording", "TOPICS"]
 
 PANDA_JOINTS = [f"panda_joint{i}" for i in range(1, 8)]
 
@@ -187,6 +189,19 @@ class McapRecorder:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+@contextmanager
+def recording(path: str | Path | None, metadata: dict | None = None) -> Iterator[list]:
+    """Observers for a loop: ``[McapRecorder]`` writing to ``path`` (closed on exit, crash or not), or ``[]`` for ``None``."""
+    if path is None:
+        yield []
+        return
+    recorder = McapRecorder(path, metadata)
+    try:
+        yield [recorder]
+    finally:
+        recorder.close()
 
 
 # --- reading ---------------------------------------------------------------------------

@@ -130,20 +130,14 @@ def run_episode(
     robot = SimulatedRobot(kin, kin.inverse_kinematics(T_ref @ make_T(p=np.array([offset_mm / 1000.0, 0.0, 0.0]))))
     sup = Supervisor(ServoController(kin, NormalPositioning(), ForceRegulation(), IBVS()), cfg.limits)
     auditor = Auditor(fworld, kin, cfg.limits)
-    observers = [auditor, *(observers or [])]
-    recorder = None
-    if record_path is not None:
-        from ..record import McapRecorder
+    from ..record import recording
 
-        recorder = McapRecorder(record_path, {"episode": episode, "seed": seed, "subject": name, "offset_mm": offset_mm,
-                                              "faults": "; ".join(str(f.as_dict()) for f in schedule.faults)})
-        observers.append(recorder)
-    loop = ClosedLoop(fworld, kin, robot, sup, features=perception, template=template, record_every=50, observers=observers)
-    try:
+    meta = {"episode": episode, "seed": seed, "subject": name, "offset_mm": offset_mm,
+            "faults": "; ".join(str(f.as_dict()) for f in schedule.faults)}
+    with recording(record_path, meta) as recorder:
+        loop = ClosedLoop(fworld, kin, robot, sup, features=perception, template=template, record_every=50,
+                          observers=[auditor, *(observers or []), *recorder])
         loop.run(cfg.duration_s)
-    finally:
-        if recorder is not None:
-            recorder.close()
     t_end = loop.t
     T_end = kin.probe_pose(robot.read_state().q)
     # The SIP of this intercostal space at the probe's lateral position: in-plane servoing cannot see (and a
