@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 
 from sipnav.cli import main
-from sipnav.eval.experiment import make_perception, make_template
+from sipnav.nav import make_perception, make_template
 from sipnav.lusnet.infer import Segmenter
 from sipnav.lusnet.weights import WeightsError
 from sipnav.nav.perception import LUSNetPerception, PerceptionResult
 from sipnav.nav.session import ClosedLoop, check_frame
 from sipnav.robot import PandaKinematics, SimulatedRobot
-from sipnav.safety import State, Supervisor, SupervisorLimits
+from sipnav.servo import State, Supervisor, SupervisorLimits
 from sipnav.servo import IBVS, ForceRegulation, NormalPositioning, ServoController
 from sipnav.servo.controller import JointVelocityCommand
 from sipnav.sim import UltrasoundWorld, get_subject

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from sipnav.cli import main
-from sipnav.eval.experiment import make_perception, make_template
-from sipnav.safety.campaign import EpisodeConfig, run_episode, summarise_campaign
+from sipnav.eval.faults import EpisodeConfig, run_episode, summarise_campaign
+from sipnav.nav import PerceptionSpec, make_resources
 from sipnav.sim import UltrasoundWorld, get_subject
 from sipnav.sim.faults import (
     FAULT_KINDS,
@@ -26,9 +26,8 @@ def faulty(*faults, subject="human1"):
 
 
 @pytest.fixture(scope="module")
-def oracle_template():
-    p = make_perception("oracle")
-    return p, make_template(p)[0]
+def oracle_resources():
+    return make_resources(PerceptionSpec("oracle"))
 
 
 def test_frame_drop_gives_no_frame_inside_the_window_only():
@@ -135,9 +134,8 @@ def test_random_schedules_cover_every_kind():
         (Fault("patient_shift", 0.3, 0.15, 0.006, direction=(1.0, 0.0)), ("servo", "done"), None),
     ],
 )
-def test_audited_episodes_react_and_never_breach(oracle_template, fault, expect_state, expect_hold):
-    perception, template = oracle_template
-    r = run_episode(0, 0, template, perception, EpisodeConfig(duration_s=2.5), schedule=FaultSchedule((fault,)),
+def test_audited_episodes_react_and_never_breach(oracle_resources, fault, expect_state, expect_hold):
+    r = run_episode(0, 0, oracle_resources, EpisodeConfig(duration_s=2.5), schedule=FaultSchedule((fault,)),
                     subject_name="human3")
     assert r["state"] in expect_state, r["transitions"]
     if expect_hold:
@@ -183,18 +181,17 @@ REAL_CLIPS = Path(__file__).resolve().parents[2] / "shared" / "data" / "lus-real
 @pytest.mark.skipif(not REAL_CLIPS.is_dir(), reason="the real CC BY clips are not on this machine")
 def test_real_frames_pass_the_coupling_gate():
     from sipnav.perception.quality import is_coupled
-    from sipnav.viz import read_clip_frame
+    from sipnav.eval.figures import read_clip_frame
 
     clips = sorted(p for p in REAL_CLIPS.iterdir() if p.is_file())
     assert clips and all(is_coupled(read_clip_frame(p, 0.5)) for p in clips)
 
 
-def test_patient_moving_away_breaks_contact_and_the_supervisor_reapproaches(oracle_template):
-    perception, template = oracle_template
+def test_patient_moving_away_breaks_contact_and_the_supervisor_reapproaches(oracle_resources):
     shift = Fault("patient_shift", 0.5, 0.15, 0.010, direction=(0.0, 0.0, -1.0))
     world, _ = faulty(shift, subject="human1")
     assert (world.sip_pose(3.5, 1.0)[:3, 3] - world.sip_pose(3.5, 0.0)[:3, 3])[2] == pytest.approx(-0.010, abs=0.0015)
-    r = run_episode(0, 0, template, perception, EpisodeConfig(duration_s=4.0), schedule=FaultSchedule((shift,)),
+    r = run_episode(0, 0, oracle_resources, EpisodeConfig(duration_s=4.0), schedule=FaultSchedule((shift,)),
                     subject_name="human1")
     targets = [tr[2] for tr in r["transitions"]]
     assert r["contact_losses"] >= 1 and "approach" in targets[1:], r["transitions"]

@@ -14,7 +14,7 @@ from sipnav.lusnet import (
     LUSNetConfig,
     Segmenter,
     WeightsError,
-    dice_index,
+    dice,
     export_onnx,
     load_lusnet,
     lusnet_loss,
@@ -43,11 +43,25 @@ def test_bad_inputs_to_the_network():
         LUSNetConfig(features=(4, 8), dilations=(1,))
 
 
+def test_dice_by_hand():
+    a = np.zeros((4, 4), bool)
+    b = np.zeros((4, 4), bool)
+    assert dice(a, b) == 1.0  # nothing to find, nothing found
+    b[0, :2] = True
+    assert dice(a, b) == 0.0 and dice(b, a) == 0.0
+    a[0, 0] = True
+    assert dice(a, b) == pytest.approx(2 * 1 / 3)
+    batch = dice(np.stack([[a, a], [b, np.zeros_like(b)]]), np.stack([[b, b], [b, np.zeros_like(b)]]))
+    assert batch.shape == (2, 2)
+    np.testing.assert_allclose(batch, [[2 / 3, 2 / 3], [1.0, 1.0]])
+    with pytest.raises(ValueError, match="one shape"):
+        dice(a, np.zeros((4, 5), bool))
+
+
 def test_loss_values_by_hand():
     logits = torch.zeros(1, 2, 2, 2)  # p = 0.5 everywhere
     target = torch.tensor([[[[1.0, 0], [0, 0]], [[1, 1], [0, 0]]]])
     # BCE = ln 2; Dice_PL = (2*0.5 + 1)/(4*0.25 + 1 + 1) = 2/3; Dice_RS = (2*1 + 1)/(1 + 2 + 1) = 3/4
-    np.testing.assert_allclose(dice_index(torch.sigmoid(logits), target).numpy(), [[2 / 3, 3 / 4]], rtol=1e-6)
     bce, dice_loss = np.log(2), 1 - (2 / 3 + 3 / 4) / 2
     assert float(lusnet_loss(logits, target, alpha=1.0)) == pytest.approx(bce, rel=1e-6)
     assert float(lusnet_loss(logits, target, alpha=0.0)) == pytest.approx(dice_loss, rel=1e-6)
@@ -216,7 +230,5 @@ def test_shipped_model_is_small_safe_and_onnx_matches_pytorch(world):
     np.testing.assert_allclose(a.prob, b.prob, atol=1e-4)
     assert (a.pl != b.pl).mean() < 1e-3 and (a.rs != b.rs).mean() < 1e-3
     # and it finds the anatomy of an unseen subject at the SIP
-    from sipnav.lusnet.train import dice_scores
-
-    d = dice_scores(np.stack([b.pl, b.rs])[None], np.stack([frame.pl_mask, frame.rs_mask])[None])[0]
+    d = dice(np.stack([b.pl, b.rs])[None], np.stack([frame.pl_mask, frame.rs_mask])[None])[0]
     assert d[0] > 0.7 and d[1] > 0.8, d

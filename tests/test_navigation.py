@@ -10,34 +10,30 @@ import pytest
 from sipnav.cli import main
 from sipnav.eval.experiment import (
     ExperimentConfig,
-    make_perception,
-    make_template,
     run_trial,
     run_trials,
     summarise_subject,
 )
+from sipnav.nav import make_resources
 from sipnav.sim import get_subject
 
 
 @pytest.fixture(scope="module")
-def lusnet_template():
-    perception = make_perception("lusnet")
-    template, image = make_template(perception)
-    return perception, template, image
+def lusnet_resources():
+    return make_resources()
 
 
-def test_template_comes_from_the_phantom_at_another_rib_space(lusnet_template):
-    perception, template, image = lusnet_template
+def test_template_comes_from_the_phantom_at_another_rib_space(lusnet_resources):
+    perception, template = lusnet_resources.perception, lusnet_resources.template
     assert perception.name == "lusnet" and not perception.oracle
     assert len(template.template["pl"]) >= 1 and len(template.template["rs"]) >= 1
     # the central PL instance of the template sits near the image centre line
     assert np.min(np.abs(template.template["pl"][:, 0])) < 5.0
 
 
-def test_lusnet_navigation_reduces_the_offset(lusnet_template):
-    perception, template, image = lusnet_template
+def test_lusnet_navigation_reduces_the_offset(lusnet_resources):
     cfg = ExperimentConfig(duration_s=2.5, offset_mm=10.0)
-    r = run_trial(get_subject("human1"), 0, 0, template, perception, cfg, template_image=image)
+    r = run_trial(get_subject("human1"), 0, 0, lusnet_resources, cfg)
     s = r.summary
     start = r.pose_breathing[0]["trans_mm"]
     assert start == pytest.approx(10.0, abs=0.6)
@@ -48,9 +44,8 @@ def test_lusnet_navigation_reduces_the_offset(lusnet_template):
 
 
 def test_oracle_mode_is_named_as_such():
-    perception = make_perception("oracle")
-    template, image = make_template(perception)
-    r = run_trial(get_subject("human3"), 0, 1, template, perception, ExperimentConfig(duration_s=0.5, perception="oracle"))
+    cfg = ExperimentConfig(duration_s=0.5, perception="oracle")
+    r = run_trial(get_subject("human3"), 0, 1, cfg.resources(), cfg)
     assert r.perception == "oracle" and r.summary["perception"] == "oracle"
     row = summarise_subject([r])
     assert row["perception"] == "oracle" and row["trials"] == 1
@@ -83,16 +78,15 @@ def test_experiment_command_writes_table2(tmp_path):
 
 
 def test_parallel_trials_match_serial_ones():
-    perception = make_perception("oracle")
-    template, image = make_template(perception)
     cfg = ExperimentConfig(duration_s=0.4, perception="oracle")
+    res = cfg.resources()
     jobs = [(get_subject("human1"), 0), (get_subject("human2"), 1)]
-    serial = {(r.subject, r.trial): r for r in run_trials(jobs, 3, template, image, cfg, workers=1)}
-    parallel = {(r.subject, r.trial): r for r in run_trials(jobs, 3, template, image, cfg, workers=2)}
+    serial = {(r.subject, r.trial): r for r in run_trials(jobs, 3, res, cfg, workers=1)}
+    parallel = {(r.subject, r.trial): r for r in run_trials(jobs, 3, res, cfg, workers=2)}
     assert serial.keys() == parallel.keys() == {("human1", 0), ("human2", 1)}
     for key, r in serial.items():
         assert parallel[key].summary["final_trans_mm_breathing"] == r.summary["final_trans_mm_breathing"]
         np.testing.assert_array_equal(parallel[key].ncc, r.ncc)
     assert len(serial[("human1", 0)].frames) > 0 and serial[("human2", 1)].frames == []  # frames of trial 0 only
     with pytest.raises(ValueError, match="workers=0"):
-        next(run_trials(jobs, 3, template, image, cfg, workers=0))
+        next(run_trials(jobs, 3, res, cfg, workers=0))

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from sipnav.cli import main
-from sipnav.eval.experiment import make_perception, make_template
+from sipnav.eval.faults import EpisodeConfig, run_episode
+from sipnav.nav import make_resources
 from sipnav.record import TOPICS, McapRecorder, RecordingError, read_recording
-from sipnav.safety.campaign import EpisodeConfig, run_episode
 from sipnav.sim.faults import Fault, FaultSchedule
 
 
@@ -16,10 +16,8 @@ from sipnav.sim.faults import Fault, FaultSchedule
 def recording(tmp_path_factory):
     """A 1.5 s supervised LUS-Net navigation with a frame drop, recorded; plus a copy taken before close (a crash)."""
     d = tmp_path_factory.mktemp("rec")
-    perception = make_perception("lusnet")
-    template, _ = make_template(perception)
     rec = McapRecorder(d / "run.mcap", {"subject": "human1"})
-    row = run_episode(0, 0, template, perception, EpisodeConfig(duration_s=1.5),
+    row = run_episode(0, 0, make_resources(), EpisodeConfig(duration_s=1.5),
                       schedule=FaultSchedule((Fault("frame_drop", 0.4, 0.4),)), subject_name="human1", observers=[rec])
     shutil.copy(d / "run.mcap", d / "crashed.mcap")  # the process dies here: no footer, no final chunk
     rec.close()

@@ -9,7 +9,7 @@ import pytest
 from sipnav.frames import make_T
 from sipnav.robot import PandaKinematics
 from sipnav.robot.interface import RobotState
-from sipnav.safety import State, Supervisor, SupervisorLimits
+from sipnav.servo import State, Supervisor, SupervisorLimits
 from sipnav.servo import IBVS, ForceRegulation, NormalPositioning, ServoController
 from sipnav.servo.controller import JointVelocityCommand, StopCommand
 from sipnav.servo.types import Stamped

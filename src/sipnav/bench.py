@@ -8,6 +8,8 @@ import tracemalloc
 
 import numpy as np
 
+from .defaults import DESIRED_FORCE_N
+
 __all__ = ["bench_control", "bench_seg", "bench_sim", "single_core"]
 
 
@@ -48,7 +50,7 @@ def bench_sim(subject_name: str = "human1", n_frames: int = 300, seed: int = 0) 
     load_s = time.perf_counter() - t0
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
-    delta = world.indentation_for_force(3.5)
+    delta = world.indentation_for_force(DESIRED_FORCE_N)
     poses = [world.surface_pose(float(u), 0.0, delta, 0.0) for u in np.linspace(-10, 10, n_frames)]
     for T in poses[:5]:
         world.render(T, 0.0)
@@ -73,15 +75,9 @@ def bench_control(n_steps: int = 20000, seed: int = 0) -> dict[str, float]:
     Inputs are fresh, finite and change every step (lasers, force, features at
     a d_rib/2 offset), so no law short-cuts; the median over ``n_steps`` is reported.
     """
+    from .nav import ControlSpec, build_controller
     from .robot import PandaKinematics, SimulatedRobot
-    from .servo import (
-        IBVS,
-        ForceRegulation,
-        IBVSGains,
-        NormalPositioning,
-        ServoController,
-        Stamped,
-    )
+    from .servo import IBVSGains, Stamped, SupervisorLimits
     from .sim import UltrasoundWorld, get_subject
 
     if n_steps < 100:
@@ -90,14 +86,14 @@ def bench_control(n_steps: int = 20000, seed: int = 0) -> dict[str, float]:
     world = UltrasoundWorld(get_subject("human1"), seed=seed)
     kin = PandaKinematics()
     robot = SimulatedRobot(kin, kin.inverse_kinematics(world.surface_pose(16.0, 0.0, 3.0)))
-    ctl = ServoController(
-        kin, NormalPositioning(), ForceRegulation(), IBVS(IBVSGains(stop_threshold_m=0.0))
-    )
-    from .safety import Supervisor
+    control = ControlSpec(ibvs=IBVSGains(stop_threshold_m=0.0))  # IBVS never terminates: every step does the work
+    ctl = build_controller(kin, control)
+    supervised = build_controller(kin, control, SupervisorLimits())
 
     out: dict[str, float] = {"steps": n_steps}
-    for key, step in (("step_us", ctl.step), ("supervised_step_us", Supervisor(ctl).step)):
-        ctl.reset()
+    for key, c in (("step_us", ctl), ("supervised_step_us", supervised)):
+        c.reset()
+        step = c.step
         rng = np.random.default_rng(seed)
         state = robot.read_state()
         p_star = np.array([0.0, 0.0, 0.03])
@@ -106,7 +102,7 @@ def bench_control(n_steps: int = 20000, seed: int = 0) -> dict[str, float]:
             t = k * 1e-3
             state = type(state)(t=t, q=state.q, dq=state.dq)
             lasers = Stamped(t, 0.03 + 0.001 * rng.standard_normal(4))
-            force = Stamped(t, 3.5 + 0.1 * rng.standard_normal())
+            force = Stamped(t, DESIRED_FORCE_N + 0.1 * rng.standard_normal())
             feats = Stamped(t, {"pl": (p_star + [0.016, 0, 0.001 * rng.standard_normal()], p_star),
                                 "rs": (p_star + [0.015, 0, 0.02], p_star + [0, 0, 0.02])})
             t0 = time.perf_counter()

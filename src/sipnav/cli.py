@@ -13,7 +13,7 @@ import os
 import sys
 from pathlib import Path
 
-import numpy as np
+from .defaults import DESIRED_FORCE_N, NAVIGATION_S, OFFSET_FRAC, TIE_MM, TRIALS_PER_SUBJECT
 
 log = logging.getLogger("sipnav")
 
@@ -39,45 +39,22 @@ def _load_subject(args: argparse.Namespace):
 
 # --- sim ---------------------------------------------------------------------------------
 def cmd_sim_render(args: argparse.Namespace) -> int:
-    import cv2
-    import numpy as np
-    from tqdm import tqdm
-
+    from .eval.figures import render_sweep
     from .sim import UltrasoundWorld
-    from .viz import overlay_masks
 
     if args.frames < 1:
         raise CliError(f"--frames={args.frames} must be >= 1")
-    subject = _load_subject(args)
-    world = UltrasoundWorld(subject, seed=args.seed)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    delta = world.indentation_for_force(args.force)
-    offsets = np.linspace(-args.sweep_mm / 2, args.sweep_mm / 2, args.frames)
-    tiles = []
-    for i, u in enumerate(tqdm(offsets, desc=f"render {subject.name}", unit="frame")):
-        t = i / args.fps
-        T = world.surface_pose(float(u), 0.0, delta, t)
-        frame = world.render(T, t)
-        cv2.imwrite(str(out / f"frame_{i:03d}.png"), frame.image)
-        cv2.imwrite(str(out / f"frame_{i:03d}_pl.png"), frame.pl_mask.astype(np.uint8) * 255)
-        cv2.imwrite(str(out / f"frame_{i:03d}_rs.png"), frame.rs_mask.astype(np.uint8) * 255)
-        tiles.append(overlay_masks(frame.image, frame.pl_mask, frame.rs_mask))
-    pick = np.linspace(0, len(tiles) - 1, min(6, len(tiles))).astype(int)
-    raw = [cv2.cvtColor(cv2.imread(str(out / f"frame_{i:03d}.png"), cv2.IMREAD_GRAYSCALE), cv2.COLOR_GRAY2BGR) for i in pick]
-    strip = np.vstack([np.hstack(raw), np.hstack([tiles[i] for i in pick])])
-    cv2.imwrite(str(out / "strip.png"), strip)
-    summary = {"subject": subject.name, "frames": len(tiles), "sweep_mm": args.sweep_mm, "out": str(out)}
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    print(f"wrote {len(tiles)} frames of {subject.name} ({args.sweep_mm} mm sweep) to {out}; overview: {out / 'strip.png'}")
+    world = UltrasoundWorld(_load_subject(args), seed=args.seed)
+    s = render_sweep(world, Path(args.out), args.sweep_mm, args.frames, args.fps, args.force)
+    print(f"wrote {s['frames']} frames of {s['subject']} ({args.sweep_mm} mm sweep) to {args.out}; overview: "
+          f"{Path(args.out) / 'strip.png'}")
     return 0
 
 
 def cmd_sim_compare_real(args: argparse.Namespace) -> int:
-    from .viz import sim_vs_real_figure
+    from .eval.figures import sim_vs_real_figure
 
-    path = sim_vs_real_figure(Path(args.data), Path(args.out), seed=args.seed)
-    print(f"wrote {path}")
+    print(f"wrote {sim_vs_real_figure(Path(args.data), Path(args.out), seed=args.seed)}")
     return 0
 
 
@@ -89,20 +66,28 @@ def _names(text: str) -> list[str]:
     return names
 
 
-def cmd_dataset_generate(args: argparse.Namespace) -> int:
-    from .lusnet.generate import generate_dataset
+def _pick_subjects(names: list[str], available: dict, option: str) -> list:
+    unknown = [n for n in names if n not in available]
+    if unknown:
+        raise CliError(f"{option}: unknown subject(s) {unknown}; available: {sorted(available)}")
+    return [available[n] for n in names]
+
+
+def _subjects_file(path: Path | None) -> dict:
     from .sim import SubjectError, load_subjects
 
     try:
-        available = load_subjects(args.subjects_file)
+        return load_subjects(path)
     except SubjectError as exc:
         raise CliError(str(exc)) from exc
-    names = _names(args.subjects)
-    unknown = [n for n in names if n not in available]
-    if unknown:
-        raise CliError(f"--subjects: unknown subject(s) {unknown}; available: {sorted(available)}")
-    manifest = generate_dataset([available[n] for n in names], Path(args.out), args.per_subject, seed=args.seed)
-    print(f"wrote {args.per_subject * len(names)} samples; manifest {manifest}")
+
+
+def cmd_dataset_generate(args: argparse.Namespace) -> int:
+    from .lusnet.generate import generate_dataset
+
+    subjects = _pick_subjects(_names(args.subjects), _subjects_file(args.subjects_file), "--subjects")
+    manifest = generate_dataset(subjects, Path(args.out), args.per_subject, seed=args.seed)
+    print(f"wrote {args.per_subject * len(subjects)} samples; manifest {manifest}")
     return 0
 
 
@@ -110,16 +95,9 @@ def cmd_train(args: argparse.Namespace) -> int:
     from .lusnet.train import TrainConfig, train
 
     cfg = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed, augment=not args.no_augment)
-    summary = train(
-        Path(args.data),
-        Path(args.out),
-        train_subjects=_names(args.subjects) if args.subjects else None,
-        val_subjects=_names(args.val_subjects) if args.val_subjects else None,
-        config=cfg,
-        resume=args.resume,
-    )
-    last = summary["history"][-1]
-    print(f"trained {len(summary['history'])} epochs in {summary['train_minutes']:.1f} min; last epoch {last}")
+    summary = train(Path(args.data), Path(args.out), _names(args.subjects) if args.subjects else None,
+                    _names(args.val_subjects) if args.val_subjects else None, cfg, resume=args.resume)
+    print(f"trained {len(summary['history'])} epochs in {summary['train_minutes']:.1f} min; last epoch {summary['history'][-1]}")
     print(f"weights: {Path(args.out) / 'model.safetensors'}")
     return 0
 
@@ -136,35 +114,12 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def cmd_loso(args: argparse.Namespace) -> int:
-    from .lusnet.train import TrainConfig, evaluate, train
-    from .lusnet.weights import load_lusnet
+    from .lusnet.train import TrainConfig, leave_one_subject_out
 
     subjects = _names(args.subjects)
     if len(subjects) < 2:
         raise CliError(f"--subjects needs at least two subjects for leave-one-out, got {subjects}")
-    out = Path(args.out)
-    rows = []
-    for k, held in enumerate(subjects, start=1):
-        rest = [s for s in subjects if s != held]
-        fold = out / f"fold{k}_{held}"
-        train(Path(args.data), fold, rest, None, TrainConfig(epochs=args.epochs, seed=args.seed), resume=True)
-        model, _ = load_lusnet(fold / "model.safetensors")
-        res = evaluate(model, Path(args.data), [held])
-        rows.append({"loo_dataset_id": k, "held_out": held, "pl_dice": round(res["dice_pl"], 3), "rs_dice": round(res["dice_rs"], 3)})
-        print(f"fold {k}: held out {held}: PL {res['dice_pl']:.3f}  RS {res['dice_rs']:.3f}")
-    pl = [r["pl_dice"] for r in rows]
-    rs = [r["rs_dice"] for r in rows]
-    import csv
-
-    with (out / "table1.csv").open("w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
-    lines = ["| LOO Dataset ID | held out | PL Dice Score | RS Dice Score |", "|---|---|---|---|"]
-    lines += [f"| {r['loo_dataset_id']} | {r['held_out']} | {r['pl_dice']:.2f} | {r['rs_dice']:.2f} |" for r in rows]
-    lines.append(f"| mean +- std | | {np.mean(pl):.2f} +- {np.std(pl):.2f} | {np.mean(rs):.2f} +- {np.std(rs):.2f} |")
-    table = "\n".join(lines)
-    (out / "table1.md").write_text(table + "\n")
+    _, table = leave_one_subject_out(Path(args.data), subjects, Path(args.out), TrainConfig(epochs=args.epochs, seed=args.seed))
     print(table)
     return 0
 
@@ -191,7 +146,7 @@ def cmd_export_onnx(args: argparse.Namespace) -> int:
 
 
 def cmd_figure_real(args: argparse.Namespace) -> int:
-    from .viz import real_segmentation_figure
+    from .eval.figures import real_segmentation_figure
 
     path, stats = real_segmentation_figure(Path(args.data), Path(args.out), weights=args.weights)
     print(json.dumps(stats))
@@ -206,32 +161,34 @@ def _experiment_config(args: argparse.Namespace):
     return ExperimentConfig(
         duration_s=args.duration,
         offset_mm=args.offset_mm,
-        offset_frac=getattr(args, "offset_frac", 0.5),
+        offset_frac=args.offset_frac,
         perception=args.perception,
         offset_sign=1.0 if args.offset_sign >= 0 else -1.0,
         tie_mm=args.tie_mm,
     )
 
 
+def _perception_label(perception: str) -> str:
+    return "ORACLE ablation (ground-truth masks)" if perception == "oracle" else "LUS-Net in the loop"
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     import time
 
-    from .eval.experiment import make_perception, make_template, run_trial
+    from .eval.experiment import run_trial
     from .eval.report import write_trial_report
 
     t0 = time.perf_counter()
     subject = _load_subject(args)
     cfg = _experiment_config(args)
-    perception = make_perception(cfg.perception)
-    template, template_image = make_template(perception, cfg.template_space, tie_mm=cfg.tie_mm)
     out = Path(args.out)
-    record_path = None if args.no_record else out / "session.mcap"
-    trial = run_trial(subject, 0, args.seed, template, perception, cfg, template_image=template_image, record_path=record_path)
-
-    label = "ORACLE ablation (ground-truth masks)" if perception.oracle else "LUS-Net in the loop"
-    m = write_trial_report(trial, out, f"SIP navigation on {subject.name} ({label}), {cfg.offset_mm} mm offset")
-    wall = time.perf_counter() - t0
-    print(f"subject {subject.name}, perception: {label}, offset {cfg.offset_mm} mm, {cfg.duration_s} s navigation")
+    trial = run_trial(subject, 0, args.seed, cfg.resources(), cfg, record_path=None if args.no_record else out / "session.mcap")
+    label = _perception_label(cfg.perception)
+    offset = cfg.offset_for(subject)
+    how = f"{offset / subject.rib_spacing_mm:.2f} d_rib" if args.offset_mm is None else "--offset-mm"
+    m = write_trial_report(trial, out, f"SIP navigation on {subject.name} ({label}), {offset:.1f} mm offset")
+    print(f"subject {subject.name} (d_rib {subject.rib_spacing_mm} mm), perception: {label}, offset {offset:.1f} mm "
+          f"({how}), {cfg.duration_s} s navigation")
     print(f"outcome: {m['outcome']}")
     print(
         f"final pose error: {m['final_trans_mm_breathing']:.2f} mm, {m['final_rot_deg_breathing']:.2f} deg "
@@ -242,96 +199,38 @@ def cmd_demo(args: argparse.Namespace) -> int:
         f"{m['nssd_end']:.3f}, MI {m['mi_start']:.3f} -> {m['mi_end']:.3f}; RMS force error {m['rms_force_error_n']:.2f} N"
     )
     print(f"supervisor: {trial.summary['ended']}")
-    rec_note = ", session.mcap" if record_path else ""
-    print(f"report: {out}/ (curves.png, image_strip.png, metrics.json{rec_note}); wall time {wall:.1f} s")
+    rec_note = "" if args.no_record else ", session.mcap"
+    print(f"report: {out}/ (curves.png, image_strip.png, metrics.json{rec_note}); wall time {time.perf_counter() - t0:.1f} s")
     return 0
 
 
 def cmd_experiment(args: argparse.Namespace) -> int:
-    import time
-
-    from tqdm import tqdm
-
-    from .eval.experiment import (
-        make_perception,
-        make_template,
-        run_trials,
-        summarise_subject,
-    )
-    from .eval.report import (
-        trials_to_rows,
-        write_image_strip,
-        write_subject_figures,
-        write_table2,
-    )
-    from .sim import SubjectError, load_subjects
+    from .eval.experiment import run_experiment
+    from .eval.report import write_experiment
 
     if args.trials < 1:
         raise CliError(f"--trials={args.trials} must be >= 1")
     if args.workers < 1:
         raise CliError(f"--workers={args.workers} must be >= 1")
-    try:
-        subjects = load_subjects(args.subjects)
-    except SubjectError as exc:
-        raise CliError(str(exc)) from exc
-    names = _names(args.only) if args.only else [n for n in subjects if not n.startswith("train")]
-    unknown = [n for n in names if n not in subjects]
-    if unknown:
-        raise CliError(f"--only: unknown subject(s) {unknown}; available: {sorted(subjects)}")
+    available = _subjects_file(args.subjects)
+    names = _names(args.only) if args.only else [n for n in available if not n.startswith("train")]
+    subjects = _pick_subjects(names, available, "--only")
     cfg = _experiment_config(args)
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    perception = make_perception(cfg.perception)
-    template, template_image = make_template(perception, cfg.template_space, tie_mm=cfg.tie_mm)
-    jobs = [(subjects[n], k) for n in names for k in range(args.trials)]
-    workers = min(args.workers, len(jobs))
-    by_subject: dict[str, dict[int, object]] = {n: {} for n in names}
-    all_rows, table_rows = [], []
-    bar = tqdm(total=len(jobs), desc=f"trials ({workers} worker{'s' if workers > 1 else ''})", unit="trial")
-    record_dir = out / "recordings" if args.record else None
-    for r in run_trials(jobs, args.seed, template, template_image, cfg, workers, perception if workers == 1 else None,
-                        record_dir=record_dir):
-        by_subject[r.subject][r.trial] = r
-        bar.set_postfix(subject=r.subject, trans_mm=f"{r.summary['final_trans_mm_breathing']:.2f}")
-        bar.update()
-        bar.refresh()
-    for name in names:
-        trials = [by_subject[name][k] for k in range(args.trials)]
-        sub_out = out / name
-        label = "ORACLE ablation" if perception.oracle else "LUS-Net"
-        write_subject_figures(trials, sub_out, f"{name}: {args.trials} trials ({label})")
-        write_image_strip(trials[0], sub_out)
-        rows = trials_to_rows(trials)
-        (sub_out / "trials.json").write_text(json.dumps(rows, indent=2))
-        all_rows += rows
-        table_rows.append(summarise_subject(trials))
-    bar.close()
-    wall = time.perf_counter() - t0
-    import csv
-
-    with (out / "trials.csv").open("w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(all_rows[0]))
-        w.writeheader()
-        w.writerows(all_rows)
-    (out / "trials.json").write_text(json.dumps(all_rows, indent=2))
-    text = write_table2(table_rows, {n: subjects[n].bmi for n in names}, out)
-    sim_s = len(names) * args.trials * cfg.duration_s
-    meta = {"wall_s": wall, "simulated_s": sim_s, "workers": workers, "real_time_factor": sim_s / wall, "perception": perception.name, "config": vars(cfg) if hasattr(cfg, "__dict__") else str(cfg)}
-    (out / "run.json").write_text(json.dumps(meta, indent=2, default=str))
-    print(f"Table II ({'ORACLE ablation' if perception.oracle else 'LUS-Net in the loop'}; pose errors vs the breathing-compensated SIP unless noted)")
+    result = run_experiment(subjects, cfg, args.trials, args.seed, args.workers, out / "recordings" if args.record else None)
+    text = write_experiment(result, out)
+    print(f"Table II ({_perception_label(cfg.perception)}; pose errors vs the breathing-compensated SIP unless noted)")
     print(text)
-    print(
-        f"wall time {wall:.1f} s for {sim_s:.0f} s of navigation ({sim_s / wall:.2f}x real time, {workers} workers); "
-        f"results in {out}"
-    )
+    sim_s = result.simulated_s
+    print(f"wall time {result.wall_s:.1f} s for {sim_s:.0f} s of navigation ({sim_s / result.wall_s:.2f}x real time, "
+          f"{result.workers} workers); results in {out}")
     return 0
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
+    from .eval.replay import replay
     from .lusnet.infer import Segmenter
     from .record import RecordingError
-    from .record.replay import replay
 
     out = args.out or args.file.with_suffix("").parent / (args.file.stem + "_replay")
     try:
@@ -355,12 +254,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 # --- safety ------------------------------------------------------------------------------
 def cmd_faults(args: argparse.Namespace) -> int:
-    import csv
-    import time
-
-    from tqdm import tqdm
-
-    from .safety.campaign import EpisodeConfig, run_campaign, summarise_campaign
+    from .eval.faults import EpisodeConfig, run_campaign
+    from .eval.report import write_campaign
 
     if args.episodes < 1:
         raise CliError(f"--episodes={args.episodes} must be >= 1")
@@ -369,46 +264,11 @@ def cmd_faults(args: argparse.Namespace) -> int:
     if not (args.duration > 0):
         raise CliError(f"--duration={args.duration} must be > 0 s")
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    rows = []
-    workers = min(args.workers, args.episodes)
-    cfg = EpisodeConfig(duration_s=args.duration)
-    with tqdm(total=args.episodes, desc=f"episodes ({workers} workers)", unit="ep") as bar:
-        for row in run_campaign(args.episodes, args.seed, args.perception, workers, cfg,
-                                record_dir=out / "recordings" if args.record else None):
-            rows.append(row)
-            bar.set_postfix(aborts=sum(r["aborted"] for r in rows), breaches=sum(r["breaches"] for r in rows))
-            bar.update()
-    rows.sort(key=lambda r: r["episode"])
-    wall = time.perf_counter() - t0
-    summary = summarise_campaign(rows)
-    summary.update(seed=args.seed, perception=args.perception, duration_s=args.duration, wall_s=wall, workers=workers)
-    (out / "episodes.json").write_text(json.dumps(rows, indent=1, default=str))
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    keys = ["episode", "subject", "offset_mm", "fault_kinds", "state", "ended", "holds", "recoveries", "aborted",
-            "breaches", "invalid_commands", "max_true_force_n", "final_trans_mm", "final_rot_deg", "success"]
-    with (out / "episodes.csv").open("w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=keys, extrasaction="ignore")
-        w.writeheader()
-        w.writerows(rows)
-    tot = summary["total"]
-    lines = [f"fault campaign: {tot['episodes']} episodes, seed {args.seed}, {args.duration} s each, perception {args.perception}"]
-    width = max(len(k) for k in tot)
-    lines += [f"  {k.replace('_', ' '):<{width}}  {v}" for k, v in tot.items()]
-    lines.append("")
-    head = f"  {'fault kind':<14} {'episodes':>8} {'holds':>6} {'aborts':>6} {'recoveries':>10} {'successes':>9} {'breaches':>8} {'invalid':>7}"
-    lines.append(head)
-    for kind, c in summary["per_kind"].items():
-        lines.append(
-            f"  {kind:<14} {c['episodes']:>8} {c['holds']:>6} {c['aborts']:>6} {c['recoveries']:>10} {c['successes']:>9} "
-            f"{c['breaches']:>8} {c['invalid']:>7}"
-        )
-    text = "\n".join(lines)
-    (out / "summary.txt").write_text(text + "\n")
-    print(text)
-    print(f"wall time {wall:.1f} s ({workers} workers); results in {out}")
-    return 0 if tot["limit_breaches"] == 0 and tot["commands_from_invalid_data"] == 0 else 1
+    result = run_campaign(args.episodes, args.seed, args.perception, args.workers, EpisodeConfig(duration_s=args.duration),
+                          record_dir=out / "recordings" if args.record else None)
+    print(write_campaign(result, out))
+    print(f"wall time {result.wall_s:.1f} s ({result.workers} workers); results in {out}")
+    return 0 if result.clean else 1
 
 
 # --- bench -------------------------------------------------------------------------------
@@ -451,7 +311,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sweep-mm", type=float, default=40.0, help="sweep length along the cranio-caudal axis")
     p.add_argument("--frames", type=int, default=30, help="number of frames")
     p.add_argument("--fps", type=float, default=30.0, help="frame rate (sets breathing phase)")
-    p.add_argument("--force", type=float, default=3.5, help="contact force [N]")
+    p.add_argument("--force", type=float, default=DESIRED_FORCE_N, help=f"contact force [N] (default: {DESIRED_FORCE_N})")
     p.set_defaults(func=cmd_sim_render)
     p = sim.add_parser("compare-real", help="figure: simulated frames beside real SIP frames (credited)")
     p.add_argument("--data", default="../shared/data/lus-real-cc-by", help="folder of the real CC BY clips")
@@ -517,17 +377,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_figure_real)
 
     def nav_args(p: argparse.ArgumentParser) -> None:
-        p.add_argument("--duration", type=float, default=5.0, help="navigation time [s]")
+        p.add_argument("--duration", type=float, default=NAVIGATION_S, help=f"navigation time [s] (default: {NAVIGATION_S})")
         p.add_argument("--perception", choices=("lusnet", "oracle"), default="lusnet",
                        help="lusnet (default) or oracle: ground-truth masks, an ablation")
         p.add_argument("--offset-sign", type=float, default=1.0, help="direction of the offset along probe x")
-        p.add_argument("--tie-mm", type=float, default=3.0,
+        p.add_argument("--tie-mm", type=float, default=TIE_MM,
                        help="Eq. 5 near-ties within this cost [mm] go to the most rigid pairing (0: Eq. 5 as printed)")
 
     p = sub.add_parser("demo", help="one simulated SIP navigation with a report (the main job)")
     _add_subject_args(p)
     p.set_defaults(subject="human4")
-    p.add_argument("--offset-mm", type=float, default=17.5)
+    p.add_argument("--offset-mm", type=float, default=None, help="deviation (default: --offset-frac x d_rib of --subject)")
+    p.add_argument("--offset-frac", type=float, default=OFFSET_FRAC,
+                   help=f"deviation as a fraction of the subject's rib spacing (default: {OFFSET_FRAC}, the paper's d_rib/2)")
     p.add_argument("--out", default="results/demo")
     p.add_argument("--no-record", action="store_true", help="do not record the session to OUT/session.mcap")
     nav_args(p)
@@ -542,10 +404,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("experiment", help="the paper's protocol: 5 trials per subject, Table II")
     p.add_argument("--subjects", type=Path, default=None, help="TOML file of subjects (default: packaged)")
     p.add_argument("--only", default=None, help="comma-separated subset (default: all but train*)")
-    p.add_argument("--trials", type=int, default=5)
+    p.add_argument("--trials", type=int, default=TRIALS_PER_SUBJECT)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--offset-mm", type=float, default=None, help="deviation (default: --offset-frac x d_rib per subject)")
-    p.add_argument("--offset-frac", type=float, default=0.5, help="deviation as a fraction of the rib spacing (paper: 0.5)")
+    p.add_argument("--offset-frac", type=float, default=OFFSET_FRAC,
+                   help=f"deviation as a fraction of the rib spacing (default: {OFFSET_FRAC}, the paper's d_rib/2)")
     p.add_argument("--out", default="results/experiment")
     p.add_argument(
         "--workers", type=int, default=os.cpu_count() or 1, help="trials run in this many processes (default: one per core)"
@@ -557,7 +420,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("faults", help="fault campaign: supervised navigations with random faults, audited")
     p.add_argument("--episodes", type=int, default=200)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--duration", type=float, default=5.0, help="navigation time per episode [s]")
+    p.add_argument("--duration", type=float, default=NAVIGATION_S, help="navigation time per episode [s]")
     p.add_argument("--perception", choices=("lusnet", "oracle"), default="lusnet",
                    help="lusnet (default) or oracle: ground-truth masks, an ablation")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="episodes run in this many processes")

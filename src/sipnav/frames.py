@@ -29,10 +29,8 @@ every function that takes one says in which frame and about which point.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
-from scipy.spatial.transform import Rotation
+import pinocchio as pin
 
 __all__ = [
     "make_T",
@@ -40,15 +38,16 @@ __all__ = [
     "rot_x",
     "rot_y",
     "rot_z",
-    "skew",
-    "adjoint",
     "pose_error",
     "pose_distance",
 ]
 
+# Rigid-body algebra is pinocchio's (``pin.SE3``, ``pin.log3``, ``pin.skew``, ``SE3.action`` for the
+# twist adjoint); these helpers only keep the library's 4x4-array convention at the call sites.
+
 
 def make_T(R: np.ndarray | None = None, p: np.ndarray | None = None) -> np.ndarray:
-    """Homogeneous transform from a rotation ``R: (3, 3)`` and translation ``p: (3,)`` [m]."""
+    """Homogeneous transform ``(4, 4)`` from a rotation ``R: (3, 3)`` and translation ``p: (3,)`` [m]."""
     T = np.eye(4)
     if R is not None:
         T[:3, :3] = R
@@ -58,65 +57,37 @@ def make_T(R: np.ndarray | None = None, p: np.ndarray | None = None) -> np.ndarr
 
 
 def inv_T(T: np.ndarray) -> np.ndarray:
-    """Inverse of a homogeneous transform ``T: (4, 4)``."""
-    R = T[:3, :3]
-    out = np.eye(4)
-    out[:3, :3] = R.T
-    out[:3, 3] = -R.T @ T[:3, 3]
-    return out
+    """Inverse ``(4, 4)`` of a homogeneous transform ``T: (4, 4)`` (``pin.SE3.inverse``)."""
+    return pin.SE3(np.asarray(T, dtype=float)).inverse().homogeneous
 
 
 def rot_x(angle: float) -> np.ndarray:
     """Rotation matrix ``(3, 3)`` about x by ``angle`` [rad]."""
-    return Rotation.from_rotvec([angle, 0.0, 0.0]).as_matrix()
+    return pin.utils.rotate("x", float(angle))
 
 
 def rot_y(angle: float) -> np.ndarray:
     """Rotation matrix ``(3, 3)`` about y by ``angle`` [rad]."""
-    return Rotation.from_rotvec([0.0, angle, 0.0]).as_matrix()
+    return pin.utils.rotate("y", float(angle))
 
 
 def rot_z(angle: float) -> np.ndarray:
     """Rotation matrix ``(3, 3)`` about z by ``angle`` [rad]."""
-    return Rotation.from_rotvec([0.0, 0.0, angle]).as_matrix()
-
-
-def skew(p: np.ndarray) -> np.ndarray:
-    """Skew-symmetric matrix ``[p]`` with ``[p] @ q == cross(p, q)``."""
-    x, y, z = p
-    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
-
-
-def adjoint(T_a_b: np.ndarray) -> np.ndarray:
-    """Twist adjoint ``(6, 6)`` mapping a body twist of ``b`` to frame ``a``.
-
-    For a twist ``[v; w]`` of frame ``b`` expressed in ``b`` (velocity of the
-    origin of ``b``), ``adjoint(T_a_b) @ twist`` is the same motion expressed
-    in ``a`` with the velocity of the point at ``a``'s origin (spatial twist).
-    """
-    R = T_a_b[:3, :3]
-    p = T_a_b[:3, 3]
-    Ad = np.zeros((6, 6))
-    Ad[:3, :3] = R
-    Ad[:3, 3:] = skew(p) @ R
-    Ad[3:, 3:] = R
-    return Ad
+    return pin.utils.rotate("z", float(angle))
 
 
 def pose_distance(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
     """Translation [m] and rotation angle [rad] between two poses ``(4, 4)``."""
     dp = float(np.linalg.norm(T_b[:3, 3] - T_a[:3, 3]))
-    cos = 0.5 * (float(np.trace(T_b[:3, :3] @ T_a[:3, :3].T)) - 1.0)
-    return dp, math.acos(min(1.0, max(-1.0, cos)))
+    return dp, float(np.linalg.norm(pin.log3(T_b[:3, :3] @ T_a[:3, :3].T)))
 
 
 def pose_error(T_ref: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Translation [m] and rotation-vector [rad] error of ``T`` from ``T_ref``.
 
     Both are expressed in the frame the poses are given in (e.g. base):
-    ``dp = p - p_ref`` and ``dr`` the rotation vector of ``R @ R_ref.T``.
+    ``dp = p - p_ref`` and ``dr = log3(R @ R_ref.T)``, the rotation vector.
     Returns ``(dp: (3,), dr: (3,))``.
     """
     dp = T[:3, 3] - T_ref[:3, 3]
-    dr = Rotation.from_matrix(T[:3, :3] @ T_ref[:3, :3].T).as_rotvec()
-    return dp, dr
+    return dp, pin.log3(T[:3, :3] @ T_ref[:3, :3].T)

@@ -19,19 +19,27 @@ chest the first includes the chest's rise.
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from ..frames import make_T
-from ..nav.perception import LUSNetPerception, OraclePerception
-from ..nav.session import ClosedLoop
-from ..perception.afm import AnatomicalFeatureMap
-from ..robot import PandaKinematics, SimulatedRobot
-from ..servo import IBVS, ForceRegulation, NormalPositioning, ServoController
-from ..sim import Subject, UltrasoundWorld, get_subject
+from ..defaults import DESIRED_FORCE_N, NAVIGATION_S, OFFSET_FRAC, TARGETS, TEMPLATE_SPACE, TIE_MM, Targets
+from ..nav import (
+    ControlSpec,
+    NavigationSpec,
+    PerceptionSpec,
+    Resources,
+    StartPose,
+    TimingSpec,
+    WorldSpec,
+    build_navigation,
+    make_resources,
+)
+from ..servo import ForceGains, SupervisorLimits
+from ..sim import Subject, UltrasoundWorld
 from .metrics import (
     mutual_information,
     ncc,
@@ -43,59 +51,87 @@ from .metrics import (
 
 __all__ = [
     "ExperimentConfig",
-    "TARGETS",
+    "ExperimentResult",
     "TrialResult",
-    "make_perception",
-    "make_template",
+    "run_experiment",
     "run_trial",
     "run_trials",
     "summarise_subject",
 ]
 
-#: Issue targets for the humans (translation mm, rotation deg, convergence s, RMS force N).
-TARGETS = {"trans_mm": 2.0, "rot_deg": 2.0, "converge_s": 4.0, "rms_force_n": 0.5}
-
 
 @dataclass(frozen=True)
 class ExperimentConfig:
-    """Protocol parameters.
+    """Protocol parameters (defaults: the paper's, from :mod:`sipnav.defaults`).
 
     Attributes
     ----------
     duration_s: navigation time per trial (the paper's 5 s).
-    force_n: desired contact force.
-    offset_sign: direction of the d_rib/2 deviation along probe x.
+    force_n: desired contact force: the force loop's set-point and the force at the reference pose.
+    offset_sign: direction of the deviation along probe x (+1 or -1).
     offset_mm: deviation; None = ``offset_frac * d_rib`` of each subject.
     offset_frac: deviation as a fraction of the rib spacing (the paper: 1/2).
     template_space: intercostal space of the phantom template (0 = the SIP's own).
     perception: ``"lusnet"`` (default) or ``"oracle"`` (ablation with ground-truth masks).
     mi_bins: histogram bins of the mutual information.
-    supervised: run under the safety supervisor (:class:`sipnav.safety.Supervisor`, default).
+    supervised: run under the safety supervisor (:class:`sipnav.servo.Supervisor`, default).
     tie_mm: near-tie width of the instance matching (0: Eq. 5's first optimum).
+    targets: what counts as reaching the SIP.
     """
 
-    duration_s: float = 5.0
-    force_n: float = 3.5
+    duration_s: float = NAVIGATION_S
+    force_n: float = DESIRED_FORCE_N
     offset_sign: float = 1.0
     offset_mm: float | None = None
-    offset_frac: float = 0.5
-    template_space: int = 1
+    offset_frac: float = OFFSET_FRAC
+    template_space: int = TEMPLATE_SPACE
     perception: str = "lusnet"
     mi_bins: int = 32
     supervised: bool = True
-    tie_mm: float = 3.0
+    tie_mm: float = TIE_MM
+    targets: Targets = TARGETS
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.duration_s) and self.duration_s > 0):
             raise ValueError(f"ExperimentConfig: duration_s={self.duration_s!r} must be > 0")
-        if self.perception not in ("lusnet", "oracle"):
-            raise ValueError(f"ExperimentConfig: perception={self.perception!r}, expected 'lusnet' or 'oracle'")
         if not 0.0 <= self.offset_frac <= 1.0:
             raise ValueError(f"ExperimentConfig: offset_frac={self.offset_frac!r} must lie in [0, 1]")
-        if not (math.isfinite(self.tie_mm) and self.tie_mm >= 0):
-            raise ValueError(f"ExperimentConfig: tie_mm={self.tie_mm!r} must be >= 0")
+        if self.offset_mm is not None and not math.isfinite(self.offset_mm):
+            raise ValueError(f"ExperimentConfig: offset_mm={self.offset_mm!r} must be finite or None")
         if self.offset_sign not in (-1.0, 1.0):
             raise ValueError(f"ExperimentConfig: offset_sign={self.offset_sign!r} must be +1 or -1")
+        if isinstance(self.mi_bins, bool) or not isinstance(self.mi_bins, int) or self.mi_bins < 2:
+            raise ValueError(f"ExperimentConfig: mi_bins={self.mi_bins!r} must be an integer >= 2")
+        self.perception_spec()  # checks perception, tie_mm, template_space
+        ForceGains(target_n=self.force_n)  # checks force_n
+
+    def perception_spec(self, threads: int = 2) -> PerceptionSpec:
+        """The perception and template of every trial."""
+        return PerceptionSpec(self.perception, self.tie_mm, self.template_space, threads=threads)
+
+    def offset_for(self, subject: Subject) -> float:
+        """The start deviation along probe x for ``subject`` [mm] (signed)."""
+        mm = self.offset_mm if self.offset_mm is not None else self.offset_frac * subject.rib_spacing_mm
+        return float(mm * self.offset_sign)
+
+    def navigation_spec(self, subject: Subject, trial: int, seed: int) -> NavigationSpec:
+        """Trial ``trial`` on ``subject``: same tissue (``seed``), its own breathing phase and noise."""
+        rng = np.random.default_rng([seed, trial, 0x7A1])
+        world = WorldSpec(subject, seed=seed, breathing_phase_rad=float(rng.uniform(0, 2 * math.pi)),
+                          noise_seed=int(rng.integers(2**31)))
+        return NavigationSpec(
+            world=world,
+            start=StartPose(offset_x_mm=self.offset_for(subject)),
+            perception=self.perception_spec(),
+            control=ControlSpec(force=ForceGains(target_n=self.force_n)),
+            supervisor=SupervisorLimits() if self.supervised else None,
+            timing=TimingSpec(record_every_steps=33),
+            keep_frames=True,
+        )
+
+    def resources(self, threads: int = 2, perception=None) -> Resources:
+        """Perception, template and kinematics shared by the trials."""
+        return make_resources(self.perception_spec(threads), self.force_n, perception=perception)
 
 
 @dataclass
@@ -124,35 +160,6 @@ class TrialResult:
     template_image: np.ndarray | None = field(default=None, repr=False)
 
 
-def make_perception(kind: str, segmenter=None, threads: int = 2):
-    """The perception of a run: LUS-Net (default, ``threads`` CPU threads) or the oracle ablation."""
-    if kind == "oracle":
-        return OraclePerception()
-    if segmenter is None:
-        from ..lusnet.infer import Segmenter
-
-        segmenter = Segmenter(threads=threads)
-    return LUSNetPerception(segmenter)
-
-
-def make_template(
-    perception, template_space: int = 1, seed: int = 0, tie_mm: float = 3.0
-) -> tuple[AnatomicalFeatureMap, np.ndarray]:
-    """Template feature map from the phantom's SIP at intercostal space ``template_space``.
-
-    ``tie_mm``: Eq. 5 near-ties within this cost go to the most rigid pairing
-    (:func:`sipnav.perception.match_instances`); 0 is Eq. 5 as printed.
-    """
-    phantom = UltrasoundWorld(get_subject("phantom"), seed=seed)
-    u = template_space * phantom.subject.rib_spacing_mm
-    T = phantom.surface_pose(u, 0.0, phantom.indentation_for_force(3.5, u))
-    frame = phantom.render(T)
-    result = perception(frame)
-    if not any(len(v) for v in result.centroids.values()):
-        raise RuntimeError("template: the perception found no anatomy in the phantom's SIP image")
-    return AnatomicalFeatureMap(result.centroids, tie_mm=tie_mm), frame.image
-
-
 def _feature_px(world: UltrasoundWorld, feats: dict, idx: int) -> dict[str, np.ndarray]:
     """Image ``(col, row)`` of the query (idx 0) or template (idx 1) point of each class."""
     out = {}
@@ -166,45 +173,27 @@ def run_trial(
     subject: Subject,
     trial: int,
     seed: int,
-    template: AnatomicalFeatureMap,
-    perception,
+    resources: Resources,
     config: ExperimentConfig | None = None,
-    kinematics: PandaKinematics | None = None,
     keep_frames: bool = True,
-    template_image: np.ndarray | None = None,
     observers: list | None = None,
     record_path: str | Path | None = None,
 ) -> TrialResult:
-    """One navigation: deviation of d_rib/2 from the SIP, then ``duration_s`` of servoing.
+    """One navigation: the deviation from the SIP, then ``duration_s`` of servoing, and its metrics.
 
+    ``resources``: perception, template and kinematics (:meth:`ExperimentConfig.resources`).
     ``observers`` see every step and frame; ``record_path`` records the trial to an MCAP file.
+    ``keep_frames``: keep the frames and masks in the result (the image strip).
     """
     cfg = config or ExperimentConfig()
-    rng = np.random.default_rng([seed, trial, 0x7A1])
-    world = UltrasoundWorld(
-        subject, seed=seed, breathing_phase=float(rng.uniform(0, 2 * math.pi)), noise_seed=int(rng.integers(2**31))
-    )
-    kin = kinematics or PandaKinematics()
-    T_ref = world.sip_pose(cfg.force_n, t=0.0)
-    ref_frame = world.render(T_ref, 0.0)
-    ref_result = perception(ref_frame)
-    ref_feats = template.features(ref_result.centroids)
-    offset = (cfg.offset_mm if cfg.offset_mm is not None else cfg.offset_frac * subject.rib_spacing_mm) * cfg.offset_sign
-    T_start = T_ref @ make_T(p=np.array([offset / 1000.0, 0.0, 0.0]))
-    robot = SimulatedRobot(kin, kin.inverse_kinematics(T_start))
-    ctl = ServoController(kin, NormalPositioning(), ForceRegulation(), IBVS())
-    if cfg.supervised:
-        from ..safety import Supervisor
-
-        ctl = Supervisor(ctl)
-    from ..record import recording
-
-    meta = {"subject": subject.name, "trial": trial, "seed": seed, "offset_mm": offset, "perception": perception.name,
-            "duration_s": cfg.duration_s}
-    with recording(record_path, meta) as recorder:
-        loop = ClosedLoop(world, kin, robot, ctl, features=perception, template=template, keep_frames=True, record_every=33,
-                          observers=[*(observers or []), *recorder])
-        trace = loop.run(cfg.duration_s)
+    spec = cfg.navigation_spec(subject, trial, seed)
+    nav = build_navigation(spec, resources, observers)
+    world, perception, template = nav.world, resources.perception, resources.template
+    ref_frame = world.render(nav.T_ref, 0.0)
+    ref_feats = template.features(perception(ref_frame).centroids)
+    meta = {"subject": subject.name, "trial": trial, "seed": seed, "offset_mm": spec.start.offset_x_mm,
+            "perception": perception.name, "duration_s": cfg.duration_s}
+    trace = nav.run(cfg.duration_s, record_path, meta)
 
     fan = world.bmode.converter.fan_mask
     images = [f.image for f in trace.frames]
@@ -219,7 +208,7 @@ def run_trial(
         nssd=nssd_series(images, ref, fan),
         mi=np.array([mutual_information(im, ref, cfg.mi_bins, fan) for im in images]),
         pose_t=np.asarray(trace.t),
-        pose_static=[pose_error_mm_deg(T_ref, T) for T in trace.T_base_probe],
+        pose_static=[pose_error_mm_deg(nav.T_ref, T) for T in trace.T_base_probe],
         pose_breathing=[pose_error_mm_deg(world.sip_pose(cfg.force_n, t=t), T) for t, T in zip(trace.t, trace.T_base_probe)],
         force_t=np.asarray(trace.t),
         force_n=np.asarray(trace.force_n),
@@ -228,7 +217,7 @@ def run_trial(
         frames=images if keep_frames else [],
         masks=[(p.pl_mask, p.rs_mask) for p in trace.perception] if keep_frames else [],
         reference_image=ref,
-        template_image=template_image,
+        template_image=resources.template_image,
     )
     ref_px = _feature_px(world, ref_feats, 0)
     for name in ("pl", "rs"):
@@ -244,35 +233,33 @@ def run_trial(
         result.pixel_distance_template[name] = np.array(d_t)
         result.pixel_distance_reference[name] = np.array(d_r)
     result.summary = _trial_summary(result, cfg, trace.stops, subject.rib_spacing_mm)
-    result.summary["ended"] = getattr(ctl, "ended", "unsupervised")
-    result.summary["transitions"] = [f"{x.t:.3f} s {x.target.value}: {x.reason}" for x in getattr(ctl, "transitions", [])]
+    sup = nav.supervisor
+    result.summary["ended"] = sup.ended if sup is not None else "unsupervised"
+    result.summary["transitions"] = [f"{x.t:.3f} s {x.target.value}: {x.reason}" for x in (sup.transitions if sup else [])]
     return result
 
 
 # --- parallel trials ----------------------------------------------------------------------
 def _worker_trial(subject: Subject, trial: int, seed: int, cfg: ExperimentConfig, keep_frames: bool, record) -> TrialResult:
-    from ..parallel import worker
+    from .parallel import worker
 
-    w = worker()
-    return run_trial(subject, trial, seed, w["template"], w["perception"], cfg, w["kin"], keep_frames, w["image"],
-                     record_path=record)
+    return run_trial(subject, trial, seed, worker(), cfg, keep_frames, record_path=record)
 
 
 def run_trials(
     jobs: list[tuple[Subject, int]],
     seed: int,
-    template: AnatomicalFeatureMap,
-    template_image: np.ndarray | None,
+    resources: Resources,
     config: ExperimentConfig | None = None,
     workers: int = 1,
-    perception=None,
     keep_frames_of_first: bool = True,
     record_dir: str | Path | None = None,
 ) -> Iterator[TrialResult]:
     """Run ``(subject, trial)`` jobs, yielding results as they finish (in any order).
 
     With ``workers > 1`` the trials run in that many processes
-    (:func:`sipnav.parallel.run_parallel`); every trial is seeded by
+    (:func:`sipnav.eval.parallel.run_parallel`), each with its own one-thread
+    perception and the template of ``resources``; every trial is seeded by
     ``(seed, trial)`` alone, so the results do not depend on ``workers``.
     Frames are kept only for trial 0 of each subject (the image strip) when
     ``keep_frames_of_first``. With ``record_dir`` every trial is recorded to
@@ -283,24 +270,66 @@ def run_trials(
         return None if record_dir is None else Path(record_dir) / f"{subject.name}_trial{k}.mcap"
 
     cfg = config or ExperimentConfig()
-    if not isinstance(workers, int) or workers < 1:
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ValueError(f"run_trials: workers={workers!r} must be an integer >= 1")
     if workers == 1:
-        perception = perception or make_perception(cfg.perception)
-        kin = PandaKinematics()
         for subject, k in jobs:
-            yield run_trial(subject, k, seed, template, perception, cfg, kin, keep_frames_of_first and k == 0, template_image,
-                            record_path=rec(subject, k))
+            yield run_trial(subject, k, seed, resources, cfg, keep_frames_of_first and k == 0, record_path=rec(subject, k))
         return
-    from ..parallel import run_parallel
+    from .parallel import run_parallel
 
     args = [(s, k, seed, cfg, keep_frames_of_first and k == 0, rec(s, k)) for s, k in jobs]
-    yield from run_parallel(_worker_trial, args, workers, cfg.perception, {"template": template, "image": template_image})
+    yield from run_parallel(_worker_trial, args, workers, cfg.perception, resources)
 
 
-def _converge_time(t: np.ndarray, trans: np.ndarray, rot: np.ndarray) -> float:
+@dataclass
+class ExperimentResult:
+    """The protocol's outcome: trials per subject, Table II rows, timing."""
+
+    config: ExperimentConfig
+    trials: dict[str, list[TrialResult]]
+    table: list[dict]
+    bmi: dict[str, float]
+    wall_s: float
+    workers: int
+    perception: str
+
+    @property
+    def simulated_s(self) -> float:
+        return sum(len(v) for v in self.trials.values()) * self.config.duration_s
+
+
+def run_experiment(
+    subjects: list[Subject], config: ExperimentConfig | None = None, trials: int = 5, seed: int = 0, workers: int = 1,
+    record_dir: str | Path | None = None, progress: bool = True,
+) -> ExperimentResult:
+    """The paper's protocol: ``trials`` navigations on each subject, summarised as Table II rows."""
+    from tqdm import tqdm
+
+    cfg = config or ExperimentConfig()
+    if isinstance(trials, bool) or not isinstance(trials, int) or trials < 1:
+        raise ValueError(f"run_experiment: trials={trials!r} must be an integer >= 1")
+    if not subjects:
+        raise ValueError("run_experiment: subjects is empty, expected at least one subject")
+    t0 = time.perf_counter()
+    resources = cfg.resources()
+    jobs = [(s, k) for s in subjects for k in range(trials)]
+    workers = min(workers, len(jobs))
+    by_subject: dict[str, dict[int, TrialResult]] = {s.name: {} for s in subjects}
+    with tqdm(total=len(jobs), desc=f"trials ({workers} worker{'s' if workers > 1 else ''})", unit="trial",
+              disable=not progress) as bar:
+        for r in run_trials(jobs, seed, resources, cfg, workers, record_dir=record_dir):
+            by_subject[r.subject][r.trial] = r
+            bar.set_postfix(subject=r.subject, trans_mm=f"{r.summary['final_trans_mm_breathing']:.2f}")
+            bar.update()
+    ordered = {name: [d[k] for k in range(trials)] for name, d in by_subject.items()}
+    return ExperimentResult(cfg, ordered, [summarise_subject(v) for v in ordered.values()], {s.name: s.bmi for s in subjects},
+                            time.perf_counter() - t0, workers, resources.perception.name)
+
+
+def _converge_time(t: np.ndarray, trans: np.ndarray, rot: np.ndarray, targets: Targets) -> float:
     """First time after which the error stays within the targets (inf if never)."""
-    ok = (trans < TARGETS["trans_mm"]) & (rot < TARGETS["rot_deg"])
+    ok = (trans < targets.trans_mm) & (rot < targets.rot_deg)
     if not ok[-1]:
         return math.inf
     bad = np.nonzero(~ok)[0]
@@ -333,10 +362,10 @@ def _trial_summary(r: TrialResult, cfg: ExperimentConfig, stops: list, rib_spaci
         rot = np.array([p["rot_deg"] for p in series])
         out[f"final_trans_mm_{key}"] = float(trans[-1])
         out[f"final_rot_deg_{key}"] = float(rot[-1])
-        out[f"converge_s_{key}"] = _converge_time(r.pose_t, trans, rot)
+        out[f"converge_s_{key}"] = _converge_time(r.pose_t, trans, rot, cfg.targets)
         for axis in ("tx_mm", "ty_mm", "tz_mm", "rx_deg", "ry_deg", "rz_deg"):
             out[f"final_{axis}_{key}"] = float(series[-1][axis])
-    out["success"] = bool(out["final_trans_mm_breathing"] < TARGETS["trans_mm"] and out["final_rot_deg_breathing"] < TARGETS["rot_deg"])
+    out["success"] = cfg.targets.reached(out["final_trans_mm_breathing"], out["final_rot_deg_breathing"])
     # The SIP repeats every rib space: a probe one space away found *a* SIP, not the reference one.
     tx = out["final_tx_mm_breathing"]
     if out["success"]:

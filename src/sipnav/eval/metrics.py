@@ -11,7 +11,8 @@ image, over the pixels of both fans (``mask``):
 * MI: mutual information [nats] of the joint grey-level histogram with
   ``bins`` bins per axis.
 
-Pose error, pixel distance of paired anatomies and RMS force error complete the set.
+Pose error, pixel distance of paired anatomies and RMS force error complete the set;
+the segmentation Dice is :func:`sipnav.lusnet.metrics.dice`, re-exported here.
 """
 
 from __future__ import annotations
@@ -19,8 +20,9 @@ from __future__ import annotations
 import numpy as np
 
 from ..frames import pose_error
+from ..lusnet.metrics import dice
 
-__all__ = ["ncc", "ssd", "nssd", "nssd_series", "mutual_information", "pose_error_mm_deg", "pixel_distance", "rms_force_error"]
+__all__ = ["dice", "ncc", "ssd", "nssd", "nssd_series", "mutual_information", "pose_error_mm_deg", "pixel_distance", "rms_force_error"]
 
 
 def _pair(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
@@ -98,8 +100,8 @@ def pixel_distance(p: np.ndarray, q: np.ndarray) -> float:
 
 
 def rms_force_error(force_n: np.ndarray, target_n: float) -> float:
-    """Root-mean-square of ``target - measured`` [N]."""
+    """Root-mean-square of ``target - measured`` [N] over the samples ``force_n: (N,)``."""
     f = np.asarray(force_n, dtype=float)
     if f.size == 0:
-        raise ValueError("rms_force_error needs at least one force sample")
+        raise ValueError("rms_force_error: force_n is empty, expected at least one force sample")
     return float(np.sqrt(np.mean((target_n - f) ** 2)))

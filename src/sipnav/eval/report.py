@@ -9,9 +9,19 @@ from pathlib import Path
 
 import numpy as np
 
-from .experiment import TrialResult
+from ..defaults import DESIRED_FORCE_N
+from .experiment import ExperimentResult, TrialResult
 
-__all__ = ["write_trial_report", "write_subject_figures", "write_table2", "trials_to_rows", "TABLE2_COLUMNS"]
+__all__ = [
+    "TABLE2_COLUMNS",
+    "format_campaign",
+    "trials_to_rows",
+    "write_campaign",
+    "write_experiment",
+    "write_subject_figures",
+    "write_table2",
+    "write_trial_report",
+]
 
 
 def _plt():
@@ -63,7 +73,7 @@ def write_subject_figures(trials: list[TrialResult], out: Path, title: str, pose
     ax.legend()
     ax = axes[1, 1]
     _band(ax, trials[0].force_t, [r.force_n for r in trials], "measured force")
-    ax.axhline(3.5, color="k", ls="--", lw=0.8, label="target 3.5 N")
+    ax.axhline(DESIRED_FORCE_N, color="k", ls="--", lw=0.8, label=f"target {DESIRED_FORCE_N} N")
     ax.set(title="contact force", xlabel="time [s]", ylabel="N")
     ax.legend()
     ax = axes[1, 2]
@@ -173,4 +183,71 @@ def write_table2(rows: list[dict], bmis: dict[str, float], out: Path) -> str:
     fmt = "  ".join(f"{{:<{w}}}" for w in widths)
     text = "\n".join([fmt.format(*header), fmt.format(*["-" * w for w in widths])] + [fmt.format(*r) for r in lines])
     (out / "table2.txt").write_text(text + "\n")
+    return text
+
+
+def write_experiment(result: ExperimentResult, out: Path) -> str:
+    """The protocol's report folder: per subject figures, image strip and ``trials.json``; overall
+    ``trials.csv``, ``trials.json``, Table II (``table2.csv``, ``table2.txt``) and ``run.json``. Returns Table II's text."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    label = "ORACLE ablation" if result.perception == "oracle" else "LUS-Net"
+    all_rows = []
+    for name, trials in result.trials.items():
+        sub_out = out / name
+        write_subject_figures(trials, sub_out, f"{name}: {len(trials)} trials ({label})")
+        write_image_strip(trials[0], sub_out)
+        rows = trials_to_rows(trials)
+        (sub_out / "trials.json").write_text(json.dumps(rows, indent=2))
+        all_rows += rows
+    with (out / "trials.csv").open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(all_rows[0]))
+        w.writeheader()
+        w.writerows(all_rows)
+    (out / "trials.json").write_text(json.dumps(all_rows, indent=2))
+    text = write_table2(result.table, result.bmi, out)
+    sim_s = result.simulated_s
+    meta = {"wall_s": result.wall_s, "simulated_s": sim_s, "workers": result.workers, "real_time_factor": sim_s / result.wall_s,
+            "perception": result.perception, "config": vars(result.config)}
+    (out / "run.json").write_text(json.dumps(meta, indent=2, default=str))
+    return text
+
+
+def format_campaign(summary: dict, seed: int, duration_s: float, perception: str) -> str:
+    """The campaign's counts, overall and per fault kind, as printed text."""
+    tot = summary["total"]
+    lines = [f"fault campaign: {tot['episodes']} episodes, seed {seed}, {duration_s} s each, perception {perception}"]
+    width = max(len(k) for k in tot)
+    lines += [f"  {k.replace('_', ' '):<{width}}  {v}" for k, v in tot.items()]
+    lines.append("")
+    lines.append(f"  {'fault kind':<14} {'episodes':>8} {'holds':>6} {'aborts':>6} {'recoveries':>10} {'successes':>9} "
+                 f"{'breaches':>8} {'invalid':>7}")
+    for kind, c in summary["per_kind"].items():
+        lines.append(
+            f"  {kind:<14} {c['episodes']:>8} {c['holds']:>6} {c['aborts']:>6} {c['recoveries']:>10} {c['successes']:>9} "
+            f"{c['breaches']:>8} {c['invalid']:>7}"
+        )
+    return "\n".join(lines)
+
+
+#: Columns of ``episodes.csv``.
+EPISODE_COLUMNS = ["episode", "subject", "offset_mm", "fault_kinds", "state", "ended", "holds", "recoveries", "aborted",
+                   "breaches", "invalid_commands", "max_true_force_n", "final_trans_mm", "final_rot_deg", "success"]
+
+
+def write_campaign(result, out: Path) -> str:
+    """``episodes.json``, ``episodes.csv``, ``summary.json`` and ``summary.txt`` of a
+    :class:`~sipnav.eval.faults.CampaignResult`; returns the summary text."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    summary = dict(result.summary, seed=result.seed, perception=result.perception, duration_s=result.duration_s,
+                   wall_s=result.wall_s, workers=result.workers)
+    (out / "episodes.json").write_text(json.dumps(result.rows, indent=1, default=str))
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    with (out / "episodes.csv").open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=EPISODE_COLUMNS, extrasaction="ignore")
+        w.writeheader()
+        w.writerows(result.rows)
+    text = format_campaign(result.summary, result.seed, result.duration_s, result.perception)
+    (out / "summary.txt").write_text(text + "\n")
     return text

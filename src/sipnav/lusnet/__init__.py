@@ -2,7 +2,8 @@
 
 from .data import DatasetError, SegmentationDataset, load_sample, read_manifest
 from .infer import Segmentation, Segmenter, default_onnx_path, default_weights_path, export_onnx, fan_bbox
-from .loss import dice_index, lusnet_loss
+from .loss import lusnet_loss
+from .metrics import dice
 from .model import CLASSES, AttentionUNet2d, LUSNet, LUSNetConfig
 from .weights import WeightsError, load_lusnet, save_lusnet
 
@@ -18,7 +19,7 @@ __all__ = [
     "WeightsError",
     "default_onnx_path",
     "default_weights_path",
-    "dice_index",
+    "dice",
     "export_onnx",
     "fan_bbox",
     "load_lusnet",

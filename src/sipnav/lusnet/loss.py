@@ -1,22 +1,16 @@
-"""The LUS-Net loss (paper Eq. 2-4): weighted BCE plus per-class Dice with +1 smoothing."""
+"""The LUS-Net loss (paper Eq. 2-4): weighted BCE plus per-class Dice with +1 smoothing (MONAI ``DiceLoss``)."""
 
 from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
+from monai.losses import DiceLoss
 
-__all__ = ["lusnet_loss", "dice_index"]
+__all__ = ["lusnet_loss"]
 
-
-def dice_index(prob: torch.Tensor, target: torch.Tensor, smooth: float = 1.0) -> torch.Tensor:
-    """Eq. (4)'s Dice index per sample and class, ``(B, C)``.
-
-    ``(2 * sum(y * y_hat) + 1) / (sum(y^2) + sum(y_hat^2) + 1)`` over the pixels
-    of ``prob, target: (B, C, H, W)``.
-    """
-    dims = (-2, -1)
-    inter = (prob * target).sum(dims)
-    return (2 * inter + smooth) / ((prob * prob).sum(dims) + (target * target).sum(dims) + smooth)
+#: Eq. (4): ``1 - (2 sum(y y_hat) + 1) / (sum(y^2) + sum(y_hat^2) + 1)`` per sample and class, averaged.
+_DICE_LOSS = DiceLoss(include_background=True, sigmoid=True, squared_pred=True, smooth_nr=1.0, smooth_dr=1.0,
+                      reduction="mean")
 
 
 def lusnet_loss(logits: torch.Tensor, target: torch.Tensor, alpha: float = 0.5) -> torch.Tensor:
@@ -33,5 +27,5 @@ def lusnet_loss(logits: torch.Tensor, target: torch.Tensor, alpha: float = 0.5) 
     if logits.shape != target.shape:
         raise ValueError(f"logits {tuple(logits.shape)} and target {tuple(target.shape)} must have the same shape")
     bce = F.binary_cross_entropy_with_logits(logits, target)
-    dice = 1.0 - dice_index(torch.sigmoid(logits), target).mean()
+    dice = _DICE_LOSS(logits, target)
     return alpha * bce + (1 - alpha) * dice

@@ -15,10 +15,11 @@ import torch
 from .augment import USAugment
 from .data import SegmentationDataset, read_manifest
 from .loss import lusnet_loss
+from .metrics import dice
 from .model import CLASSES, LUSNet, LUSNetConfig
 from .weights import save_lusnet
 
-__all__ = ["TrainConfig", "train", "evaluate", "dice_scores"]
+__all__ = ["TrainConfig", "evaluate", "leave_one_subject_out", "train"]
 
 log = logging.getLogger(__name__)
 
@@ -52,14 +53,6 @@ class TrainConfig:
             raise ValueError(f"TrainConfig: lr={self.lr!r} must be > 0")
 
 
-def dice_scores(pred: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """Hard Dice per sample and class ``(B, C)`` of binary ``pred, target (B, C, H, W)``; 1 when both empty."""
-    pred, target = pred.astype(bool), target.astype(bool)
-    inter = (pred & target).sum((-2, -1))
-    total = pred.sum((-2, -1)) + target.sum((-2, -1))
-    return np.where(total == 0, 1.0, 2 * inter / np.maximum(total, 1))
-
-
 @torch.inference_mode()
 def evaluate(model: LUSNet, data_dir: Path, subjects: list[str] | None = None, batch_size: int = 8) -> dict[str, float]:
     """Mean Dice per class (threshold 0.5) of ``model`` on a data set."""
@@ -69,7 +62,7 @@ def evaluate(model: LUSNet, data_dir: Path, subjects: list[str] | None = None, b
     for i in range(0, len(ds), batch_size):
         xs, ys = zip(*(ds[j] for j in range(i, min(i + batch_size, len(ds)))))
         prob = torch.sigmoid(model(torch.stack(xs))).numpy()
-        scores.append(dice_scores(prob > 0.5, torch.stack(ys).numpy() > 0.5))
+        scores.append(dice(prob > 0.5, torch.stack(ys).numpy() > 0.5))
     s = np.concatenate(scores)
     return {f"dice_{c}": float(s[:, k].mean()) for k, c in enumerate(CLASSES)} | {"images": int(len(s))}
 
@@ -147,3 +140,42 @@ def train(
     save_lusnet(model, out_dir / "model.safetensors", extra={"train": {k: summary[k] for k in ("train_subjects", "train_config")}})
     (out_dir / "history.json").write_text(json.dumps(summary, indent=2))
     return summary
+
+
+def leave_one_subject_out(
+    data_dir: Path, subjects: list[str], out_dir: Path, config: TrainConfig | None = None, progress: bool = True
+) -> tuple[list[dict], str]:
+    """Table I: train on all subjects but one, test on that one, for each subject in turn.
+
+    Each fold trains into ``out_dir/fold<k>_<subject>`` (resumable). Writes
+    ``out_dir/table1.csv`` and ``table1.md``; returns ``(rows, table_markdown)``.
+    """
+    import csv
+
+    if len(subjects) < 2:
+        raise ValueError(f"leave_one_subject_out: subjects={subjects!r} needs at least two subjects")
+    from .weights import load_lusnet
+
+    cfg = config or TrainConfig()
+    out_dir = Path(out_dir)
+    rows = []
+    for k, held in enumerate(subjects, start=1):
+        fold = out_dir / f"fold{k}_{held}"
+        train(Path(data_dir), fold, [s for s in subjects if s != held], None, cfg, resume=True, progress=progress)
+        model, _ = load_lusnet(fold / "model.safetensors")
+        res = evaluate(model, Path(data_dir), [held])
+        rows.append({"loo_dataset_id": k, "held_out": held, "pl_dice": round(res["dice_pl"], 3), "rs_dice": round(res["dice_rs"], 3)})
+        log.info("fold %d: held out %s: PL %.3f  RS %.3f", k, held, res["dice_pl"], res["dice_rs"])
+    pl = [r["pl_dice"] for r in rows]
+    rs = [r["rs_dice"] for r in rows]
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with (out_dir / "table1.csv").open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    lines = ["| LOO Dataset ID | held out | PL Dice Score | RS Dice Score |", "|---|---|---|---|"]
+    lines += [f"| {r['loo_dataset_id']} | {r['held_out']} | {r['pl_dice']:.2f} | {r['rs_dice']:.2f} |" for r in rows]
+    lines.append(f"| mean +- std | | {np.mean(pl):.2f} +- {np.std(pl):.2f} | {np.mean(rs):.2f} +- {np.std(rs):.2f} |")
+    table = "\n".join(lines)
+    (out_dir / "table1.md").write_text(table + "\n")
+    return rows, table

@@ -1,10 +1,11 @@
-"""Control laws of the servo loop (paper Eq. 1 and 6-12), each a small object."""
+"""Control laws of the servo loop (paper Eq. 1 and 6-12), each a small object, and the safety supervisor that wraps them."""
 
 from .controller import JointVelocityCommand, ServoController, StopCommand
 from .force import ForceGains, ForceRegulation
 from .fusion import FusionLimits, fuse_twists, joint_velocity, limit_twist, paper_eq11, probe_twist_to_base
 from .ibvs import IBVS, IBVSGains, interaction_matrix_paper, interaction_matrix_point
 from .normal import NormalGains, NormalPositioning
+from .supervisor import State, Supervisor, SupervisorLimits, Transition
 from .types import LawOutput, Stamped, check_fresh
 
 __all__ = [
@@ -18,8 +19,12 @@ __all__ = [
     "NormalGains",
     "NormalPositioning",
     "ServoController",
+    "State",
     "Stamped",
     "StopCommand",
+    "Supervisor",
+    "SupervisorLimits",
+    "Transition",
     "check_fresh",
     "fuse_twists",
     "interaction_matrix_paper",

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..defaults import DESIRED_FORCE_N
 from .types import LawOutput, Stamped, check_fresh
 
 __all__ = ["ForceRegulation", "ForceGains"]
@@ -18,13 +19,13 @@ class ForceGains:
 
     Attributes
     ----------
-    target_n: desired contact force (3.5 N in the paper).
+    target_n: desired contact force (the paper's 3.5 N, :data:`sipnav.defaults.DESIRED_FORCE_N`).
     kp: proportional gain [m/s per N].
     w: smoothing weight in [0, 1] (1 = no smoothing), per 1 kHz step.
     max_age_s: force readings older than this are stale.
     """
 
-    target_n: float = 3.5
+    target_n: float = DESIRED_FORCE_N
     kp: float = 0.02
     w: float = 0.1
     max_age_s: float = 0.005

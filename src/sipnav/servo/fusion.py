@@ -74,13 +74,13 @@ def paper_eq11(T_base_probe: np.ndarray, twist_p: np.ndarray) -> np.ndarray:
     (the adjoint); the printed block ``[p]`` omits ``R``. Neither matches a
     LOCAL_WORLD_ALIGNED Jacobian, whose reference point is the probe origin.
     """
-    from ..frames import skew
+    import pinocchio as pin
 
     R = T_base_probe[:3, :3]
     p = T_base_probe[:3, 3]
     M = np.zeros((6, 6))
     M[:3, :3] = R
-    M[:3, 3:] = skew(p)
+    M[:3, 3:] = pin.skew(p)
     M[3:, 3:] = R
     return M @ twist_p
 

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..defaults import DESIRED_FORCE_N
 from ..end_effector import ASeeLayout
 from ..frames import inv_T, make_T
 from .bmode import BModeSettings, BModeSimulator, PolarScan
@@ -209,7 +210,7 @@ class UltrasoundWorld:
                 hi = mid
         return 0.5 * (lo + hi)
 
-    def sip_pose(self, force_n: float = 3.5, t: float = 0.0) -> np.ndarray:
+    def sip_pose(self, force_n: float = DESIRED_FORCE_N, t: float = 0.0) -> np.ndarray:
         """The standardized imaging plane: centred in the intercostal space at the
         chest origin, normal to the skin, pressed to ``force_n``."""
         return self.surface_pose(0.0, 0.0, self.indentation_for_force(force_n, 0.0, 0.0, t), t)

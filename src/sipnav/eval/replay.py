@@ -1,4 +1,4 @@
-"""Replay a recording: read it back, re-run perception on its images, report."""
+"""Replay a recording: read it back, re-run perception on its images, report (an evaluation of a recorded session)."""
 
 from __future__ import annotations
 
@@ -7,17 +7,15 @@ from pathlib import Path
 
 import numpy as np
 
-from .mcap_io import Recording, read_recording
+from ..defaults import DESIRED_FORCE_N
+from ..record import Recording, read_recording
+from .metrics import dice, rms_force_error
 
 __all__ = ["replay"]
 
 
-def _dice(a: np.ndarray, b: np.ndarray) -> float:
-    s = int(a.sum()) + int(b.sum())
-    return 1.0 if s == 0 else float(2 * np.logical_and(a, b).sum() / s)
-
-
-def replay(path: str | Path, segmenter=None, out: str | Path | None = None, desired_force_n: float = 3.5) -> tuple[dict, Recording]:
+def replay(path: str | Path, segmenter=None, out: str | Path | None = None,
+           desired_force_n: float = DESIRED_FORCE_N) -> tuple[dict, Recording]:
     """Report of a recording; perception (LUS-Net by default) re-run on every recorded frame.
 
     Returns ``(report, recording)``. ``report["complete"]`` is False for a
@@ -36,8 +34,8 @@ def replay(path: str | Path, segmenter=None, out: str | Path | None = None, desi
         s = seg.predict(im, crop_fan=False)
         anatomy += bool(s.pl.any() or s.rs.any())
         if t in pl_rec:
-            dice_pl.append(_dice(s.pl, pl_rec[t] > 0))
-            dice_rs.append(_dice(s.rs, rs_rec[t] > 0))
+            dice_pl.append(dice(s.pl, pl_rec[t] > 0))
+            dice_rs.append(dice(s.rs, rs_rec[t] > 0))
     force = [(t, m["measured_n"]) for t, m in rec.messages.get("/sensors/force", [])]
     f = np.array([v for _, v in force if v is not None], dtype=float)
     logs = [(t, m.message) for t, m in rec.messages.get("/supervisor/log", [])]
@@ -59,7 +57,7 @@ def replay(path: str | Path, segmenter=None, out: str | Path | None = None, desi
         "frames_with_anatomy_rerun": anatomy,
         "rerun_vs_recorded_dice_pl": float(np.mean(dice_pl)) if dice_pl else math.nan,
         "rerun_vs_recorded_dice_rs": float(np.mean(dice_rs)) if dice_rs else math.nan,
-        "rms_force_error_n": float(np.sqrt(np.mean((f - desired_force_n) ** 2))) if f.size else math.nan,
+        "rms_force_error_n": rms_force_error(f, desired_force_n) if f.size else math.nan,
         "max_force_n": float(f.max()) if f.size else math.nan,
         "transitions": logs,
         "final_state": states[-1][1] if states else None,

@@ -36,12 +36,12 @@ from dataclasses import dataclass
 from enum import Enum
 
 import numpy as np
+import pinocchio as pin
 
-from ..frames import pose_distance
 from ..robot.interface import RobotState
-from ..servo.controller import JointVelocityCommand, ServoController, StopCommand
-from ..servo.fusion import fuse_twists, limit_twist
-from ..servo.types import LawOutput, Stamped, check_fresh
+from .controller import JointVelocityCommand, ServoController, StopCommand
+from .fusion import fuse_twists, limit_twist
+from .types import LawOutput, Stamped, check_fresh
 
 __all__ = ["State", "SupervisorLimits", "Supervisor", "Transition"]
 
@@ -435,8 +435,6 @@ class Supervisor:
 
 def _offset(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float, np.ndarray]:
     """Translation [m], rotation angle [rad] and rotation axis (base frame) of ``T_b`` from ``T_a``."""
-    R = T_b[:3, :3] @ T_a[:3, :3].T
-    dp, angle = pose_distance(T_a, T_b)
-    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    n = np.linalg.norm(w)
-    return dp, angle, (w / n if n > 1e-12 else np.zeros(3))
+    w = pin.log3(T_b[:3, :3] @ T_a[:3, :3].T)
+    angle = float(np.linalg.norm(w))
+    return float(np.linalg.norm(T_b[:3, 3] - T_a[:3, 3])), angle, (w / angle if angle > 1e-12 else np.zeros(3))

@@ -1,0 +1,220 @@
+"""Figures of the simulator and of LUS-Net on real frames (matplotlib / OpenCV), and a rendered sweep.
+
+Real frames come from the CC BY 4.0 clips in ``shared/data/lus-real-cc-by`` and
+carry :data:`REAL_CREDIT` wherever they are shown.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..viz import overlay_masks
+
+__all__ = ["REAL_CREDIT", "clip_path", "image_statistics", "read_clip_frame", "real_segmentation_figure", "render_sweep",
+           "sim_vs_real_figure"]
+
+#: Credit line for frames of the real CC BY 4.0 clips (see shared/data/lus-real-cc-by/README.md).
+REAL_CREDIT = (
+    "Real frames: healthy volunteers recorded by Charlotte Buhre (Neuruppin), via Born et al., "
+    "POCUS dataset, CC BY 4.0; middle frame of each clip, resized to 256x256, no other change."
+)
+
+#: The four real SIP clips shown beside simulated frames (stems from :data:`REAL_SIP_STEMS`).
+REAL_SIP_FIGURE_STEMS = ("Reg_Image_182106_crop", "Reg_pat1Image_133043", "Reg_pat3Image_134711", "Reg_pat4Image_140238")
+
+
+def clip_path(clips: Path, stem: str) -> Path:
+    """The clip file with this stem in ``clips`` (any video suffix)."""
+    found = sorted(p for p in Path(clips).glob(f"{stem}.*") if p.is_file())
+    if not found:
+        raise FileNotFoundError(f"clip {stem!r} is missing from {str(clips)!r}")
+    return found[0]
+
+
+def read_clip_frame(path: Path, fraction: float = 0.5) -> np.ndarray:
+    """Grey frame ``(H, W)`` uint8 at ``fraction`` of a video clip."""
+    import cv2
+
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"clip {str(path)!r} does not exist")
+    cap = cv2.VideoCapture(str(path))
+    n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+    cap.set(cv2.CAP_PROP_POS_FRAMES, max(int(n * fraction), 0))
+    ok, frame = cap.read()
+    cap.release()
+    if not ok:
+        raise ValueError(f"clip {str(path)!r}: could not decode a frame at {fraction:.0%}")
+    return cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
+
+
+def image_statistics(image: np.ndarray) -> dict[str, float]:
+    """Brightness, contrast and speckle size of the non-black (fan) part of an image.
+
+    Speckle size is the half-width at half maximum of the normalised
+    autocorrelation along rows (lateral) and columns (axial), in pixels of a
+    256-pixel-wide image.
+    """
+    img = image.astype(np.float64)
+    fan = img > 8
+    vals = img[fan]
+    h, w = img.shape
+    cy, cx = h // 2, w // 2
+    patch = img[cy - h // 6 : cy + h // 6, cx - w // 6 : cx + w // 6]
+    patch = patch - patch.mean()
+    spec = np.abs(np.fft.fft2(patch)) ** 2
+    ac = np.real(np.fft.ifft2(spec))
+    ac /= ac[0, 0]
+
+    def hwhm(line: np.ndarray) -> float:
+        below = np.nonzero(line < 0.5)[0]
+        return float(below[0]) if below.size else float(len(line))
+
+    scale = 256.0 / w
+    return {
+        "mean": float(vals.mean()),
+        "std": float(vals.std()),
+        "speckle_lateral_px": hwhm(ac[0, : patch.shape[1] // 2]) * scale,
+        "speckle_axial_px": hwhm(ac[: patch.shape[0] // 2, 0]) * scale,
+    }
+
+
+def sim_vs_real_figure(data_dir: Path, out: Path, seed: int = 0, subjects: tuple[str, ...] = ("human1", "human2", "human3", "human5")) -> Path:
+    """Side-by-side figure of simulated SIP frames and real SIP frames, with statistics."""
+    import cv2
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ..sim import UltrasoundWorld, get_subject
+
+    clips = data_dir / "clips"
+    if not clips.is_dir():
+        raise FileNotFoundError(f"--data={str(data_dir)!r} has no clips/ folder (expected the lus-real-cc-by data set)")
+    sims, reals = [], []
+    for name in subjects:
+        world = UltrasoundWorld(get_subject(name), seed=seed)
+        sims.append((name, world.render(world.sip_pose(), 0.0).image))
+    for stem in REAL_SIP_FIGURE_STEMS:
+        frame = read_clip_frame(clip_path(clips, stem))
+        reals.append((stem.replace("_crop", ""), cv2.resize(frame, (256, 256), interpolation=cv2.INTER_AREA)))
+    n = max(len(sims), len(reals))
+    fig, axes = plt.subplots(2, n, figsize=(3.2 * n, 7.6))
+    for row, items, label in ((0, sims, "simulated"), (1, reals, "real")):
+        for col in range(n):
+            ax = axes[row, col]
+            ax.axis("off")
+            if col < len(items):
+                title, img = items[col]
+                st = image_statistics(img)
+                ax.imshow(img, cmap="gray", vmin=0, vmax=255)
+                ax.set_title(
+                    f"{label}: {title}\nmean {st['mean']:.0f}  std {st['std']:.0f}  "
+                    f"speckle {st['speckle_lateral_px']:.1f}x{st['speckle_axial_px']:.1f} px",
+                    fontsize=8,
+                )
+    fig.text(0.5, 0.01, REAL_CREDIT, ha="center", fontsize=7, wrap=True)
+    fig.suptitle("sipnav simulator at the SIP (top) beside real longitudinal intercostal views (bottom)")
+    fig.tight_layout(rect=(0, 0.03, 1, 0.96))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+#: The 20 clips whose frames show the SIP (bat sign), per the data set's README.
+REAL_SIP_STEMS = (
+    "Reg_Image_182106_crop", "Reg_Image_182340_crop",
+    "Reg_pat1Image_132943", "Reg_pat1Image_133043", "Reg_pat1Image_133138", "Reg_pat1Image_133232",
+    "Reg_pat1Image_133327", "Reg_pat1Image_133410", "Reg_pat2Image_134138", "Reg_pat2Image_134348",
+    "Reg_pat3Image_134711", "Reg_pat3Image_134811", "Reg_pat3Image_134904", "Reg_pat3Image_135026",
+    "Reg_pat3Image_135128", "Reg_pat3Image_135215", "Reg_pat4Image_135904", "Reg_pat4Image_140238",
+    "Reg_pat4Image_140606", "Reg_pat4Image_140705",
+)
+
+
+def real_segmentation_figure(data_dir: Path, out: Path, weights: str | None = None) -> tuple[Path, dict]:
+    """LUS-Net overlays on the middle frame of each real SIP clip, with detection counts."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ..lusnet.infer import Segmenter
+    from ..perception.instances import instances_from_mask
+
+    clips = Path(data_dir) / "clips"
+    if not clips.is_dir():
+        raise FileNotFoundError(f"--data={str(data_dir)!r} has no clips/ folder (expected the lus-real-cc-by data set)")
+    seg = Segmenter(weights, backend="torch")
+    results = []
+    for stem in REAL_SIP_STEMS:
+        frame = read_clip_frame(clip_path(clips, stem))
+        s = seg.predict(frame)
+        min_area = max(int(frame.size * 30 / 65536), 1)
+        n_pl, n_rs = len(instances_from_mask(s.pl, min_area)), len(instances_from_mask(s.rs, min_area))
+        results.append((stem, frame, s, n_pl, n_rs))
+    cols = 5
+    rows = int(np.ceil(len(results) / cols))
+    fig, axes = plt.subplots(rows, cols, figsize=(3.0 * cols, 3.2 * rows))
+    for ax in axes.ravel():
+        ax.axis("off")
+    for ax, (stem, frame, s, n_pl, n_rs) in zip(axes.ravel(), results):
+        ax.imshow(overlay_masks(frame, s.pl, s.rs)[..., ::-1])
+        ax.set_title(f"{stem.replace('Reg_', '').replace('_crop', '')}\nPL {n_pl}  RS {n_rs}", fontsize=8)
+    fig.suptitle("LUS-Net (trained on simulation only) on real SIP frames: PL yellow, RS blue")
+    fig.text(0.5, 0.005, REAL_CREDIT.replace("resized to 256x256, no other change", "masks overlaid"), ha="center", fontsize=7)
+    fig.tight_layout(rect=(0, 0.02, 1, 0.97))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    stats = {
+        "frames": len(results),
+        "with_pl": sum(r[3] > 0 for r in results),
+        "with_rs": sum(r[4] > 0 for r in results),
+        "with_two_or_more_rs": sum(r[4] >= 2 for r in results),
+    }
+    return out, stats
+
+
+def render_sweep(
+    world, out: Path, sweep_mm: float = 40.0, frames: int = 30, fps: float = 30.0, force_n: float | None = None,
+    progress: bool = True,
+) -> dict:
+    """Render ``frames`` B-mode frames on a ``sweep_mm`` sweep along the chest, with masks and an overview.
+
+    Writes ``frame_<k>.png``, ``frame_<k>_pl.png``, ``frame_<k>_rs.png``, ``strip.png`` (six frames, raw
+    above and with the ground-truth masks below) and ``summary.json`` into ``out``; returns the summary.
+    ``world``: a :class:`sipnav.sim.UltrasoundWorld`; ``fps`` sets the breathing phase of each frame.
+    """
+    import json
+
+    import cv2
+    from tqdm import tqdm
+
+    from ..defaults import DESIRED_FORCE_N
+
+    if not isinstance(frames, int) or frames < 1:
+        raise ValueError(f"render_sweep: frames={frames!r} must be an integer >= 1")
+    if not fps > 0:
+        raise ValueError(f"render_sweep: fps={fps!r} must be > 0")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    delta = world.indentation_for_force(DESIRED_FORCE_N if force_n is None else force_n)
+    raw, tiles = [], []
+    offsets = np.linspace(-sweep_mm / 2, sweep_mm / 2, frames)
+    for i, u in enumerate(tqdm(offsets, desc=f"render {world.subject.name}", unit="frame", disable=not progress)):
+        t = i / fps
+        frame = world.render(world.surface_pose(float(u), 0.0, delta, t), t)
+        cv2.imwrite(str(out / f"frame_{i:03d}.png"), frame.image)
+        cv2.imwrite(str(out / f"frame_{i:03d}_pl.png"), frame.pl_mask.astype(np.uint8) * 255)
+        cv2.imwrite(str(out / f"frame_{i:03d}_rs.png"), frame.rs_mask.astype(np.uint8) * 255)
+        raw.append(cv2.cvtColor(frame.image, cv2.COLOR_GRAY2BGR))
+        tiles.append(overlay_masks(frame.image, frame.pl_mask, frame.rs_mask))
+    pick = np.linspace(0, len(tiles) - 1, min(6, len(tiles))).astype(int)
+    cv2.imwrite(str(out / "strip.png"), np.vstack([np.hstack([raw[i] for i in pick]), np.hstack([tiles[i] for i in pick])]))
+    summary = {"subject": world.subject.name, "frames": len(tiles), "sweep_mm": sweep_mm, "out": str(out)}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary

@@ -1,0 +1,184 @@
+"""The composition root: one place that turns a :class:`~sipnav.nav.NavigationSpec` into running parts.
+
+``demo``, ``experiment`` and ``faults`` (and the rig runner to come) build every
+navigation here: world (nominal or with injected faults), arm at the start pose,
+perception and template, the three laws and their fusion, the safety supervisor
+around them, and the :class:`~sipnav.nav.ClosedLoop` that steps it all. What is
+expensive and read-only (the network, the template, the kinematics) is made once
+as :class:`Resources` and shared by many navigations; everything else is new per
+navigation, so two navigations never share state.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..defaults import DESIRED_FORCE_N, NAVIGATION_S, TEMPLATE_SPACE, TIE_MM
+from ..perception.afm import AnatomicalFeatureMap
+from ..robot import PandaKinematics, SimulatedRobot
+from ..servo import IBVS, ForceRegulation, NormalPositioning, ServoController, Supervisor, SupervisorLimits
+from ..sim import FaultyWorld, UltrasoundWorld, get_subject
+from .perception import LUSNetPerception, OraclePerception
+from .session import ClosedLoop, FeatureSource, LoopTrace
+from .spec import ControlSpec, NavigationSpec, PerceptionSpec, WorldSpec
+
+__all__ = [
+    "Navigation",
+    "Resources",
+    "build_controller",
+    "build_navigation",
+    "build_world",
+    "make_perception",
+    "make_resources",
+    "make_template",
+]
+
+
+def make_perception(kind: str, segmenter=None, threads: int = 2) -> FeatureSource:
+    """The perception of a run: LUS-Net (the default, ``threads`` CPU threads) or the ``"oracle"`` ablation."""
+    if kind == "oracle":
+        return OraclePerception()
+    if kind != "lusnet":
+        raise ValueError(f"make_perception: kind={kind!r}, expected 'lusnet' or 'oracle'")
+    if segmenter is None:
+        from ..lusnet.infer import Segmenter
+
+        segmenter = Segmenter(threads=threads)
+    return LUSNetPerception(segmenter)
+
+
+def make_template(
+    perception: FeatureSource, template_space: int = TEMPLATE_SPACE, seed: int = 0, tie_mm: float = TIE_MM,
+    force_n: float = DESIRED_FORCE_N,
+) -> tuple[AnatomicalFeatureMap, np.ndarray]:
+    """Template feature map from the phantom's SIP at intercostal space ``template_space``.
+
+    The generic template of Sec. II-E: the phantom is pressed to ``force_n`` at that
+    space and its image goes through the same ``perception`` as the live frames.
+    ``tie_mm``: Eq. 5 near-ties within this cost go to the most rigid pairing
+    (:func:`sipnav.perception.match_instances`); 0 is Eq. 5 as printed.
+    Returns ``(feature_map, template_image: (H, W) uint8)``.
+    """
+    phantom = UltrasoundWorld(get_subject("phantom"), seed=seed)
+    u = template_space * phantom.subject.rib_spacing_mm
+    frame = phantom.render(phantom.surface_pose(u, 0.0, phantom.indentation_for_force(force_n, u)))
+    result = perception(frame)
+    if not any(len(v) for v in result.centroids.values()):
+        raise RuntimeError("template: the perception found no anatomy in the phantom's SIP image")
+    return AnatomicalFeatureMap(result.centroids, tie_mm=tie_mm), frame.image
+
+
+@dataclass(frozen=True)
+class Resources:
+    """What many navigations share, read-only: perception, template and kinematics.
+
+    ``template_image``: the phantom frame the template came from, ``(H, W)`` uint8 (for reports).
+    """
+
+    perception: FeatureSource
+    template: AnatomicalFeatureMap
+    template_image: np.ndarray
+    kin: PandaKinematics
+
+
+def make_resources(
+    spec: PerceptionSpec | None = None, force_n: float = DESIRED_FORCE_N, perception: FeatureSource | None = None,
+    kin: PandaKinematics | None = None,
+) -> Resources:
+    """Build the shared parts for navigations with this perception spec (or with a given ``perception``)."""
+    spec = spec or PerceptionSpec()
+    perception = perception or make_perception(spec.kind, threads=spec.threads)
+    template, image = make_template(perception, spec.template_space, spec.template_seed, spec.tie_mm, force_n)
+    return Resources(perception, template, image, kin or PandaKinematics())
+
+
+def build_world(spec: WorldSpec) -> tuple[UltrasoundWorld, UltrasoundWorld | FaultyWorld]:
+    """``(truth, sensed)``: the simulated world, and what the sensors see of it (the same object without faults)."""
+    truth = UltrasoundWorld(spec.subject, seed=spec.seed, breathing_phase=spec.breathing_phase_rad, noise_seed=spec.noise_seed)
+    sensed = truth if spec.faults is None else FaultyWorld(truth, spec.faults, seed=spec.fault_seed)
+    return truth, sensed
+
+
+def build_controller(
+    kin: PandaKinematics, control: ControlSpec | None = None, supervisor: SupervisorLimits | None = None
+) -> ServoController | Supervisor:
+    """The three laws (Eq. 1, 6-8, 9) fused and mapped to joints (Eq. 10-12), under the supervisor if limits are given."""
+    control = control or ControlSpec()
+    ctl = ServoController(
+        kin, NormalPositioning(control.normal), ForceRegulation(control.force), IBVS(control.ibvs), control.fusion
+    )
+    return ctl if supervisor is None else Supervisor(ctl, supervisor)
+
+
+@dataclass
+class Navigation:
+    """A built navigation: its parts, ready to :meth:`run`.
+
+    Attributes
+    ----------
+    spec: what it was built from.
+    truth: the simulated world (ground truth: true force, SIP pose).
+    world: what the sensors read (``truth``, or a :class:`~sipnav.sim.FaultyWorld` around it).
+    kin, robot: kinematics and the (simulated) arm, standing at the start pose.
+    controller: the supervisor (or the bare controller when ``spec.supervisor`` is None).
+    resources: the shared perception, template and kinematics.
+    T_ref: the reference (SIP) pose at ``t = 0``, ``(4, 4)`` base frame [m].
+    T_start: the start pose, ``(4, 4)`` base frame [m].
+    loop: the closed loop.
+    """
+
+    spec: NavigationSpec
+    truth: UltrasoundWorld
+    world: UltrasoundWorld | FaultyWorld
+    kin: PandaKinematics
+    robot: SimulatedRobot
+    controller: ServoController | Supervisor
+    resources: Resources
+    T_ref: np.ndarray
+    T_start: np.ndarray
+    loop: ClosedLoop
+
+    @property
+    def supervisor(self) -> Supervisor | None:
+        return self.controller if isinstance(self.controller, Supervisor) else None
+
+    def run(self, duration_s: float = NAVIGATION_S, record_path: str | Path | None = None,
+            metadata: dict | None = None) -> LoopTrace:
+        """Navigate for ``duration_s`` of simulated time; with ``record_path``, record it to MCAP (closed on exit)."""
+        from ..record import recording
+
+        with recording(record_path, metadata) as recorders:
+            self.loop.observers.extend(recorders)
+            try:
+                return self.loop.run(duration_s)
+            finally:
+                for r in recorders:
+                    self.loop.observers.remove(r)
+
+
+def build_navigation(spec: NavigationSpec, resources: Resources | None = None, observers: list | None = None) -> Navigation:
+    """Build every part of the navigation ``spec`` describes (see the module docstring).
+
+    ``resources``: shared perception, template and kinematics (made from
+    ``spec.perception`` when None). ``observers`` see every step and frame
+    (auditors, recorders; :class:`~sipnav.nav.session.LoopObserver`).
+    """
+    if not isinstance(spec, NavigationSpec):
+        raise ValueError(f"build_navigation: spec={spec!r} must be a NavigationSpec")
+    res = resources or make_resources(spec.perception, spec.force_n)
+    truth, world = build_world(spec.world)
+    T_ref = world.sip_pose(spec.force_n, t=0.0)
+    T_start = T_ref @ spec.start.T_sip_start()
+    robot = SimulatedRobot(res.kin, res.kin.inverse_kinematics(T_start))
+    controller = build_controller(res.kin, spec.control, spec.supervisor)
+    tm = spec.timing
+    loop = ClosedLoop(
+        world, res.kin, robot, controller, features=res.perception, template=res.template,
+        image_every=tm.image_every_steps, laser_every=tm.laser_every_steps,
+        perception_latency_steps=tm.perception_latency_steps, keep_frames=spec.keep_frames,
+        record_every=tm.record_every_steps, observers=list(observers or []),
+    )
+    return Navigation(spec, truth, world, res.kin, robot, controller, res, T_ref, T_start, loop)

@@ -1,0 +1,218 @@
+"""A navigation described as data: :class:`NavigationSpec`, the one configuration of a run.
+
+A spec says *what* to run: the subject and its randomness (the simulated rig),
+where the probe starts, which perception and template, the controller's gains,
+the supervisor's limits and the sensor timing. :func:`sipnav.nav.build_navigation`
+turns it into running parts. Every default comes from :mod:`sipnav.defaults`
+(the paper's numbers) or from the dataclass of the part it configures; every
+field is checked when the spec is made, with an error that names it.
+
+Units are in the names: ``_mm``, ``_deg`` at this edge, ``_steps`` for periods in
+base steps of the 1 kHz control loop.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..defaults import (
+    IMAGE_EVERY_STEPS,
+    LASER_EVERY_STEPS,
+    PERCEPTION_LATENCY_STEPS,
+    TEMPLATE_SPACE,
+    TIE_MM,
+)
+from ..frames import make_T
+from ..servo import FusionLimits, IBVSGains, NormalGains, SupervisorLimits
+from ..servo.force import ForceGains
+from ..sim.faults import FaultSchedule
+from ..sim.subject import Subject
+
+__all__ = [
+    "PERCEPTION_KINDS",
+    "ControlSpec",
+    "NavigationSpec",
+    "PerceptionSpec",
+    "StartPose",
+    "TimingSpec",
+    "WorldSpec",
+]
+
+#: ``"lusnet"``: the trained network (the default); ``"oracle"``: the simulator's ground-truth masks (an ablation).
+PERCEPTION_KINDS = ("lusnet", "oracle")
+
+
+def _int_at_least(owner: str, key: str, value, low: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+        raise ValueError(f"{owner}: {key}={value!r} must be an integer >= {low}")
+
+
+@dataclass(frozen=True)
+class WorldSpec:
+    """The simulated subject and its randomness.
+
+    Attributes
+    ----------
+    subject: the anatomy (:func:`sipnav.sim.get_subject`).
+    seed: tissue speckle (same seed, same tissue).
+    breathing_phase_rad: breathing phase at ``t = 0``.
+    noise_seed: image and sensor noise (None: from ``seed``).
+    faults: injected faults (:mod:`sipnav.sim.faults`); None runs the nominal world.
+    fault_seed: seeds the faults' own noise (blank frames).
+    """
+
+    subject: Subject
+    seed: int = 0
+    breathing_phase_rad: float = 0.0
+    noise_seed: int | None = None
+    faults: FaultSchedule | None = None
+    fault_seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.subject, Subject):
+            raise ValueError(f"WorldSpec: subject={self.subject!r} must be a sipnav.sim.Subject (see sipnav.sim.get_subject)")
+        _int_at_least("WorldSpec", "seed", self.seed, 0)
+        if self.noise_seed is not None:
+            _int_at_least("WorldSpec", "noise_seed", self.noise_seed, 0)
+        _int_at_least("WorldSpec", "fault_seed", self.fault_seed, 0)
+        if not math.isfinite(self.breathing_phase_rad):
+            raise ValueError(f"WorldSpec: breathing_phase_rad={self.breathing_phase_rad!r} must be finite")
+        if self.faults is not None and not isinstance(self.faults, FaultSchedule):
+            raise ValueError(f"WorldSpec: faults={self.faults!r} must be a sipnav.sim.FaultSchedule or None")
+
+
+@dataclass(frozen=True)
+class StartPose:
+    """Where the probe starts, relative to the subject's SIP, in the probe frame at the SIP.
+
+    Attributes
+    ----------
+    offset_x_mm: translation along probe x (the paper's deviation: d_rib / 2),
+        keeping the SIP's orientation.
+    """
+
+    offset_x_mm: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not math.isfinite(self.offset_x_mm):
+            raise ValueError(f"StartPose: offset_x_mm={self.offset_x_mm!r} must be finite")
+
+    def T_sip_start(self) -> np.ndarray:
+        """Pose ``(4, 4)`` of the start in the SIP's probe frame [m]."""
+        return make_T(p=np.array([self.offset_x_mm / 1000.0, 0.0, 0.0]))
+
+
+@dataclass(frozen=True)
+class PerceptionSpec:
+    """Perception and the template it is matched to.
+
+    Attributes
+    ----------
+    kind: one of :data:`PERCEPTION_KINDS`; ``"oracle"`` is an ablation, named so in every report.
+    tie_mm: Eq. 5 near-ties within this cost go to the most rigid pairing (0: Eq. 5 as printed).
+    template_space: intercostal space of the phantom's SIP that gives the template (0: the SIP's own).
+    template_seed: speckle seed of the phantom's template image.
+    threads: CPU threads of the network.
+    """
+
+    kind: str = "lusnet"
+    tie_mm: float = TIE_MM
+    template_space: int = TEMPLATE_SPACE
+    template_seed: int = 0
+    threads: int = 2
+
+    def __post_init__(self) -> None:
+        if self.kind not in PERCEPTION_KINDS:
+            raise ValueError(f"PerceptionSpec: kind={self.kind!r}, expected one of {PERCEPTION_KINDS}")
+        if not (isinstance(self.tie_mm, (int, float)) and math.isfinite(self.tie_mm) and self.tie_mm >= 0):
+            raise ValueError(f"PerceptionSpec: tie_mm={self.tie_mm!r} must be a number >= 0")
+        if isinstance(self.template_space, bool) or not isinstance(self.template_space, int):
+            raise ValueError(f"PerceptionSpec: template_space={self.template_space!r} must be an integer")
+        _int_at_least("PerceptionSpec", "template_seed", self.template_seed, 0)
+        _int_at_least("PerceptionSpec", "threads", self.threads, 1)
+
+
+@dataclass(frozen=True)
+class ControlSpec:
+    """Gains of the three laws and the joint-space mapping (each validated by its own dataclass).
+
+    The force loop's set-point ``force.target_n`` is also the force of the reference (SIP) pose.
+    """
+
+    normal: NormalGains = field(default_factory=NormalGains)
+    force: ForceGains = field(default_factory=ForceGains)
+    ibvs: IBVSGains = field(default_factory=IBVSGains)
+    fusion: FusionLimits = field(default_factory=FusionLimits)
+
+    def __post_init__(self) -> None:
+        for key, kind in (("normal", NormalGains), ("force", ForceGains), ("ibvs", IBVSGains), ("fusion", FusionLimits)):
+            if not isinstance(getattr(self, key), kind):
+                raise ValueError(f"ControlSpec: {key}={getattr(self, key)!r} must be a {kind.__name__}")
+
+
+@dataclass(frozen=True)
+class TimingSpec:
+    """Sensor periods, in base steps of the 1 kHz loop (rates are whole multiples of the base step).
+
+    Attributes
+    ----------
+    image_every_steps: image period (33: 30.3 Hz).
+    laser_every_steps: laser period.
+    perception_latency_steps: delay from capture to features; less than the image period.
+    record_every_steps: per-step series of the trace are kept every this many steps.
+    """
+
+    image_every_steps: int = IMAGE_EVERY_STEPS
+    laser_every_steps: int = LASER_EVERY_STEPS
+    perception_latency_steps: int = PERCEPTION_LATENCY_STEPS
+    record_every_steps: int = 10
+
+    def __post_init__(self) -> None:
+        for key in ("image_every_steps", "laser_every_steps", "record_every_steps"):
+            _int_at_least("TimingSpec", key, getattr(self, key), 1)
+        _int_at_least("TimingSpec", "perception_latency_steps", self.perception_latency_steps, 0)
+        if self.perception_latency_steps >= self.image_every_steps:
+            raise ValueError(
+                f"TimingSpec: perception_latency_steps={self.perception_latency_steps!r} must be less than "
+                f"image_every_steps={self.image_every_steps!r}"
+            )
+
+
+@dataclass(frozen=True)
+class NavigationSpec:
+    """Everything one navigation needs, as data (see the module docstring).
+
+    Attributes
+    ----------
+    world: the simulated subject and its randomness.
+    start: start pose relative to the SIP.
+    perception: perception kind and template.
+    control: the laws' gains (the force set-point included).
+    supervisor: the safety supervisor's limits; None runs the bare controller (tests and ablations).
+    timing: sensor periods.
+    keep_frames: keep every frame and its perception in the trace (memory: about 0.2 MB a frame).
+    """
+
+    world: WorldSpec
+    start: StartPose = field(default_factory=StartPose)
+    perception: PerceptionSpec = field(default_factory=PerceptionSpec)
+    control: ControlSpec = field(default_factory=ControlSpec)
+    supervisor: SupervisorLimits | None = field(default_factory=SupervisorLimits)
+    timing: TimingSpec = field(default_factory=TimingSpec)
+    keep_frames: bool = False
+
+    def __post_init__(self) -> None:
+        for key, kind in (("world", WorldSpec), ("start", StartPose), ("perception", PerceptionSpec),
+                          ("control", ControlSpec), ("timing", TimingSpec)):
+            if not isinstance(getattr(self, key), kind):
+                raise ValueError(f"NavigationSpec: {key}={getattr(self, key)!r} must be a {kind.__name__}")
+        if self.supervisor is not None and not isinstance(self.supervisor, SupervisorLimits):
+            raise ValueError(f"NavigationSpec: supervisor={self.supervisor!r} must be SupervisorLimits or None")
+
+    @property
+    def force_n(self) -> float:
+        """Desired contact force [N]: the force loop's set-point and the force at the reference pose."""
+        return self.control.force.target_n
