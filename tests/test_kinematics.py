@@ -68,7 +68,7 @@ def _realised_body_twist(kin, robot, twist_p, limits, steps=300):
 def test_commanded_probe_twist_is_realised_by_the_simulated_robot(kin, q_sip):
     twist = np.array([0.01, -0.004, 0.006, 0.08, -0.05, 0.06])
     limits = FusionLimits()
-    robot = SimulatedRobot(kin, q_sip)
+    robot = SimulatedRobot(kin, q_sip, reflexes=False)  # a step command: the physics, not the command checks
     got = _realised_body_twist(kin, robot, twist, limits)
     assert np.linalg.norm(got - twist) <= 0.01 * np.linalg.norm(twist)
 
@@ -83,7 +83,7 @@ def test_paper_eq11_as_printed_does_not_realise_the_twist(kin, q_sip):
 
 
 def test_simulated_robot_respects_limits(kin):
-    robot = SimulatedRobot(kin, PANDA_READY_Q)
+    robot = SimulatedRobot(kin, PANDA_READY_Q, reflexes=False)
     robot.command_joint_velocity(np.full(7, 10.0))
     prev = robot.read_state().dq
     for _ in range(3000):
@@ -97,8 +97,35 @@ def test_simulated_robot_respects_limits(kin):
     assert np.any(np.isclose(robot.read_state().q, kin.q_max))  # some joint ran into its limit and stayed
 
 
+def test_reflexes_stop_a_command_stream_that_breaks_the_limits(kin):
+    """Like a Panda: a jump in the commanded velocity (acceleration or jerk too high) stops the arm; no clipping."""
+    dt = 1e-3
+    for name, stream in (
+        ("velocity", [np.r_[1.1 * kin.dq_max[0], np.zeros(6)]]),
+        ("acceleration", [np.full(7, 0.05)]),  # 0 -> 0.05 rad/s in 1 ms: 50 rad/s^2
+        ("jerk", [np.r_[0.0, 0.005, np.zeros(5)]]),  # joint 2: 5 rad/s^2 (< 7.5) from 0 in 1 ms: 5000 rad/s^3 (> 3750)
+    ):
+        robot = SimulatedRobot(kin, PANDA_READY_Q)
+        for dq in stream:
+            robot.command_joint_velocity(dq)
+            robot.step()
+        assert robot.stopped and name in robot.stop_reason, (name, robot.stop_reason)
+    # a stream within the limits (the jerk limiter's) is accepted
+    from sipnav.servo.limiter import JointMotionLimiter
+
+    lim = JointMotionLimiter(kin.dq_max, kin.ddq_max, kin.dddq_max, dt)
+    robot = SimulatedRobot(kin, PANDA_READY_Q)
+    for _ in range(200):
+        robot.command_joint_velocity(lim.step(np.full(7, 0.3)))
+        robot.step()
+    assert not robot.stopped and np.allclose(robot.read_state().dq, 0.3, atol=1e-3)
+    robot.hold()  # the arm brakes itself: no reflex
+    robot.run(0.1)
+    assert not robot.stopped and np.allclose(robot.read_state().dq, 0.0, atol=1e-6)
+
+
 def test_first_order_lag(kin):
-    robot = SimulatedRobot(kin, PANDA_READY_Q, lag_s=0.01)
+    robot = SimulatedRobot(kin, PANDA_READY_Q, lag_s=0.01, reflexes=False)
     cmd = np.full(7, 0.05)
     robot.command_joint_velocity(cmd)
     robot.run(0.01)

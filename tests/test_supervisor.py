@@ -57,8 +57,15 @@ class Feed:
 
 
 def twist_of(cmd):
+    """The twist the step asked for (the executed one follows it through the jerk limiter)."""
     assert isinstance(cmd, JointVelocityCommand)
-    return cmd.twist_probe
+    return cmd.twist_target
+
+
+def is_retreat(cmd, sup):
+    """An abort's command: back away along the probe axis, nothing else."""
+    want = np.array([0.0, 0.0, -sup.limits.retreat_speed_m_s, 0.0, 0.0, 0.0])
+    return isinstance(cmd, JointVelocityCommand) and np.allclose(cmd.twist_target, want)
 
 
 def test_approach_until_contact_then_servo(setup):
@@ -80,7 +87,7 @@ def test_approach_aborts_when_no_contact_within_reach(setup):
     f.step()
     f.q_now = kin.inverse_kinematics(T @ make_T(p=np.array([0.0, 0.0, 0.016])), q0=q)
     cmd = f.step()
-    assert isinstance(cmd, StopCommand) and cmd.latched and f.sup.state == State.ABORT
+    assert is_retreat(cmd, f.sup) and f.sup.state == State.ABORT
     assert "contact not made" in f.sup.reason
 
 
@@ -114,23 +121,43 @@ def test_force_hard_limit_aborts_and_abort_is_latched(setup):
     for v in np.arange(3.5, 15.01, 1.0):  # three readings above 12 N
         f.force_value = float(v)
         cmd = f.step()
-    assert f.sup.state == State.ABORT and "hard limit" in f.sup.reason
+    assert f.sup.state == State.ABORT and "hard limit" in f.sup.reason and is_retreat(cmd, f.sup)
     f.force_value = 3.5
     cmd = f.step(10)
-    assert isinstance(cmd, StopCommand) and cmd.latched  # nothing leaves abort
+    assert f.sup.state == State.ABORT and is_retreat(cmd, f.sup)  # nothing leaves abort
 
 
-def test_implausible_force_jump_pauses_then_aborts_if_it_persists(setup):
+def test_implausible_force_jump_pauses_a_real_new_level_is_accepted_noise_aborts(setup):
     f = Feed(setup)
     f.step(40)
-    f.force_value = 15.0
+    f.force_value = 7.5  # 4 N above the last accepted reading, below the soft limit: a spike?
     cmd = f.step()
     assert isinstance(cmd, StopCommand) and not cmd.latched and "implausible" in cmd.reason
     f.force_value = 3.5
     assert isinstance(f.step(), JointVelocityCommand) and f.sup.state == State.SERVO  # a 1 ms spike: no harm
-    f.force_value = 15.0
-    f.step(52)  # longer than force_jump_s
-    assert f.sup.state == State.ABORT and "implausible" in f.sup.reason
+    f.force_value = 7.5  # now it stays there: the body pressed in, a real step
+    cmds = [f.step() for _ in range(f.sup.limits.force_level_readings)]
+    assert all(isinstance(c, StopCommand) for c in cmds[:-1]) and isinstance(cmds[-1], JointVelocityCommand)
+    assert f.sup.state == State.SERVO and twist_of(f.step())[2] < 0  # accepted: the force loop backs off
+    g = Feed(setup)
+    g.step(40)
+    for k in range(60):  # a sensor that jumps about: never two readings at one level
+        g.force_value = (7.5, 0.1)[k % 2]
+        g.step()
+    assert g.sup.state == State.ABORT and "no plausible reading" in g.sup.reason
+
+
+def test_over_force_backs_off_before_the_plausibility_gate(setup):
+    f = Feed(setup)
+    f.step(40)
+    f.force_value = 9.0  # a jump of 5.5 N: implausible, but above the soft limit, so the limit acts first
+    cmd = f.step()
+    assert f.sup.state == State.HOLD and "soft limit" in f.sup.reason
+    assert np.allclose(twist_of(cmd), [0, 0, -f.sup.limits.backoff_speed_m_s, 0, 0, 0])
+    assert twist_of(cmd)[2] < 0 and cmd.twist_probe[2] < 0  # executed at once, along the probe axis, away
+    f.force_value = 5.0
+    f.step()
+    assert f.sup.state == State.SERVO and "force back" in f.sup.transitions[-1].reason
 
 
 @pytest.mark.parametrize(
@@ -145,7 +172,7 @@ def test_invalid_force_reading_aborts(setup, force, why):
     elif force is not None:
         force = Stamped(f.t, force.value)
     cmd = f.step(force=force)
-    assert isinstance(cmd, StopCommand) and cmd.latched and f.sup.state == State.ABORT and why in f.sup.reason
+    assert is_retreat(cmd, f.sup) and f.sup.state == State.ABORT and why in f.sup.reason
 
 
 @pytest.mark.parametrize("value, why", [(math.nan, "NaN"), (math.inf, "out of range")])
@@ -220,7 +247,24 @@ def test_hold_times_out_into_abort(setup):
     f.step(40)
     f.images = False
     f.step(800)
-    assert f.sup.state == State.ABORT and "hold for more than" in f.sup.reason
+    assert f.sup.state == State.ABORT and "holds for more than" in f.sup.reason
+
+
+def test_alternating_holds_count_as_one(setup):
+    """Image hold, then over-force hold, then image hold again: the timeout runs across kinds."""
+    f = Feed(setup, SupervisorLimits(hold_timeout_s=0.5))
+    f.step(40)
+    f.images = False
+    f.step(250)  # image watchdog hold from ~0.24 s
+    assert f.sup.state == State.HOLD and f.sup._hold_kind == "image"
+    for _ in range(3):
+        f.force_value = 8.5
+        f.step(30)
+        assert f.sup.state == State.HOLD and f.sup._hold_kind == "force"
+        f.force_value = 3.5
+        f.step(30)
+    f.step(300)  # 0.54 s of holds in all, the last one only 0.33 s long
+    assert f.sup.state == State.ABORT and "holds for more than 0.5 s" in f.sup.reason
 
 
 def test_contact_lost_reapproaches_and_resumes(setup):
@@ -269,7 +313,9 @@ def test_workspace_bound_blocks_outward_motion(setup):
     # the probe is now 2.5 mm along +x and IBVS pushes further that way (error +x -> v_x > 0)
     f.q_now = kin.inverse_kinematics(T @ make_T(p=np.array([0.0025, 0.0, 0.0])), q0=q)
     cmd = f.step()
-    assert f.sup.state == State.HOLD and "workspace" in f.sup.reason and not np.any(cmd.dq)
+    assert f.sup.state == State.HOLD and "workspace" in f.sup.reason
+    speeds = [np.abs(f.step().dq).max() for _ in range(40)]  # the command decelerates to rest within the limits
+    assert speeds[-1] < 1e-9 and all(b <= a + 1e-12 for a, b in zip(speeds, speeds[1:]))
 
 
 def test_joint_limits_in_the_envelope(setup):

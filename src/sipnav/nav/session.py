@@ -179,13 +179,16 @@ class ClosedLoop:
             if cmd.latched:
                 self.robot.stop(cmd.reason)
             else:
-                self.robot.command_joint_velocity(np.zeros(self.kin.nq))
+                self.robot.hold()
             if not self.trace.stops or self.trace.stops[-1][1] != cmd.reason:
                 self.trace.stops.append((t, cmd.reason))
             twist = np.zeros(6)
         else:
             self.robot.command_joint_velocity(cmd.dq)
             twist = cmd.twist_probe
+            reason = getattr(self.robot, "stop_reason", "")
+            if getattr(self.robot, "stopped", False) and (not self.trace.stops or self.trace.stops[-1][1] != reason):
+                self.trace.stops.append((t, reason))  # the arm refused the command (a reflex)
         for ob in self.observers:
             if hasattr(ob, "on_step"):
                 ob.on_step(self, t, state, T, self._lasers, force, self._features, cmd)
@@ -236,6 +239,6 @@ class ClosedLoop:
         n = int(round(duration / self.robot.dt))
         for _ in range(n):
             cmd = self.step()
-            if stop_on_stop and isinstance(cmd, StopCommand) and cmd.latched:
+            if stop_on_stop and (isinstance(cmd, StopCommand) and cmd.latched or getattr(self.robot, "stopped", False)):
                 break
         return self.trace

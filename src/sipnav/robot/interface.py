@@ -29,9 +29,12 @@ class RobotState:
 class Robot(abc.ABC):
     """A 7-DOF arm commanded in joint velocity.
 
-    ``command_joint_velocity`` takes effect until the next command; ``stop``
-    commands zero velocity and latches: further motion commands are refused
-    until :meth:`resume` (so a stop cannot be overridden by a stale command).
+    ``command_joint_velocity`` takes effect until the next command; the command
+    stream must respect the arm's velocity, acceleration and jerk limits (a Panda
+    stops with a reflex error otherwise). ``hold`` brings the arm to rest within
+    its own limits without latching: the next command starts from rest. ``stop``
+    brings it to rest and latches: further motion commands are refused until
+    :meth:`resume` (so a stop cannot be overridden by a stale command).
     """
 
     @abc.abstractmethod
@@ -41,6 +44,10 @@ class Robot(abc.ABC):
     @abc.abstractmethod
     def command_joint_velocity(self, dq: np.ndarray) -> None:
         """Command joint velocities ``dq: (7,)`` [rad/s]; non-finite values are refused."""
+
+    @abc.abstractmethod
+    def hold(self) -> None:
+        """Decelerate to rest within the arm's limits (not latched)."""
 
     @abc.abstractmethod
     def stop(self, reason: str = "") -> None:

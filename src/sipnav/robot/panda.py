@@ -26,10 +26,12 @@ import pinocchio as pin
 
 from ..end_effector import EndEffector
 
-__all__ = ["PandaKinematics", "PANDA_ACCEL_LIMITS", "PANDA_READY_Q", "panda_urdf_path"]
+__all__ = ["PandaKinematics", "PANDA_ACCEL_LIMITS", "PANDA_JERK_LIMITS", "PANDA_READY_Q", "panda_urdf_path"]
 
 #: Franka Panda joint acceleration limits [rad/s^2] (Franka Control Interface documentation).
 PANDA_ACCEL_LIMITS = np.array([15.0, 7.5, 10.0, 12.5, 15.0, 20.0, 20.0])
+#: Franka Panda joint jerk limits [rad/s^3] (Franka documentation, "Limits for Panda").
+PANDA_JERK_LIMITS = np.array([7500.0, 3750.0, 5000.0, 6250.0, 7500.0, 10000.0, 10000.0])
 
 #: The Panda's "ready" configuration: flange pointing down in front of the base.
 PANDA_READY_Q = np.array([0.0, -np.pi / 4, 0.0, -3 * np.pi / 4, 0.0, np.pi / 2, np.pi / 4])
@@ -81,6 +83,7 @@ class PandaKinematics:
         self.q_max = self.model.upperPositionLimit.copy()
         self.dq_max = self.model.velocityLimit.copy()
         self.ddq_max = PANDA_ACCEL_LIMITS.copy()
+        self.dddq_max = PANDA_JERK_LIMITS.copy()
         self._cache: tuple[bytes, np.ndarray, np.ndarray] | None = None
 
     def check_q(self, q: np.ndarray) -> np.ndarray:

@@ -12,6 +12,7 @@ from ..robot.panda import PandaKinematics
 from .force import ForceRegulation
 from .fusion import FusionLimits, fuse_twists, joint_velocity, limit_twist, probe_twist_to_base
 from .ibvs import IBVS
+from .limiter import JointMotionLimiter
 from .normal import NormalPositioning
 from .types import LawOutput, Stamped
 
@@ -25,13 +26,16 @@ class JointVelocityCommand:
     Attributes
     ----------
     dq: ``(7,)`` joint velocities [rad/s].
-    twist_probe: ``(6,)`` fused, speed-limited probe-frame twist it realises.
-    laws: the individual law outputs (for logging).
+    twist_probe: ``(6,)`` probe-frame twist ``dq`` realises (after the step's envelope
+        and smoothing: the motion executed, not the one asked for).
+    laws: the individual law outputs that went into it (for logging and audits).
+    twist_target: ``(6,)`` the fused, speed-limited twist the step asked for (None: as ``twist_probe``).
     """
 
     dq: np.ndarray
     twist_probe: np.ndarray
     laws: dict[str, LawOutput] = field(default_factory=dict)
+    twist_target: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -81,11 +85,21 @@ class ServoController:
         self.ibvs = ibvs
         self.limits = limits or FusionLimits()
         self.max_state_age_s = max_state_age_s
+        self.limiter = JointMotionLimiter(kinematics.dq_max, kinematics.ddq_max, kinematics.dddq_max)
 
     def reset(self) -> None:
         for law in (self.normal, self.force, self.ibvs):
             if law is not None:
                 law.reset()
+        self.limiter.reset()
+
+    def executed(self, state: RobotState, dq: np.ndarray, laws: dict[str, LawOutput],
+                 twist_target: np.ndarray | None = None) -> JointVelocityCommand:
+        """The command ``dq`` with the probe-frame twist it realises at ``state``."""
+        T, J = self.kin.pose_and_jacobian_unchecked(state.q)
+        v, R = J @ dq, T[:3, :3]  # probe-origin velocity in base axes (LOCAL_WORLD_ALIGNED)
+        return JointVelocityCommand(dq=dq, twist_probe=np.concatenate([R.T @ v[:3], R.T @ v[3:]]), laws=laws,
+                                    twist_target=twist_target)
 
     def step(
         self,
@@ -95,7 +109,14 @@ class ServoController:
         force: Stamped | None = None,
         features: Stamped | None = None,
     ) -> JointVelocityCommand | StopCommand:
-        """One control step at time ``now`` [s]."""
+        """One control step at time ``now`` [s]: the command, jerk-limited (:class:`JointMotionLimiter`), or a stop."""
+        cmd = self._step(now, state, lasers, force, features)
+        if isinstance(cmd, StopCommand):
+            self.limiter.reset()  # the arm comes to rest; the next motion starts from rest
+            return cmd
+        return self.executed(state, self.limiter.step(cmd.dq), cmd.laws, cmd.twist_probe)
+
+    def _step(self, now, state, lasers, force, features) -> JointVelocityCommand | StopCommand:
         if state is None:
             return StopCommand("robot state: missing")
         if not math.isfinite(float(state.q.sum() + state.dq.sum()) + state.t):

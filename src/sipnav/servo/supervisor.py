@@ -8,24 +8,30 @@ States
 ``servo``     the navigation: IBVS + A-SEE + force (the controller's laws).
 ``done``      IBVS has converged (its in-plane command died out); force, A-SEE and
               IBVS keep running. Leaves for ``servo`` if IBVS moves again.
-``hold``      in-plane motion stops. For image, anatomy and over-force holds the
-              force loop (and A-SEE, while its lasers are valid) keeps contact;
-              for workspace and joint-limit holds nothing moves except motion
-              back into the envelope. A hold that lasts ``hold_timeout_s`` aborts.
-``abort``     latched stop: zero velocity, and the arm is told to stop. Nothing
-              leaves it.
+``hold``      in-plane motion stops. For image and anatomy holds the force loop
+              (and A-SEE, while its lasers are valid) keeps contact; an over-force
+              hold backs off along the probe axis and nothing else moves; for
+              workspace and joint-limit holds only the force loop runs. Holds of
+              any kinds in a row that last ``hold_timeout_s`` abort.
+``abort``     a controlled retreat: the probe backs away along its axis by
+              ``retreat_m``, then a latched stop. Nothing leaves it.
 
-Every step's command passes the envelope (joint position and velocity limits,
-probe speed limits, workspace bound around the start pose) before it leaves.
-Every transition is logged (:attr:`Supervisor.transitions`, and the
-``sipnav.safety`` logger) with its reason.
+Every command passes the envelope (joint position and velocity limits, probe
+speed limits, workspace bound around the start pose) and then the jerk limiter
+(:class:`~sipnav.servo.limiter.JointMotionLimiter`) before it leaves; the twist a
+command carries is the one its joint velocities execute. Every transition is
+logged (:attr:`Supervisor.transitions`, and the ``sipnav.safety`` logger) with
+its reason.
 
-Data rules: force missing, stale or non-finite -> abort; robot state non-finite
--> abort; lasers missing, stale, NaN or out of range -> A-SEE pauses (its twist is
-zero) while the rest goes on; no fresh image within ``image_timeout_s`` -> hold;
-no PL and no RS for ``anatomy_lost_frames`` frames -> hold, and abort after
-``anatomy_abort_s``. No motion is ever computed from an invalid input: a law
-whose input is invalid contributes a zero twist or the step does not move.
+Data rules: force missing, stale or non-finite -> abort; force limits act on the
+raw reading, before the plausibility gate; a reading far from the last accepted
+one is a spike (no motion) unless it stays at its new level for
+``force_level_readings`` readings; robot state non-finite -> stop (no retreat
+without a state); lasers missing, stale, NaN or out of range -> A-SEE pauses (its
+twist is zero) while the rest goes on; no fresh image within ``image_timeout_s``
+-> hold; no PL and no RS for ``anatomy_lost_frames`` frames -> hold, and abort
+after ``anatomy_abort_s``. No motion is ever computed from an invalid input: a
+law whose input is invalid contributes a zero twist or the step does not move.
 """
 
 from __future__ import annotations
@@ -41,6 +47,7 @@ import pinocchio as pin
 from ..robot.interface import RobotState
 from .controller import JointVelocityCommand, ServoController, StopCommand
 from .fusion import fuse_twists, limit_twist
+from .limiter import JointMotionLimiter
 from .types import LawOutput, Stamped, check_fresh
 
 __all__ = ["State", "SupervisorLimits", "Supervisor", "Transition"]
@@ -62,10 +69,14 @@ class SupervisorLimits:
 
     Attributes
     ----------
-    force_soft_n, force_hard_n: hold above the soft limit, abort above the hard
-        one (held for ``force_hard_steps`` consecutive readings, so a single
-        electrical spike does not abort but a real overload does within ms).
+    force_soft_n, force_hard_n: above the soft limit the probe backs off along its
+        axis at ``backoff_speed_m_s`` (a hold); above the hard one, held for
+        ``force_hard_steps`` consecutive readings, the run aborts. Both act on the
+        raw reading, before the plausibility gate.
     force_resume_n: an over-force hold resumes below this.
+    backoff_speed_m_s: probe speed away from the body while over the soft limit.
+    force_reaction_s: over-force must turn into motion away from the body within this
+        time (what the fault campaign's auditor checks).
     contact_lost_n: force below this for ``contact_lost_s`` means contact is lost.
     contact_n: approach ends (contact established) at this force.
     approach_speed_m_s: probe speed along its axis while approaching.
@@ -79,11 +90,20 @@ class SupervisorLimits:
     laser_timeout_s, force_timeout_s: older readings are stale.
     anatomy_lost_frames: hold after this many frames with no PL and no RS.
     anatomy_abort_s: abort if the anatomy stays lost this long.
-    hold_timeout_s: abort if any hold lasts this long.
+    hold_timeout_s, hold_clear_s: abort if holds last this long in all; holds of any kinds count
+        together until the supervisor has been out of hold for ``hold_clear_s``.
     force_jump_n, force_jump_s: a reading this far from the last accepted one is
-        implausible (tissue cannot change the force that fast): the step does not
-        move; if it lasts ``force_jump_s`` the run aborts. 50 ms blind on force is
-        safe for a probe at rest: breathing moves the skin ~0.1 mm in that time.
+        implausible (a spike): the step does not move; if no reading is accepted for
+        ``force_jump_s`` the run aborts. 50 ms blind on force is safe for a probe at
+        rest: breathing moves the skin ~0.1 mm in that time.
+    force_level_readings: readings that stay within ``force_jump_n`` of each other this
+        many times in a row, far from the last accepted one, are a real new level
+        (a step, the body moving) and are accepted.
+    retreat_speed_m_s, retreat_m: an abort is a controlled retreat along the probe axis,
+        away from the body, by ``retreat_m`` at this speed; then the arm is stopped.
+        Without a valid robot state there is no retreat, only the stop.
+    joint_accel_fraction: the command path keeps joint accelerations and jerks within
+        this fraction of the Panda's limits (:class:`~sipnav.servo.limiter.JointMotionLimiter`).
     laser_jump_m, laser_jump_s: a laser reading this far from the last accepted
         one is a spike: A-SEE pauses; a new level that persists ``laser_jump_s``
         is accepted.
@@ -113,8 +133,15 @@ class SupervisorLimits:
     anatomy_lost_frames: int = 10
     anatomy_abort_s: float = 3.0
     hold_timeout_s: float = 3.0
+    hold_clear_s: float = 1.0
     done_after_s: float = 0.3
     force_jump_n: float = 3.0
+    force_level_readings: int = 10
+    backoff_speed_m_s: float = 0.02
+    force_reaction_s: float = 0.02
+    retreat_speed_m_s: float = 0.02
+    retreat_m: float = 0.010
+    joint_accel_fraction: float = 0.9
     force_jump_s: float = 0.05
     laser_jump_m: float = 0.010
     laser_jump_s: float = 0.1
@@ -130,9 +157,10 @@ class SupervisorLimits:
                 "SupervisorLimits: expected contact_lost_n < contact_n < force_resume_n < force_soft_n < force_hard_n, got "
                 f"{self.contact_lost_n}, {self.contact_n}, {self.force_resume_n}, {self.force_soft_n}, {self.force_hard_n}"
             )
-        if not self.joint_velocity_fraction <= 1.0:
-            raise ValueError(f"SupervisorLimits: joint_velocity_fraction={self.joint_velocity_fraction!r} must be <= 1")
-        for key in ("force_hard_steps", "anatomy_lost_frames"):
+        for key in ("joint_velocity_fraction", "joint_accel_fraction"):
+            if not getattr(self, key) <= 1.0:
+                raise ValueError(f"SupervisorLimits: {key}={getattr(self, key)!r} must be <= 1")
+        for key in ("force_hard_steps", "anatomy_lost_frames", "force_level_readings"):
             if not isinstance(getattr(self, key), int):
                 raise ValueError(f"SupervisorLimits: {key}={getattr(self, key)!r} must be an integer")
 
@@ -160,12 +188,17 @@ class Supervisor:
         self.controller = controller
         self.kin = controller.kin
         self.limits = limits or SupervisorLimits()
+        frac = self.limits.joint_accel_fraction
+        self.limiter = JointMotionLimiter(self.kin.dq_max, self.kin.ddq_max, self.kin.dddq_max, fraction=frac)
         self.state = State.APPROACH
         self.reason = "start: establishing contact"
         self.transitions: list[Transition] = []
         self.normal_paused: str = ""  # why A-SEE is paused ("" = running)
         self._T_start: np.ndarray | None = None
         self._since = 0.0  # time the current state began
+        self._hold_entered = 0.0  # time the current hold began
+        self._hold_before = 0.0  # hold time of the earlier holds of this run
+        self._left_hold: float | None = None  # time the last hold ended
         self._hard_count = 0
         self._low_since: float | None = None
         self._approach_from: np.ndarray | None = None
@@ -176,9 +209,12 @@ class Supervisor:
         self._hold_kind = ""
         self._t0 = 0.0
         self._force_last: tuple[float, float] | None = None
+        self._force_candidate: list | None = None  # [level, readings] of a possible new force level
         self._laser_last: tuple[float, np.ndarray] | None = None
         self._laser_seen_t: float | None = None
         self._laser_jump = False
+        self._retreat_from: np.ndarray | None = None  # (position, direction) of a retreat, base frame [m]
+        self._can_retreat = True
 
     # --- bookkeeping ------------------------------------------------------------------
     @property
@@ -193,18 +229,61 @@ class Supervisor:
         (log.warning if target in (State.HOLD, State.ABORT) else log.info)(
             "t=%.3f s %s -> %s: %s", t, self.state.value, target.value, reason
         )
+        if target == State.HOLD and self.state != State.HOLD:
+            if self._left_hold is None or t - self._left_hold > self.limits.hold_clear_s:
+                self._hold_before = 0.0  # a new run of holds
+            self._hold_entered = t
+        elif target != State.HOLD and self.state == State.HOLD:
+            self._hold_before += t - self._hold_entered
+            self._left_hold = t
         self.state, self.reason, self._since, self._hold_kind = target, reason, t, hold_kind
         if target == State.APPROACH:
             self._approach_from = None
         if target != State.DONE:
             self._converged_since = None
 
-    def _abort(self, t: float, reason: str) -> StopCommand:
-        self._go(t, State.ABORT, reason)
-        return StopCommand(f"abort: {reason}", latched=True)
+    def hold_time(self, now: float) -> float:
+        """Time [s] spent in holds of the current run (any kinds; see ``hold_clear_s``)."""
+        return self._hold_before + (now - self._hold_entered if self.state == State.HOLD else 0.0)
 
-    def _hold_still(self, t: float, reason: str) -> StopCommand:
+    def _abort(self, t: float, reason: str, state: RobotState, retreat: bool = True) -> JointVelocityCommand | StopCommand:
+        """Go to ``abort`` and start the controlled retreat (or stop at once where no retreat is possible)."""
+        self._go(t, State.ABORT, reason)
+        self._can_retreat = self._can_retreat and retreat
+        return self._retreat(t, state)
+
+    def _rest(self, t: float, reason: str) -> StopCommand:
+        """Zero velocity, not latched: the arm decelerates within its own limits; the next motion starts from rest."""
+        self.limiter.reset()
         return StopCommand(reason)
+
+    def _retreat(self, now: float, state: RobotState) -> JointVelocityCommand | StopCommand:
+        """Abort: back away along the probe axis by ``retreat_m`` at ``retreat_speed_m_s``, then a latched stop."""
+        lim = self.limits
+        stop = StopCommand(f"abort: {self.reason}", latched=True)
+        if not self._can_retreat:
+            return stop
+        T = self.kin.pose_and_jacobian_unchecked(state.q)[0]
+        if self._retreat_from is None:
+            self._retreat_from = np.concatenate([T[:3, 3], -T[:3, 2]])
+        moved = float((T[:3, 3] - self._retreat_from[:3]) @ self._retreat_from[3:])
+        if moved >= lim.retreat_m:
+            self._can_retreat = False
+            return stop
+        twist = np.array([0.0, 0.0, -lim.retreat_speed_m_s, 0.0, 0.0, 0.0])
+        cmd = self.controller.command(state, twist, {})
+        if isinstance(cmd, StopCommand):
+            self._can_retreat = False
+            return stop
+        dq, blocked = self._envelope(state, cmd, workspace=False)
+        if blocked:
+            self._can_retreat = False
+            return stop
+        return self._out(state, dq, {}, twist)
+
+    def _out(self, state: RobotState, dq_target: np.ndarray, laws: dict, twist: np.ndarray) -> JointVelocityCommand:
+        """The command that leaves: jerk-limited towards ``dq_target``, with the probe twist it executes."""
+        return self.controller.executed(state, self.limiter.step(dq_target), laws, twist)
 
     # --- checks ------------------------------------------------------------------------
     def _check_lasers(self, lasers: Stamped | None, now: float) -> tuple[bool, str]:
@@ -242,12 +321,22 @@ class Supervisor:
         return ""
 
     def _force_plausible(self, f: float, now: float) -> str:
-        """``""`` if ``f`` is within ``force_jump_n`` of the last accepted reading (then accepted)."""
-        last = self._force_last
-        if last is not None and abs(f - last[1]) > self.limits.force_jump_n:
-            return f"force: implausible jump {last[1]:.1f} -> {f:.1f} N"
-        self._force_last = (now, f)
-        return ""
+        """``""`` if ``f`` is accepted: within ``force_jump_n`` of the last accepted reading, or the
+        ``force_level_readings``-th reading in a row at one new level; else why not."""
+        lim, last = self.limits, self._force_last
+        if last is None or abs(f - last[1]) <= lim.force_jump_n:
+            self._force_last, self._force_candidate = (now, f), None
+            return ""
+        cand = self._force_candidate
+        if cand is not None and abs(f - cand[0]) <= lim.force_jump_n:
+            cand[1] += 1
+        else:
+            cand = self._force_candidate = [f, 1]
+        if cand[1] >= lim.force_level_readings:
+            log.warning("t=%.3f s force: new level %.1f N accepted after %d readings", now, f, cand[1])
+            self._force_last, self._force_candidate = (now, f), None
+            return ""
+        return f"force: implausible jump {last[1]:.1f} -> {f:.1f} N"
 
     def _watch_images(self, features: Stamped | None) -> bool:
         """Anatomy present (not lost for ``anatomy_lost_frames`` frames); counts frames without anatomy."""
@@ -270,7 +359,7 @@ class Supervisor:
         return now - last - self.limits.image_timeout_s
 
     # --- envelope ----------------------------------------------------------------------
-    def _envelope(self, state: RobotState, cmd: JointVelocityCommand) -> tuple[np.ndarray, str]:
+    def _envelope(self, state: RobotState, cmd: JointVelocityCommand, workspace: bool = True) -> tuple[np.ndarray, str]:
         """Scale ``dq`` into the speed limits; zero it (with a reason) if it would leave the envelope."""
         lim, kin = self.limits, self.kin
         dq = np.asarray(cmd.dq, dtype=float)
@@ -291,7 +380,7 @@ class Supervisor:
             j = int(np.nonzero(near_lo | near_hi)[0][0])
             return np.zeros_like(dq), f"joint {j + 1} at its position limit"
         # workspace around the start pose, looking ahead (first-order prediction from the twist)
-        if self._T_start is not None:
+        if workspace and self._T_start is not None:
             v = J @ dq
             now_t, now_r, axis = _offset(self._T_start, T)
             next_t = float(np.linalg.norm(T[:3, 3] - self._T_start[:3, 3] + v[:3] * lim.horizon_s))
@@ -309,6 +398,7 @@ class Supervisor:
     # --- the step ----------------------------------------------------------------------
     def reset(self) -> None:
         self.controller.reset()
+        self.limiter.reset()
 
     def step(
         self,
@@ -319,29 +409,40 @@ class Supervisor:
         features: Stamped | None = None,
     ) -> JointVelocityCommand | StopCommand:
         lim = self.limits
-        if self.state == State.ABORT:
-                return StopCommand(f"abort: {self.reason}", latched=True)
         if state is None:
-            return self._hold_still(now, "robot state: missing")
+            return StopCommand(f"abort: {self.reason}", latched=True) if self.state == State.ABORT else \
+                self._rest(now, "robot state: missing")
         q, dq = np.asarray(state.q, dtype=float), np.asarray(state.dq, dtype=float)
         if q.shape != (self.kin.nq,) or dq.shape != (self.kin.nq,):
-            return self._abort(now, f"robot state: expected {self.kin.nq} joints, got shapes {q.shape}, {dq.shape}")
+            return self._abort(now, f"robot state: expected {self.kin.nq} joints, got shapes {q.shape}, {dq.shape}", state,
+                               retreat=False)
         if not (np.isfinite(q).all() and np.isfinite(dq).all() and math.isfinite(state.t)):
-            return self._abort(now, "robot state: non-finite joints")
+            return self._abort(now, "robot state: non-finite joints", state, retreat=False)
+        if self.state == State.ABORT:
+            return self._retreat(now, state)
         if now - state.t > self.controller.max_state_age_s:
-            return self._hold_still(now, f"robot state: stale ({(now - state.t) * 1e3:.1f} ms old)")
+            return self._rest(now, f"robot state: stale ({(now - state.t) * 1e3:.1f} ms old)")
         if self._T_start is None:
             self._T_start, self._t0 = self.kin.probe_pose(q), now
 
         bad_force = self._check_force(force, now)
         if bad_force:
-            return self._abort(now, bad_force)
+            return self._abort(now, bad_force, state)
         f = float(force.value)
-        implausible = self._force_plausible(f, now)
-        if implausible:
-            if now - self._force_last[0] >= lim.force_jump_s:
-                return self._abort(now, f"{implausible} for {lim.force_jump_s * 1e3:.0f} ms")
-            return self._hold_still(now, implausible)
+        # --- force limits, on the raw reading (before the plausibility gate) ---
+        self._hard_count = self._hard_count + 1 if f > lim.force_hard_n else 0
+        if self._hard_count >= lim.force_hard_steps:
+            return self._abort(now, f"force {f:.1f} N above the hard limit {lim.force_hard_n} N", state)
+        if f > lim.force_soft_n:
+            self._go(now, State.HOLD, f"force {f:.1f} N above the soft limit {lim.force_soft_n} N", "force")
+        over_force = self.state == State.HOLD and self._hold_kind == "force"
+        if not over_force:
+            implausible = self._force_plausible(f, now)
+            if implausible:
+                if now - self._force_last[0] >= lim.force_jump_s:
+                    return self._abort(now, f"{implausible}: no plausible reading for {lim.force_jump_s * 1e3:.0f} ms",
+                                       state)
+                return self._rest(now, implausible)
         lasers_ok, laser_reason = self._check_lasers(lasers, now)
         if lasers_ok != (not self.normal_paused):
             if lasers_ok:
@@ -352,12 +453,6 @@ class Supervisor:
         anatomy = self._watch_images(features)
         fresh = features is not None and math.isfinite(features.t) and self._image_overdue(features, now) <= 0
 
-        # --- force rules (every state) ---
-        self._hard_count = self._hard_count + 1 if f > lim.force_hard_n else 0
-        if self._hard_count >= lim.force_hard_steps:
-            return self._abort(now, f"force {f:.1f} N above the hard limit {lim.force_hard_n} N")
-        if f > lim.force_soft_n:
-            self._go(now, State.HOLD, f"force {f:.1f} N above the soft limit {lim.force_soft_n} N", "force")
         if self.state in (State.SERVO, State.DONE, State.HOLD) and f < lim.contact_lost_n:
             self._low_since = now if self._low_since is None else self._low_since
             if now - self._low_since >= lim.contact_lost_s:
@@ -373,11 +468,12 @@ class Supervisor:
             if f >= lim.contact_n:
                 self._go(now, State.SERVO, f"contact established ({f:.2f} N)")
             elif np.linalg.norm(T[:3, 3] - self._approach_from) > lim.approach_max_m:
-                return self._abort(now, f"contact not made within {lim.approach_max_m * 1e3:.0f} mm of approach")
+                return self._abort(now, f"contact not made within {lim.approach_max_m * 1e3:.0f} mm of approach", state)
         if self.state == State.HOLD:
             kind = self._hold_kind
             if kind == "force" and f < lim.force_resume_n:
                 self._go(now, State.SERVO, f"force back to {f:.1f} N")
+                self._force_last, self._force_candidate = (now, f), None
             elif kind == "image" and self._image_overdue(features, now) <= 0:
                 self._go(now, State.SERVO, "images back")
             elif kind == "anatomy" and anatomy and fresh:
@@ -390,9 +486,9 @@ class Supervisor:
                 self._go(now, State.HOLD, f"anatomy lost: no PL and no RS in {self._lost_frames} frames", "anatomy")
         if self.state == State.HOLD:
             if self._hold_kind == "anatomy" and self._lost_since is not None and now - self._lost_since > lim.anatomy_abort_s:
-                return self._abort(now, f"anatomy lost for more than {lim.anatomy_abort_s} s")
-            if now - self._since > lim.hold_timeout_s:
-                return self._abort(now, f"hold for more than {lim.hold_timeout_s} s ({self.reason})")
+                return self._abort(now, f"anatomy lost for more than {lim.anatomy_abort_s} s", state)
+            if self.hold_time(now) > lim.hold_timeout_s:
+                return self._abort(now, f"holds for more than {lim.hold_timeout_s} s (now: {self.reason})", state)
 
         # --- the twist of the state ---
         laws = self.controller.laws(now, lasers if lasers_ok else None, force, features if fresh else None)
@@ -400,14 +496,21 @@ class Supervisor:
         normal = laws["normal"] if lasers_ok and laws["normal"].valid else zero
         force_law = laws["force"]
         if not force_law.valid:
-            return self._abort(now, f"force law: {force_law.reason}")
+            return self._abort(now, f"force law: {force_law.reason}", state)
         ibvs = laws["ibvs"]
         use_ibvs = self.state in (State.SERVO, State.DONE) and ibvs.valid
+        used = {"normal": normal, "force": force_law, "ibvs": ibvs if use_ibvs else zero}
         if self.state == State.APPROACH:
             twist = np.zeros(6)
             twist[2] = lim.approach_speed_m_s
+            used = {}
+        elif self.state == State.HOLD and self._hold_kind == "force":
+            twist = np.zeros(6)
+            twist[2] = -lim.backoff_speed_m_s  # over-force: back off along the probe axis, nothing else moves
+            used = {}
         elif self.state == State.HOLD and self._hold_kind in ("workspace", "joint"):
             twist = fuse_twists(zero, zero, force_law, self.controller.limits.axial_owner)
+            used = {"force": force_law}
         else:
             twist = fuse_twists(normal, ibvs if use_ibvs else zero, force_law, self.controller.limits.axial_owner)
         if self.state in (State.SERVO, State.DONE) and use_ibvs:
@@ -423,14 +526,14 @@ class Supervisor:
                 if self.state == State.DONE:
                     self._go(now, State.SERVO, "IBVS moving again (the error grew)")
         twist = limit_twist(twist, self.controller.limits)
-        cmd = self.controller.command(state, twist, {"normal": normal, "force": force_law, "ibvs": ibvs if use_ibvs else zero})
+        cmd = self.controller.command(state, twist, used)
         if isinstance(cmd, StopCommand):
-            return self._abort(now, cmd.reason) if cmd.latched else self._hold_still(now, cmd.reason)
+            return self._abort(now, cmd.reason, state, retreat=False) if cmd.latched else self._rest(now, cmd.reason)
         dq_safe, blocked = self._envelope(state, cmd)
         if blocked and self.state != State.HOLD or blocked and self._hold_kind not in ("workspace", "joint"):
             # sticky: the envelope was reached, so the navigation went wrong; it ends in the hold timeout
             self._go(now, State.HOLD, blocked, "joint" if blocked.startswith("joint") else "workspace")
-        return JointVelocityCommand(dq=dq_safe, twist_probe=cmd.twist_probe, laws=cmd.laws)
+        return self._out(state, dq_safe, used, twist)
 
 
 def _offset(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float, np.ndarray]:

@@ -24,8 +24,11 @@ Kinds and the meaning of ``magnitude``:
 ``deep_breath``   breathing amplitude times ``magnitude`` during the window (1 s ramps)
 ================  ==============================================================
 
-Every corrupted sample is known to the wrapper (:meth:`FaultyWorld.corrupted`),
-so an auditor can check that no command was computed from it.
+Every corrupted sample is known to the wrapper: ``corrupted_frames``,
+``corrupted_lasers`` and ``corrupted_force`` hold the time stamps of the corrupted
+frames (blank) and readings, and ``events`` lists every injected corruption,
+dropped and delayed frames included, as ``(t, kind)``; so an auditor can check that
+no command was computed from them.
 """
 
 from __future__ import annotations
@@ -153,8 +156,10 @@ class FaultyWorld:
             world.set_motion(BodyMotion(schedule))
         self._rng = np.random.default_rng([seed, 0xFA17])
         self._frames: list[Frame] = []
+        self.corrupted_frames: set[float] = set()
         self.corrupted_lasers: set[float] = set()
         self.corrupted_force: set[float] = set()
+        self.events: list[tuple[float, str]] = []
 
     def __getattr__(self, name):  # everything else (geometry, sip_pose, true_force, ...) is the world's
         return getattr(self.world, name)
@@ -167,15 +172,19 @@ class FaultyWorld:
             dark = np.clip(self._rng.normal(6.0, 3.0, (h, w)), 0, 255).astype(np.uint8)
             empty = np.zeros_like(frame.pl_instances)
             frame = replace(frame, image=dark, pl_instances=empty, rs_instances=empty, coupling=0.0)
+            self.corrupted_frames.add(frame.t)
+            self.events.append((t, "gel_loss"))
         self._frames.append(frame)
         delays = self.schedule.active("frame_delay", t)
         if delays:
             delay = max(f.magnitude for f in delays)
             old = [f for f in self._frames if f.t <= t - delay + 1e-9]
             self._frames = self._frames[-64:]
+            self.events.append((t, "frame_delay"))
             return old[-1] if old else None
         self._frames = self._frames[-64:]
         if self.schedule.active("frame_drop", t):
+            self.events.append((t, "frame_drop"))
             return None
         return frame
 
@@ -185,22 +194,26 @@ class FaultyWorld:
         for f in self.schedule.active("laser_dropout", t):
             d[f.index] = math.nan if f.magnitude < 0.5 else math.inf
             self.corrupted_lasers.add(t)
+            self.events.append((t, "laser_dropout"))
         for f in self.schedule.active("laser_spike", t):
             d[f.index] += f.magnitude
             self.corrupted_lasers.add(t)
+            self.events.append((t, "laser_spike"))
         return d
 
     # --- force --------------------------------------------------------------------------
     def contact_force(self, T_base_probe: np.ndarray, t: float) -> float:
         f = self.world.contact_force(T_base_probe, t)
         for fault in self.schedule.active("force_bias", t):
-            f += fault.magnitude
+            f += fault.magnitude  # a bias is not flagged: no sensor can tell it, the truth-based checks judge it
         for fault in self.schedule.active("force_spike", t):
             f += fault.magnitude
             self.corrupted_force.add(t)
+            self.events.append((t, "force_spike"))
         if self.schedule.active("force_dropout", t):
             f = math.nan
             self.corrupted_force.add(t)
+            self.events.append((t, "force_dropout"))
         return f
 
 

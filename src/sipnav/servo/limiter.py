@@ -1,0 +1,87 @@
+"""Jerk- and acceleration-limited joint velocity commands that keep their direction.
+
+A Panda refuses a joint-velocity command stream whose acceleration or jerk
+exceeds its limits (a *reflex*: the arm stops). Control laws jump, at every new
+image for instance, so the last stage of the command path turns each target
+velocity into the next 1 kHz sample of a smooth profile towards it.
+
+Why not a per-joint time-optimal generator (Ruckig, libfranka's own)? Run per
+joint, its profiles end together but differ in shape whenever they cannot be
+phase-synchronised (from any state with non-proportional accelerations), so
+during every transient the joints move in a mix the laws never asked for: the
+probe drifts sideways (measured on a navigation: up to 0.7 mm/s along probe y
+and 1.7 mrad/s about z, axes no law drives). Here every change is a uniform
+scaling of one vector, so the command stays a linear combination of what the
+laws asked for: a motion none of them requested cannot appear (the auditor of
+the fault campaign checks exactly this).
+
+The profile is a first-order approach to the target (time constant ``tau_s``)
+whose acceleration is limited in jerk and magnitude, per joint, by scaling the
+whole jerk vector.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = ["JointMotionLimiter"]
+
+
+class JointMotionLimiter:
+    """Next joint-velocity sample towards a target, within velocity, acceleration and jerk limits.
+
+    Parameters
+    ----------
+    dq_max, ddq_max, dddq_max: ``(n,)`` limits [rad/s, rad/s^2, rad/s^3].
+    dt: control period [s].
+    fraction: the limits used are this fraction of the given ones (margin for the arm's own checks).
+    tau_s: time constant of the approach to the target [s].
+    """
+
+    #: Closer than this to the target [rad/s], with almost no acceleration left, the profile has arrived.
+    SNAP_RAD_S = 1e-6
+
+    def __init__(self, dq_max: np.ndarray, ddq_max: np.ndarray, dddq_max: np.ndarray, dt: float = 1e-3,
+                 fraction: float = 0.9, tau_s: float = 0.004) -> None:
+        lims = [np.asarray(v, dtype=float) for v in (dq_max, ddq_max, dddq_max)]
+        n = lims[0].size
+        if any(v.shape != (n,) or not np.all(np.isfinite(v)) or np.any(v <= 0) for v in lims):
+            raise ValueError(f"JointMotionLimiter: limits must be positive finite ({n},) vectors, got {lims!r}")
+        if not (math.isfinite(dt) and dt > 0):
+            raise ValueError(f"JointMotionLimiter: dt={dt!r} must be > 0 s")
+        if not 0 < fraction <= 1:
+            raise ValueError(f"JointMotionLimiter: fraction={fraction!r} must lie in (0, 1]")
+        if not (math.isfinite(tau_s) and tau_s >= dt):
+            raise ValueError(f"JointMotionLimiter: tau_s={tau_s!r} must be at least dt={dt!r}")
+        self.n, self.dt, self.fraction, self.tau_s = n, float(dt), float(fraction), float(tau_s)
+        self.dq_max, self.ddq_max, self.dddq_max = (fraction * v for v in lims)
+        self.reset()
+
+    def reset(self, dq: np.ndarray | None = None) -> None:
+        """Start the next profile from velocity ``dq`` (zero if None) at zero acceleration."""
+        self.dq = np.zeros(self.n) if dq is None else np.asarray(dq, dtype=float).copy()
+        self.ddq = np.zeros(self.n)
+
+    def step(self, target_dq: np.ndarray) -> np.ndarray:
+        """The next command ``(n,)`` [rad/s] on the way to ``target_dq``."""
+        target = np.asarray(target_dq, dtype=float)
+        if target.shape != (self.n,) or not np.all(np.isfinite(target)):
+            raise ValueError(f"JointMotionLimiter.step: target_dq must be a finite ({self.n},) vector, got {target_dq!r}")
+        over = np.max(np.abs(target) / self.dq_max)
+        if over > 1.0:
+            target = target / over  # same direction, within the velocity limits
+        dt = self.dt
+        jerk = ((target - self.dq) / self.tau_s - self.ddq) / dt
+        # one scale for the whole jerk vector: within the jerk limits, and keeping the acceleration within its own
+        s = min(1.0, float(np.min(self.dddq_max / np.maximum(np.abs(jerk), 1e-300))))
+        step = jerk * dt
+        for j in np.nonzero(step)[0]:
+            bound = self.ddq_max[j] - self.ddq[j] if step[j] > 0 else -self.ddq_max[j] - self.ddq[j]
+            s = min(s, max(bound / step[j], 0.0))
+        self.ddq = self.ddq + s * step
+        self.dq = self.dq + self.ddq * dt
+        if np.max(np.abs(self.dq - target)) < self.SNAP_RAD_S and np.max(np.abs(self.ddq) / self.ddq_max) < 1e-3:
+            self.dq, self.ddq = target.copy(), np.zeros(self.n)  # arrived (exactly at rest, for a zero target)
+        return self.dq.copy()
