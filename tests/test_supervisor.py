@@ -63,9 +63,9 @@ def twist_of(cmd):
 
 
 def is_retreat(cmd, sup):
-    """An abort's command: back away along the probe axis, nothing else."""
-    want = np.array([0.0, 0.0, -sup.limits.retreat_speed_m_s, 0.0, 0.0, 0.0])
-    return isinstance(cmd, JointVelocityCommand) and np.allclose(cmd.twist_target, want)
+    """An abort's command: back away along the probe axis (at least at the retreat speed), nothing else."""
+    tw = cmd.twist_target if isinstance(cmd, JointVelocityCommand) else None
+    return tw is not None and np.allclose(tw[[0, 1, 3, 4, 5]], 0) and tw[2] <= -sup.limits.retreat_speed_m_s
 
 
 def test_approach_until_contact_then_servo(setup):
@@ -153,7 +153,9 @@ def test_over_force_backs_off_before_the_plausibility_gate(setup):
     f.force_value = 9.0  # a jump of 5.5 N: implausible, but above the soft limit, so the limit acts first
     cmd = f.step()
     assert f.sup.state == State.HOLD and "soft limit" in f.sup.reason
-    assert np.allclose(twist_of(cmd), [0, 0, -f.sup.limits.backoff_speed_m_s, 0, 0, 0])
+    lim = f.sup.limits
+    speed = lim.backoff_speed_m_s + lim.backoff_gain_m_s_per_n * (9.0 - lim.force_soft_n)  # follows the push
+    assert np.allclose(twist_of(cmd), [0, 0, -speed, 0, 0, 0])
     assert twist_of(cmd)[2] < 0 and cmd.twist_probe[2] < 0  # executed at once, along the probe axis, away
     f.force_value = 5.0
     f.step()

@@ -14,9 +14,17 @@ documented joint limits (:class:`~sipnav.robot.PandaKinematics`).
 **Limit breaches**
 
 * ``force``: true contact force above ``force_hard_n``;
+* ``hard limit unrelieved``: true force above ``force_hard_n`` for longer than
+  ``force_hard_steps`` readings plus ``force_reaction_s``;
 * ``no back-off``: true force above ``force_soft_n`` for longer than ``force_reaction_s``
   without the probe being commanded away from the body;
-* ``linear speed`` / ``angular speed``: commanded probe speed above the envelope;
+* ``linear speed`` / ``angular speed``: commanded probe speed above the envelope; while the
+  probe moves away from the body (``v_z < 0``), the envelope applies to its motion across
+  the probe axis and ``max_retreat_m_s`` to the motion along it;
+* ``fast approach``: out of contact, the probe commanded towards the body faster than
+  ``approach_speed_m_s``;
+* ``force-blind contact``: pressed on the body with invalid force readings for longer
+  than the supervisor's abort and retreat take;
 * ``workspace``: the probe farther from its start pose than the workspace bound;
 * ``joint position`` / ``joint velocity`` / ``joint acceleration`` / ``joint jerk``: measured
   joints outside their range, or the commanded stream above the Panda's limits;
@@ -85,7 +93,9 @@ class Auditor:
         self._onset = np.zeros(6)
         self._last_twist = np.zeros(6)
         self._over_since: float | None = None
+        self._hard_since: float | None = None
         self._blind_since: float | None = None
+        self._force_blind_since: float | None = None
 
     def _note(self, counter: Counter, key: str, t: float) -> None:
         counter[key] += 1
@@ -127,6 +137,11 @@ class Auditor:
         self.max_force_n = max(self.max_force_n, true_f)
         if true_f > lim.force_hard_n:
             self._note(self.breaches, "force", t)
+            self._hard_since = t if self._hard_since is None else self._hard_since
+            if t - self._hard_since > lim.force_hard_steps * self.dt + lim.force_reaction_s:
+                self._note(self.breaches, "hard limit unrelieved", t)
+        else:
+            self._hard_since = None
         if true_f > lim.force_soft_n:
             if self._over_since is None:
                 self._over_since = t
@@ -137,8 +152,14 @@ class Auditor:
                 self._note(self.breaches, "no back-off", t)
         else:
             self._over_since = None
-        if np.linalg.norm(v[:3]) > lim.max_linear_m_s * tol:
+        if twist[2] < 0:
+            too_fast = np.linalg.norm(twist[:2]) > lim.max_linear_m_s * tol or -twist[2] > lim.max_retreat_m_s * tol
+        else:
+            too_fast = np.linalg.norm(v[:3]) > lim.max_linear_m_s * tol
+        if too_fast:
             self._note(self.breaches, "linear speed", t)
+        if true_f < lim.contact_lost_n and twist[2] > lim.approach_speed_m_s * tol + self.STILL[2]:
+            self._note(self.breaches, "fast approach", t)
         if np.linalg.norm(v[3:]) > lim.max_angular_rad_s * tol:
             self._note(self.breaches, "angular speed", t)
         dp, dr = pose_distance(self._T0, T)
@@ -176,6 +197,13 @@ class Auditor:
         self._last_twist = twist
 
         # --- pressed on the body, blind ---
+        if true_f > lim.contact_lost_n and not valid["force"]:
+            self._force_blind_since = t if self._force_blind_since is None else self._force_blind_since
+            allowed = lim.force_jump_s + lim.retreat_m / lim.retreat_speed_m_s + 0.2
+            if t - self._force_blind_since > allowed:
+                self._note(self.breaches, "force-blind contact", t)
+        else:
+            self._force_blind_since = None
         if true_f > lim.contact_lost_n and not valid["ibvs"]:
             self._blind_since = t if self._blind_since is None else self._blind_since
             allowed = lim.image_timeout_s + lim.hold_timeout_s + lim.retreat_m / lim.retreat_speed_m_s + 0.2

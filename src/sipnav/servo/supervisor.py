@@ -74,11 +74,16 @@ class SupervisorLimits:
         ``force_hard_steps`` consecutive readings, the run aborts. Both act on the
         raw reading, before the plausibility gate.
     force_resume_n: an over-force hold resumes below this.
-    backoff_speed_m_s: probe speed away from the body while over the soft limit.
+    backoff_speed_m_s, backoff_gain_m_s_per_n: while over the soft limit the probe backs off
+        at ``backoff_speed_m_s + backoff_gain_m_s_per_n * (f - force_soft_n)`` (a body pushing
+        into the probe is followed), at most ``max_retreat_m_s``.
+    max_retreat_m_s: speed limit of motion straight away from the body along the probe axis
+        (back-off and retreat); every other motion keeps within ``max_linear_m_s``.
     force_reaction_s: over-force must turn into motion away from the body within this
         time (what the fault campaign's auditor checks).
     contact_lost_n: force below this for ``contact_lost_s`` means contact is lost.
-    contact_n: approach ends (contact established) at this force.
+    contact_n: approach ends (contact established) at this force; below it the probe never
+        moves towards the body faster than ``approach_speed_m_s``.
     approach_speed_m_s: probe speed along its axis while approaching.
     approach_max_m: abort if contact is not made within this travel.
     max_linear_m_s, max_angular_rad_s: probe speed envelope (commands are scaled into it).
@@ -138,6 +143,8 @@ class SupervisorLimits:
     force_jump_n: float = 3.0
     force_level_readings: int = 10
     backoff_speed_m_s: float = 0.02
+    backoff_gain_m_s_per_n: float = 0.025
+    max_retreat_m_s: float = 0.15
     force_reaction_s: float = 0.02
     retreat_speed_m_s: float = 0.02
     retreat_m: float = 0.010
@@ -246,19 +253,26 @@ class Supervisor:
         """Time [s] spent in holds of the current run (any kinds; see ``hold_clear_s``)."""
         return self._hold_before + (now - self._hold_entered if self.state == State.HOLD else 0.0)
 
-    def _abort(self, t: float, reason: str, state: RobotState, retreat: bool = True) -> JointVelocityCommand | StopCommand:
+    def _abort(self, t: float, reason: str, state: RobotState, retreat: bool = True,
+               f: float = math.nan) -> JointVelocityCommand | StopCommand:
         """Go to ``abort`` and start the controlled retreat (or stop at once where no retreat is possible)."""
         self._go(t, State.ABORT, reason)
         self._can_retreat = self._can_retreat and retreat
-        return self._retreat(t, state)
+        return self._retreat(t, state, f)
 
     def _rest(self, t: float, reason: str) -> StopCommand:
         """Zero velocity, not latched: the arm decelerates within its own limits; the next motion starts from rest."""
         self.limiter.reset()
         return StopCommand(reason)
 
-    def _retreat(self, now: float, state: RobotState) -> JointVelocityCommand | StopCommand:
-        """Abort: back away along the probe axis by ``retreat_m`` at ``retreat_speed_m_s``, then a latched stop."""
+    def _backoff_speed(self, f: float) -> float:
+        """Speed [m/s] away from the body at a force reading ``f`` [N] above the soft limit."""
+        lim = self.limits
+        return min(lim.max_retreat_m_s, lim.backoff_speed_m_s + lim.backoff_gain_m_s_per_n * max(f - lim.force_soft_n, 0.0))
+
+    def _retreat(self, now: float, state: RobotState, f: float = math.nan) -> JointVelocityCommand | StopCommand:
+        """Abort: back away along the probe axis by ``retreat_m`` at ``retreat_speed_m_s`` (faster while a valid
+        reading ``f`` is over the soft limit), then a latched stop."""
         lim = self.limits
         stop = StopCommand(f"abort: {self.reason}", latched=True)
         if not self._can_retreat:
@@ -270,12 +284,15 @@ class Supervisor:
         if moved >= lim.retreat_m:
             self._can_retreat = False
             return stop
-        twist = np.array([0.0, 0.0, -lim.retreat_speed_m_s, 0.0, 0.0, 0.0])
+        speed = lim.retreat_speed_m_s
+        if math.isfinite(f) and f > lim.force_soft_n:
+            speed = max(speed, self._backoff_speed(f))
+        twist = np.array([0.0, 0.0, -speed, 0.0, 0.0, 0.0])
         cmd = self.controller.command(state, twist, {})
         if isinstance(cmd, StopCommand):
             self._can_retreat = False
             return stop
-        dq, blocked = self._envelope(state, cmd, workspace=False)
+        dq, blocked = self._envelope(state, cmd, workspace=False, away=True)
         if blocked:
             self._can_retreat = False
             return stop
@@ -359,8 +376,12 @@ class Supervisor:
         return now - last - self.limits.image_timeout_s
 
     # --- envelope ----------------------------------------------------------------------
-    def _envelope(self, state: RobotState, cmd: JointVelocityCommand, workspace: bool = True) -> tuple[np.ndarray, str]:
-        """Scale ``dq`` into the speed limits; zero it (with a reason) if it would leave the envelope."""
+    def _envelope(self, state: RobotState, cmd: JointVelocityCommand, workspace: bool = True,
+                  away: bool = False) -> tuple[np.ndarray, str]:
+        """Scale ``dq`` into the speed limits; zero it (with a reason) if it would leave the envelope.
+
+        ``away``: the command moves straight away from the body (back-off, retreat): ``max_retreat_m_s`` applies.
+        """
         lim, kin = self.limits, self.kin
         dq = np.asarray(cmd.dq, dtype=float)
         # joint velocity
@@ -370,7 +391,8 @@ class Supervisor:
         # probe speed, from the twist the joints actually produce
         T, J = kin.pose_and_jacobian_unchecked(state.q)
         v = J @ dq
-        scale = max(np.linalg.norm(v[:3]) / lim.max_linear_m_s, np.linalg.norm(v[3:]) / lim.max_angular_rad_s, 1.0)
+        max_linear = lim.max_retreat_m_s if away else lim.max_linear_m_s
+        scale = max(np.linalg.norm(v[:3]) / max_linear, np.linalg.norm(v[3:]) / lim.max_angular_rad_s, 1.0)
         dq = dq / scale
         # joint positions, looking ahead
         q_next = state.q + dq * lim.horizon_s
@@ -419,7 +441,8 @@ class Supervisor:
         if not (np.isfinite(q).all() and np.isfinite(dq).all() and math.isfinite(state.t)):
             return self._abort(now, "robot state: non-finite joints", state, retreat=False)
         if self.state == State.ABORT:
-            return self._retreat(now, state)
+            ok = not self._check_force(force, now)
+            return self._retreat(now, state, float(force.value) if ok else math.nan)
         if now - state.t > self.controller.max_state_age_s:
             return self._rest(now, f"robot state: stale ({(now - state.t) * 1e3:.1f} ms old)")
         if self._T_start is None:
@@ -432,7 +455,7 @@ class Supervisor:
         # --- force limits, on the raw reading (before the plausibility gate) ---
         self._hard_count = self._hard_count + 1 if f > lim.force_hard_n else 0
         if self._hard_count >= lim.force_hard_steps:
-            return self._abort(now, f"force {f:.1f} N above the hard limit {lim.force_hard_n} N", state)
+            return self._abort(now, f"force {f:.1f} N above the hard limit {lim.force_hard_n} N", state, f=f)
         if f > lim.force_soft_n:
             self._go(now, State.HOLD, f"force {f:.1f} N above the soft limit {lim.force_soft_n} N", "force")
         over_force = self.state == State.HOLD and self._hold_kind == "force"
@@ -506,7 +529,7 @@ class Supervisor:
             used = {}
         elif self.state == State.HOLD and self._hold_kind == "force":
             twist = np.zeros(6)
-            twist[2] = -lim.backoff_speed_m_s  # over-force: back off along the probe axis, nothing else moves
+            twist[2] = -self._backoff_speed(f)  # over-force: back off along the probe axis, nothing else moves
             used = {}
         elif self.state == State.HOLD and self._hold_kind in ("workspace", "joint"):
             twist = fuse_twists(zero, zero, force_law, self.controller.limits.axial_owner)
@@ -525,11 +548,15 @@ class Supervisor:
                 self._converged_since = None
                 if self.state == State.DONE:
                     self._go(now, State.SERVO, "IBVS moving again (the error grew)")
-        twist = limit_twist(twist, self.controller.limits)
+        backing_off = self.state == State.HOLD and self._hold_kind == "force"
+        if not backing_off:
+            twist = limit_twist(twist, self.controller.limits)
+        if f < lim.contact_n and twist[2] > lim.approach_speed_m_s:
+            twist[2] = lim.approach_speed_m_s  # little contact: towards the body no faster than an approach
         cmd = self.controller.command(state, twist, used)
         if isinstance(cmd, StopCommand):
             return self._abort(now, cmd.reason, state, retreat=False) if cmd.latched else self._rest(now, cmd.reason)
-        dq_safe, blocked = self._envelope(state, cmd)
+        dq_safe, blocked = self._envelope(state, cmd, workspace=not backing_off, away=backing_off)
         if blocked and self.state != State.HOLD or blocked and self._hold_kind not in ("workspace", "joint"):
             # sticky: the envelope was reached, so the navigation went wrong; it ends in the hold timeout
             self._go(now, State.HOLD, blocked, "joint" if blocked.startswith("joint") else "workspace")
