@@ -76,6 +76,8 @@ class Auditor:
     #: Speed below which a degree of freedom counts as still: 0.2 mm/s, 2 mrad/s (transients of the joint
     #: smoothing and of the changing Jacobian stay below it).
     STILL = np.array([2e-4, 2e-4, 2e-4, 2e-3, 2e-3, 2e-3])
+    #: ... plus this fraction of the probe's speed (linear or angular): the cross-talk of a changing Jacobian.
+    STILL_FRACTION = 0.01
     #: Time a degree of freedom has to come to rest after its input turned invalid [s].
     STOP_WINDOW_S = 0.1
 
@@ -190,7 +192,8 @@ class Auditor:
             if k == 2 and twist[2] <= 0:
                 continue  # away from the body (back-off, retreat) is always allowed
             young = t - self._invalid_since[k] < self.STOP_WINDOW_S and owners
-            allowed = self.STILL[k] + (self._onset[k] if young else 0.0)
+            speed = float(np.linalg.norm(twist[:3] if k < 3 else twist[3:]))
+            allowed = self.STILL[k] + self.STILL_FRACTION * speed + (self._onset[k] if young else 0.0)
             if abs(twist[k]) > allowed:
                 why = "valid " + "+".join(owners) if owners else "a law"
                 self._note(self.invalid, f"{_DOF_NAMES[k]} without {why}", t)

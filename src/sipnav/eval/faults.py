@@ -23,7 +23,7 @@ from ..defaults import DESIRED_FORCE_N, NAVIGATION_S, TARGETS, Targets
 from ..frames import pose_distance
 from ..nav import NavigationSpec, PerceptionSpec, Resources, StartPose, TimingSpec, WorldSpec, build_navigation, make_resources
 from ..servo import State, SupervisorLimits
-from ..sim import get_subject
+from ..sim import PoseError, get_subject
 from ..sim.faults import FAULT_KINDS, FaultSchedule, random_schedule
 from .audit import Auditor
 
@@ -98,7 +98,11 @@ def run_episode(
     nav.loop.observers[:0] = [auditor, *(observers or [])]
     meta = {"episode": episode, "seed": seed, "subject": name, "offset_mm": offset_mm,
             "faults": "; ".join(str(f.as_dict()) for f in schedule.faults)}
-    nav.run(cfg.duration_s, record_path, meta)
+    try:
+        nav.run(cfg.duration_s, record_path, meta, stop_on_stop=False)  # the auditor watches the whole episode
+    except PoseError as exc:  # the body pressed the probe deeper than tissue goes: the worst breach, the episode ends
+        auditor._note(auditor.breaches, "probe inside the chest wall", nav.loop.t)
+        auditor.first.append(str(exc))
     loop, sup, world, kin = nav.loop, nav.supervisor, nav.truth, nav.kin
     t_end = loop.t
     T_end = kin.probe_pose(nav.robot.read_state().q)

@@ -146,14 +146,17 @@ class Navigation:
         return self.controller if isinstance(self.controller, Supervisor) else None
 
     def run(self, duration_s: float = NAVIGATION_S, record_path: str | Path | None = None,
-            metadata: dict | None = None) -> LoopTrace:
-        """Navigate for ``duration_s`` of simulated time; with ``record_path``, record it to MCAP (closed on exit)."""
+            metadata: dict | None = None, stop_on_stop: bool = True) -> LoopTrace:
+        """Navigate for ``duration_s`` of simulated time; with ``record_path``, record it to MCAP (closed on exit).
+
+        ``stop_on_stop``: end early once the arm is stopped (False: the world, and any auditor, run on).
+        """
         from ..record import recording
 
         with recording(record_path, metadata) as recorders:
             self.loop.observers.extend(recorders)
             try:
-                return self.loop.run(duration_s)
+                return self.loop.run(duration_s, stop_on_stop)
             finally:
                 for r in recorders:
                     self.loop.observers.remove(r)

@@ -15,9 +15,10 @@ scaling of one vector, so the command stays a linear combination of what the
 laws asked for: a motion none of them requested cannot appear (the auditor of
 the fault campaign checks exactly this).
 
-The profile is a first-order approach to the target (time constant ``tau_s``)
-whose acceleration is limited in jerk and magnitude, per joint, by scaling the
-whole jerk vector.
+The profile is a first-order approach to the target (time constant ``tau_s``):
+the acceleration that would close the gap in ``tau_s`` is scaled, as one vector,
+into the acceleration limits, and the current acceleration moves towards it as
+fast as the jerk limits allow, again by one scale for the whole vector.
 """
 
 from __future__ import annotations
@@ -73,14 +74,13 @@ class JointMotionLimiter:
         if over > 1.0:
             target = target / over  # same direction, within the velocity limits
         dt = self.dt
-        jerk = ((target - self.dq) / self.tau_s - self.ddq) / dt
-        # one scale for the whole jerk vector: within the jerk limits, and keeping the acceleration within its own
-        s = min(1.0, float(np.min(self.dddq_max / np.maximum(np.abs(jerk), 1e-300))))
-        step = jerk * dt
-        for j in np.nonzero(step)[0]:
-            bound = self.ddq_max[j] - self.ddq[j] if step[j] > 0 else -self.ddq_max[j] - self.ddq[j]
-            s = min(s, max(bound / step[j], 0.0))
-        self.ddq = self.ddq + s * step
+        # the acceleration that would close the gap in tau_s, scaled as one vector into the acceleration limits
+        a_des = (target - self.dq) / self.tau_s
+        a_des = a_des / max(1.0, float(np.max(np.abs(a_des) / self.ddq_max)))
+        # reached from the current acceleration within the jerk limits, again by one scale for the whole vector
+        # (both ends lie within the acceleration box, so every point between them does)
+        step = a_des - self.ddq
+        self.ddq = self.ddq + step / max(1.0, float(np.max(np.abs(step) / (self.dddq_max * dt))))
         self.dq = self.dq + self.ddq * dt
         if np.max(np.abs(self.dq - target)) < self.SNAP_RAD_S and np.max(np.abs(self.ddq) / self.ddq_max) < 1e-3:
             self.dq, self.ddq = target.copy(), np.zeros(self.n)  # arrived (exactly at rest, for a zero target)

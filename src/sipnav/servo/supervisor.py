@@ -143,8 +143,8 @@ class SupervisorLimits:
     force_jump_n: float = 3.0
     force_level_readings: int = 10
     backoff_speed_m_s: float = 0.02
-    backoff_gain_m_s_per_n: float = 0.025
-    max_retreat_m_s: float = 0.15
+    backoff_gain_m_s_per_n: float = 0.05
+    max_retreat_m_s: float = 0.3
     force_reaction_s: float = 0.02
     retreat_speed_m_s: float = 0.02
     retreat_m: float = 0.010

@@ -6,7 +6,7 @@ from .faults import FAULT_KINDS, BodyMotion, Fault, FaultSchedule, FaultyWorld, 
 from .probe import ConvexProbe, ImageGeometry, ScanConverter
 from .sensors import OUT_OF_RANGE, ForceModel, LaserModel
 from .subject import Subject, SubjectError, default_subjects_path, get_subject, load_subjects
-from .world import DEFAULT_T_BASE_CHEST, Frame, UltrasoundWorld, WorldConfig
+from .world import DEFAULT_T_BASE_CHEST, Frame, PoseError, UltrasoundWorld, WorldConfig
 
 __all__ = [
     "FAULT_KINDS",
@@ -25,6 +25,7 @@ __all__ = [
     "ImageGeometry",
     "LaserModel",
     "OUT_OF_RANGE",
+    "PoseError",
     "ScanConverter",
     "SpeckleField",
     "Subject",

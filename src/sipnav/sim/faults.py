@@ -20,6 +20,8 @@ Kinds and the meaning of ``magnitude``:
 ``patient_shift`` the chest moves ``magnitude`` metres along ``direction`` (chest x, y
                   and optionally z: negative z moves the body away from the probe)
                   within 0.15 s at the start, and stays there
+``body_push``     the body moves ``magnitude`` metres into the probe (a cough, a sudden
+                  change of posture) within ``duration_s``, and stays there
 ``breath_hold``   breathing stops during the window
 ``deep_breath``   breathing amplitude times ``magnitude`` during the window (1 s ramps)
 ================  ==============================================================
@@ -52,6 +54,7 @@ FAULT_KINDS = (
     "force_bias",
     "force_dropout",
     "patient_shift",
+    "body_push",
     "breath_hold",
     "deep_breath",
 )
@@ -113,12 +116,14 @@ class BodyMotion:
 
     def shift_mm(self, t: float) -> np.ndarray:
         out = np.zeros(3)
-        for f in self.schedule.of("patient_shift"):
+        for f in (*self.schedule.of("patient_shift"), *self.schedule.of("body_push")):
             if t >= f.t_start:
-                s = min(1.0, (t - f.t_start) / SHIFT_RAMP_S)
+                ramp = SHIFT_RAMP_S if f.kind == "patient_shift" else f.duration_s
+                s = min(1.0, (t - f.t_start) / ramp)
                 s = s * s * (3 - 2 * s)  # smooth step
-                d = np.zeros(3)
-                d[: len(f.direction)] = f.direction
+                d = np.array([0.0, 0.0, 1.0]) if f.kind == "body_push" else np.zeros(3)
+                if f.kind == "patient_shift":
+                    d[: len(f.direction)] = f.direction
                 out += s * f.magnitude * 1000.0 * d / np.linalg.norm(d)
         return out
 
@@ -152,7 +157,7 @@ class FaultyWorld:
     def __init__(self, world: UltrasoundWorld, schedule: FaultSchedule, seed: int = 0) -> None:
         self.world, self.schedule = world, schedule
         self.config = world.config
-        if any(schedule.of(k) for k in ("patient_shift", "breath_hold", "deep_breath")):
+        if any(schedule.of(k) for k in ("patient_shift", "body_push", "breath_hold", "deep_breath")):
             world.set_motion(BodyMotion(schedule))
         self._rng = np.random.default_rng([seed, 0xFA17])
         self._frames: list[Frame] = []
@@ -246,6 +251,8 @@ def random_schedule(rng: np.random.Generator, duration_s: float, n_faults: int =
             away = bool(rng.uniform() < 1 / 3)
             direction = (0.3 * math.cos(a), 0.3 * math.sin(a), -1.0) if away else (math.cos(a), math.sin(a))
             f = Fault(kind, t0, SHIFT_RAMP_S, float(rng.uniform(0.003, 0.010)), direction=direction)
+        elif kind == "body_push":  # 3-10 mm into the probe within 0.1-0.3 s
+            f = Fault(kind, t0, float(rng.uniform(0.1, 0.3)), float(rng.uniform(0.003, 0.010)))
         elif kind == "breath_hold":
             f = Fault(kind, t0, float(rng.uniform(1.0, 3.0)))
         else:  # deep_breath

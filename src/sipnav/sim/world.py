@@ -23,7 +23,11 @@ from .probe import ConvexProbe, ImageGeometry
 from .sensors import ForceModel, LaserModel
 from .subject import Subject
 
-__all__ = ["Frame", "UltrasoundWorld", "WorldConfig", "DEFAULT_T_BASE_CHEST"]
+__all__ = ["Frame", "PoseError", "UltrasoundWorld", "WorldConfig", "DEFAULT_T_BASE_CHEST"]
+
+
+class PoseError(ValueError):
+    """A probe pose the simulated body cannot take: the tip deeper in the chest wall than it can be pressed."""
 
 #: Chest (SIP on the skin) in front of the Panda: 0.45 m forward, 0.25 m up; axes as base.
 DEFAULT_T_BASE_CHEST = make_T(np.eye(3), np.array([0.45, 0.0, 0.25]))
@@ -275,7 +279,7 @@ class UltrasoundWorld:
         depth = float(self.chest.skin_height_mm(p_mm[0], p_mm[1])) + rise - p_mm[2]
         limit = self.MAX_INDENTATION_FRACTION * self.subject.chest_wall_thickness_mm
         if depth > limit:
-            raise ValueError(
+            raise PoseError(
                 f"T_base_probe puts the probe tip {depth:.1f} mm inside the skin of {self.subject.name!r}; "
                 f"expected at most {limit:.1f} mm (the chest wall is {self.subject.chest_wall_thickness_mm} mm)"
             )
