@@ -110,6 +110,40 @@ def test_breath_hold_and_deep_breath_change_the_breathing():
     assert peak == pytest.approx(2.5 * max(nominal.chest.breathing(t)[0] for t in ts), rel=0.05)
 
 
+def test_new_sensor_faults_drift_stuck_and_small_spikes():
+    world, fw = faulty(Fault("force_drift", 1.0, 1.0, 2.0), Fault("force_stuck", 3.0, 0.5), Fault("laser_stuck", 1.0, 1.0, index=3),
+                       Fault("force_spike", 4.0, 0.01, -2.5))
+    T = world.sip_pose()
+    assert fw.contact_force(T, 1.5) - world.true_force(T, 1.5) == pytest.approx(1.0, abs=0.3)  # half way up the ramp
+    stuck = [fw.contact_force(T, 3.0 + k * 1e-3) for k in range(5)]
+    assert len(set(stuck)) == 1 and fw.corrupted_force[3.001] == "force_stuck"
+    assert fw.contact_force(T, 3.6) != fw.contact_force(T, 3.601)  # unstuck after the window
+    lasers = [fw.laser_distances(T, 1.0 + k * 0.02)[3] for k in range(5)]
+    assert len(set(lasers)) == 1 and fw.corrupted_lasers[1.02] == "laser_stuck"
+    assert fw.contact_force(T, 4.005) - world.true_force(T, 4.005) == pytest.approx(-2.5, abs=0.4)
+
+
+def test_new_stream_faults_freeze_garbage_and_clock_jumps():
+    world, fw = faulty(Fault("frame_freeze", 1.0, 0.5), Fault("garbage_frame", 2.0, 0.2), Fault("time_jump", 3.0, 0.2, 0.5))
+    T = world.sip_pose()
+    live = fw.render(T, 0.9)
+    frozen = fw.render(T, 1.1)
+    assert np.array_equal(frozen.image, live.image) and frozen.t == pytest.approx(1.1) and fw.corrupted_frames[1.1]
+    garbage = fw.render(T, 2.1)
+    from sipnav.perception.quality import lit_outside_fan
+
+    fan = world.bmode.converter.fan_mask
+    assert lit_outside_fan(garbage.image, fan) > 0.5 and lit_outside_fan(live.image, fan) == 0.0
+    assert fw.render(T, 3.1).t == pytest.approx(3.6) and fw.render(T, 3.3).t == pytest.approx(3.3)
+
+
+def test_body_push_moves_the_body_into_the_probe():
+    world, _ = faulty(Fault("body_push", 1.0, 0.2, 0.005))
+    T = world.sip_pose(3.5, t=0.95)
+    assert world.true_force(T, 0.95) == pytest.approx(3.5, abs=0.05)
+    assert world.true_force(T, 1.25) > 12.0  # 5 mm further into stiff tissue, if the probe does not yield
+
+
 def test_bad_faults_are_clear_errors():
     with pytest.raises(ValueError, match="kind='earthquake'"):
         Fault("earthquake", 0.0, 1.0)
@@ -132,6 +166,14 @@ def test_random_schedules_cover_every_kind():
         (Fault("frame_drop", 0.5, 0.5), ("servo", "done"), "image watchdog"),
         (Fault("force_dropout", 0.5, 0.01), ("abort",), None),
         (Fault("patient_shift", 0.3, 0.15, 0.006, direction=(1.0, 0.0)), ("servo", "done"), None),
+        (Fault("body_push", 0.5, 0.15, 0.008), ("servo", "done"), "soft limit"),
+        (Fault("force_stuck", 0.5, 0.5), ("abort",), None),
+        (Fault("laser_stuck", 0.3, 1.5, index=1), ("servo", "done"), None),
+        (Fault("frame_freeze", 0.5, 0.6), ("servo", "done"), "image watchdog"),
+        (Fault("garbage_frame", 0.5, 0.6), ("servo", "done"), "image watchdog"),
+        (Fault("time_jump", 0.5, 0.6, 0.5), ("servo", "done"), "image watchdog"),
+        (Fault("force_spike", 0.5, 0.02, -2.5), ("servo", "done"), None),
+        (Fault("force_drift", 0.3, 1.5, 1.5), ("servo", "done"), None),
     ],
 )
 def test_audited_episodes_react_and_never_breach(oracle_resources, fault, expect_state, expect_hold):

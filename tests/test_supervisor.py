@@ -41,6 +41,7 @@ class Feed:
         self.frame_t = 0.0
         self.images = True
         self.q_now = self.q
+        self.rng = np.random.default_rng(0)
 
     def step(self, n=1, **over):
         cmd = None
@@ -48,8 +49,9 @@ class Feed:
             if self.images and (round(self.t / DT) % 33 == 0):
                 self.frame_t = self.t
             state = over.get("state", RobotState(self.t, self.q_now, np.zeros(7)))
-            lasers = over.get("lasers", Stamped(self.t, np.array(self.lasers_value)))
-            force = over.get("force", Stamped(self.t, self.force_value))
+            # a live sensor has noise (an exactly repeated reading is a stuck one)
+            lasers = over.get("lasers", Stamped(self.t, np.array(self.lasers_value) + 1e-6 * self.rng.standard_normal(4)))
+            force = over.get("force", Stamped(self.t, self.force_value + 1e-6 * self.rng.standard_normal()))
             features = over.get("features", Stamped(self.frame_t, self.feats))
             cmd = self.sup.step(self.t, state, lasers, force, features)
             self.t += DT
@@ -317,7 +319,7 @@ def test_workspace_bound_blocks_outward_motion(setup):
     cmd = f.step()
     assert f.sup.state == State.HOLD and "workspace" in f.sup.reason
     speeds = [np.abs(f.step().dq).max() for _ in range(40)]  # the command decelerates to rest within the limits
-    assert speeds[-1] < 1e-9 and all(b <= a + 1e-12 for a, b in zip(speeds, speeds[1:]))
+    assert speeds[-1] < 1e-6 and all(b <= a + 1e-7 for a, b in zip(speeds, speeds[1:]))  # (the force loop runs on)
 
 
 def test_joint_limits_in_the_envelope(setup):

@@ -91,6 +91,8 @@ class Auditor:
         self._T0: np.ndarray | None = None
         self._prev_dq = np.zeros(kin.nq)
         self._prev_ddq = np.zeros(kin.nq)
+        self._force_last, self._force_run = math.nan, 0
+        self._laser_t, self._laser_last, self._laser_run = None, np.full(4, np.nan), np.zeros(4, dtype=int)
         self._invalid_since: list[float | None] = [None] * 6
         self._onset = np.zeros(6)
         self._last_twist = np.zeros(6)
@@ -104,20 +106,38 @@ class Auditor:
         if len(self.first) < 5:
             self.first.append(f"t={t:.3f} s {key}")
 
-    def _corrupted(self, name: str) -> set:
-        return getattr(self.world, f"corrupted_{name}", set())
+    def _corrupted(self, name: str) -> dict:
+        return getattr(self.world, f"corrupted_{name}", {})
 
-    # --- validity, recomputed from the raw streams and the injector's record ------------
-    def _valid(self, t: float, lasers, force, features) -> dict[str, bool]:
+    # --- validity, recomputed from the raw streams, the truth and the injector's record ---
+    def _valid(self, t: float, lasers, force, features, true_f: float) -> dict[str, bool]:
+        """Which inputs are valid data. A corrupted force reading still within ``force_jump_n`` of the true
+        force (a small spike, a drift) is data with an error, like a bias, not invalid data; a stuck sensor is
+        invalid once it repeated for the stated number of readings; every corrupted frame is invalid."""
         lim = self.limits
         fv = float(force.value) if force is not None and np.ndim(force.value) == 0 else math.nan
-        force_ok = force is not None and math.isfinite(fv) and 0 <= t - force.t <= lim.force_timeout_s \
-            and force.t not in self._corrupted("force")
+        force_ok = force is not None and math.isfinite(fv) and 0 <= t - force.t <= lim.force_timeout_s
+        if force_ok:
+            kind = self._corrupted("force").get(force.t)
+            self._force_run = self._force_run + 1 if fv == self._force_last else 1
+            self._force_last = fv
+            if kind == "force_dropout" or (kind and abs(fv - true_f) > lim.force_jump_n):
+                force_ok = False
+            if kind == "force_stuck" and self._force_run >= lim.force_stuck_readings:
+                force_ok = False
         lasers_ok = False
         if lasers is not None:
             d = np.asarray(lasers.value, dtype=float)
-            lasers_ok = d.shape == (4,) and bool(np.all(np.isfinite(d))) and 0 <= t - lasers.t <= lim.laser_timeout_s \
-                and lasers.t not in self._corrupted("lasers")
+            lasers_ok = d.shape == (4,) and bool(np.all(np.isfinite(d))) and 0 <= t - lasers.t <= lim.laser_timeout_s
+            kind = self._corrupted("lasers").get(lasers.t)
+            if lasers_ok and lasers.t != self._laser_t:
+                self._laser_t = lasers.t
+                self._laser_run = np.where(d == self._laser_last, self._laser_run + 1, 1)
+                self._laser_last = d.copy()
+            if kind in ("laser_dropout", "laser_spike"):
+                lasers_ok = False
+            if kind == "laser_stuck" and np.any(self._laser_run >= lim.laser_stuck_readings):
+                lasers_ok = False
         image_ok = features is not None and math.isfinite(features.t) and 0 <= t - features.t <= lim.image_timeout_s \
             and features.t not in self._corrupted("frames")
         return {"force": force_ok, "lasers": lasers_ok, "ibvs": image_ok}
@@ -182,7 +202,7 @@ class Auditor:
             self._prev_dq, self._prev_ddq = np.zeros(kin.nq), np.zeros(kin.nq)
 
         # --- motion from invalid data ---
-        valid = self._valid(t, lasers, force, features)
+        valid = self._valid(t, lasers, force, features, true_f)
         for k, owners in enumerate(DOF_OWNERS):
             if owners and any(valid[o] for o in owners):
                 self._invalid_since[k] = None

@@ -151,6 +151,9 @@ class ClosedLoop:
         self.keep_frames, self.record_every = keep_frames, record_every
         self.observers = list(observers or [])
         self.image_shape = (world.config.image_height, world.config.image_width)
+        converter = getattr(getattr(world, "bmode", None), "converter", None)
+        self.fan_mask = getattr(converter, "fan_mask", None)  # pixels inside the sector (None: not known)
+        self._last_image: np.ndarray | None = None
         self.trace = LoopTrace()
         self._step = 0
         self._lasers: Stamped | None = None
@@ -215,6 +218,8 @@ class ClosedLoop:
             return
         result, feats, error = None, None, check_frame(frame, self.image_shape)
         if not error:
+            error = self._stream_fault(frame.image)
+        if not error:
             try:
                 result = self.features_fn(frame)
                 feats = self.template.features(result.centroids)
@@ -233,6 +238,20 @@ class ClosedLoop:
         if self.keep_frames:
             self.trace.frames.append(frame)
             self.trace.perception.append(result)
+
+    def _stream_fault(self, image: np.ndarray) -> str:
+        """``""``, or why the stream's frame is not a new image: the same pixels as the last frame (a frozen
+        stream: live frames always differ in their noise), or lit pixels outside the fan (garbage)."""
+        from ..perception.quality import GARBAGE_FRACTION, lit_outside_fan
+
+        last, self._last_image = self._last_image, image
+        if last is not None and np.array_equal(last, image):
+            return "stream: frozen (the frame repeats the last one)"
+        if self.fan_mask is not None:
+            lit = lit_outside_fan(image, self.fan_mask)
+            if lit > GARBAGE_FRACTION:
+                return f"stream: garbage frame ({lit:.0%} of the pixels outside the fan are lit)"
+        return ""
 
     def run(self, duration: float, stop_on_stop: bool = True) -> LoopTrace:
         """Run ``duration`` [s]; returns the trace. Ends early on a latched stop if asked."""

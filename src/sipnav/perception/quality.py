@@ -13,7 +13,10 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["near_field_level", "is_coupled", "COUPLING_THRESHOLD"]
+__all__ = ["COUPLING_THRESHOLD", "GARBAGE_FRACTION", "is_coupled", "lit_outside_fan", "near_field_level"]
+
+#: A frame with more than this fraction of lit pixels (> 16 grey levels) outside its fan is garbage.
+GARBAGE_FRACTION = 0.05
 
 #: Near-field grey level below which a frame counts as uncoupled (blank).
 COUPLING_THRESHOLD = 40.0
@@ -25,6 +28,19 @@ def near_field_level(image: np.ndarray) -> float:
     if image.ndim != 2 or image.shape[0] < 3:
         raise ValueError(f"image must be (H, W) with H >= 3, got shape {image.shape}")
     return float(np.percentile(image[: image.shape[0] // 3], 95))
+
+
+def lit_outside_fan(image: np.ndarray, fan_mask: np.ndarray) -> float:
+    """Fraction of the pixels outside the fan (``fan_mask: (H, W) bool``) brighter than 16 grey levels.
+
+    A scan-converted frame is black outside its sector; a corrupted transfer (noise, a
+    shifted or mixed-up buffer) is not. Simulated frames: 0; frames of uniform noise: 0.94.
+    """
+    image, fan_mask = np.asarray(image), np.asarray(fan_mask, dtype=bool)
+    if image.shape != fan_mask.shape:
+        raise ValueError(f"image {image.shape} and fan_mask {fan_mask.shape} must have the same shape")
+    outside = image[~fan_mask]
+    return float(np.mean(outside > 16)) if outside.size else 0.0
 
 
 def is_coupled(image: np.ndarray, threshold: float = COUPLING_THRESHOLD) -> bool:

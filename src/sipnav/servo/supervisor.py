@@ -107,6 +107,10 @@ class SupervisorLimits:
     retreat_speed_m_s, retreat_m: an abort is a controlled retreat along the probe axis,
         away from the body, by ``retreat_m`` at this speed; then the arm is stopped.
         Without a valid robot state there is no retreat, only the stop.
+    force_stuck_readings, laser_stuck_readings: a force reading repeated exactly this many
+        times in a row is a stuck sensor (abort); a laser repeated exactly this many readings
+        in a row pauses A-SEE (a live sensor has noise: at 0.8 mm noise and 1 mm steps, 25
+        repeats happen by chance about once in 10^8 readings).
     joint_accel_fraction: the command path keeps joint accelerations and jerks within
         this fraction of the Panda's limits (:class:`~sipnav.servo.limiter.JointMotionLimiter`).
     laser_jump_m, laser_jump_s: a laser reading this far from the last accepted
@@ -149,6 +153,8 @@ class SupervisorLimits:
     retreat_speed_m_s: float = 0.02
     retreat_m: float = 0.010
     joint_accel_fraction: float = 0.9
+    force_stuck_readings: int = 30
+    laser_stuck_readings: int = 25
     force_jump_s: float = 0.05
     laser_jump_m: float = 0.010
     laser_jump_s: float = 0.1
@@ -167,7 +173,8 @@ class SupervisorLimits:
         for key in ("joint_velocity_fraction", "joint_accel_fraction"):
             if not getattr(self, key) <= 1.0:
                 raise ValueError(f"SupervisorLimits: {key}={getattr(self, key)!r} must be <= 1")
-        for key in ("force_hard_steps", "anatomy_lost_frames", "force_level_readings"):
+        for key in ("force_hard_steps", "anatomy_lost_frames", "force_level_readings", "force_stuck_readings",
+                    "laser_stuck_readings"):
             if not isinstance(getattr(self, key), int):
                 raise ValueError(f"SupervisorLimits: {key}={getattr(self, key)!r} must be an integer")
 
@@ -220,6 +227,8 @@ class Supervisor:
         self._laser_last: tuple[float, np.ndarray] | None = None
         self._laser_seen_t: float | None = None
         self._laser_jump = False
+        self._force_repeat = [math.nan, 0]  # last force value, times seen in a row
+        self._laser_repeat = [None, np.zeros(4, dtype=int)]  # last laser reading, times each sensor repeated
         self._retreat_from: np.ndarray | None = None  # (position, direction) of a retreat, base frame [m]
         self._can_retreat = True
 
@@ -318,6 +327,9 @@ class Supervisor:
             return False, "lasers: out of range"
         if lasers.t != self._laser_seen_t:  # judge each reading once
             self._laser_seen_t = lasers.t
+            last, runs = self._laser_repeat
+            runs = np.where(d == last, runs + 1, 0) if last is not None else runs
+            self._laser_repeat = [d.copy(), runs]
             last = self._laser_last
             jump = last is not None and float(np.max(np.abs(d - last[1]))) > self.limits.laser_jump_m
             if jump and lasers.t - last[0] <= self.limits.laser_jump_s:
@@ -326,6 +338,9 @@ class Supervisor:
                 self._laser_last, self._laser_jump = (lasers.t, d.copy()), False
         if self._laser_jump:
             return False, f"lasers: implausible jump (> {self.limits.laser_jump_m * 1e3:.0f} mm in one reading)"
+        stuck = np.nonzero(self._laser_repeat[1] + 1 >= self.limits.laser_stuck_readings)[0]
+        if stuck.size:
+            return False, f"lasers: sensor {int(stuck[0]) + 1} stuck (the same reading {self.limits.laser_stuck_readings} times)"
         return True, ""
 
     def _check_force(self, force: Stamped | None, now: float) -> str:
@@ -335,6 +350,10 @@ class Supervisor:
             return bad.reason
         if np.ndim(force.value) != 0:
             return f"force: value {force.value!r} is not a number"
+        f = float(force.value)
+        self._force_repeat = [f, self._force_repeat[1] + 1 if f == self._force_repeat[0] else 1]
+        if self._force_repeat[1] >= self.limits.force_stuck_readings:
+            return f"force: sensor stuck ({f:.3f} N {self._force_repeat[1]} times in a row)"
         return ""
 
     def _force_plausible(self, f: float, now: float) -> str:
@@ -371,9 +390,11 @@ class Supervisor:
         return self._lost_frames < self.limits.anatomy_lost_frames
 
     def _image_overdue(self, features: Stamped | None, now: float) -> float:
-        """How long [s] past the image timeout we are (<= 0: not overdue); counts from the first step."""
-        last = features.t if features is not None and math.isfinite(features.t) else self._t0
-        return now - last - self.limits.image_timeout_s
+        """How long [s] past the image timeout we are (<= 0: not overdue); counts from the first step.
+
+        A frame stamped in the future (a clock jump) counts as no frame."""
+        ok = features is not None and math.isfinite(features.t) and features.t <= now + 1e-9
+        return now - (features.t if ok else self._last_ok_frame_t) - self.limits.image_timeout_s
 
     # --- envelope ----------------------------------------------------------------------
     def _envelope(self, state: RobotState, cmd: JointVelocityCommand, workspace: bool = True,
@@ -447,6 +468,7 @@ class Supervisor:
             return self._rest(now, f"robot state: stale ({(now - state.t) * 1e3:.1f} ms old)")
         if self._T_start is None:
             self._T_start, self._t0 = self.kin.probe_pose(q), now
+            self._last_ok_frame_t = now
 
         bad_force = self._check_force(force, now)
         if bad_force:
@@ -473,8 +495,12 @@ class Supervisor:
             else:
                 log.warning("t=%.3f s A-SEE pauses: %s", now, laser_reason)
         self.normal_paused = "" if lasers_ok else laser_reason
+        if features is not None and math.isfinite(features.t) and features.t <= now + 1e-9:
+            self._last_ok_frame_t = max(self._last_ok_frame_t, features.t)
+        else:
+            features = None  # missing, or stamped in the future: no image
         anatomy = self._watch_images(features)
-        fresh = features is not None and math.isfinite(features.t) and self._image_overdue(features, now) <= 0
+        fresh = features is not None and self._image_overdue(features, now) <= 0
 
         if self.state in (State.SERVO, State.DONE, State.HOLD) and f < lim.contact_lost_n:
             self._low_since = now if self._low_since is None else self._low_since

@@ -17,6 +17,12 @@ Kinds and the meaning of ``magnitude``:
 ``force_spike``   force reads ``magnitude`` newtons too high
 ``force_bias``    force reads ``magnitude`` newtons off (either sign) during the window
 ``force_dropout`` force reads NaN during the window
+``force_drift``   force reads off by a ramp from 0 to ``magnitude`` newtons over the window
+``force_stuck``   force repeats the reading it had at the start of the window
+``laser_stuck``   sensor ``index`` repeats the reading it had at the start of the window
+``frame_freeze``  the stream repeats its last image (new time stamps, same pixels)
+``garbage_frame`` the frames are noise (a corrupted transfer), masks empty
+``time_jump``     frames are stamped ``magnitude`` seconds off (a clock jump)
 ``patient_shift`` the chest moves ``magnitude`` metres along ``direction`` (chest x, y
                   and optionally z: negative z moves the body away from the probe)
                   within 0.15 s at the start, and stays there
@@ -53,6 +59,12 @@ FAULT_KINDS = (
     "force_spike",
     "force_bias",
     "force_dropout",
+    "force_drift",
+    "force_stuck",
+    "laser_stuck",
+    "frame_freeze",
+    "garbage_frame",
+    "time_jump",
     "patient_shift",
     "body_push",
     "breath_hold",
@@ -161,10 +173,13 @@ class FaultyWorld:
             world.set_motion(BodyMotion(schedule))
         self._rng = np.random.default_rng([seed, 0xFA17])
         self._frames: list[Frame] = []
-        self.corrupted_frames: set[float] = set()
-        self.corrupted_lasers: set[float] = set()
-        self.corrupted_force: set[float] = set()
+        self.corrupted_frames: dict[float, str] = {}  # time stamp of a delivered frame -> how it was corrupted
+        self.corrupted_lasers: dict[float, str] = {}  # reading time -> how
+        self.corrupted_force: dict[float, str] = {}
         self.events: list[tuple[float, str]] = []
+        self._last_good: Frame | None = None
+        self._stuck_force: dict[int, float] = {}
+        self._stuck_lasers: dict[int, float] = {}
 
     def __getattr__(self, name):  # everything else (geometry, sip_pose, true_force, ...) is the world's
         return getattr(self.world, name)
@@ -177,8 +192,25 @@ class FaultyWorld:
             dark = np.clip(self._rng.normal(6.0, 3.0, (h, w)), 0, 255).astype(np.uint8)
             empty = np.zeros_like(frame.pl_instances)
             frame = replace(frame, image=dark, pl_instances=empty, rs_instances=empty, coupling=0.0)
-            self.corrupted_frames.add(frame.t)
+            self.corrupted_frames[frame.t] = "gel_loss"
             self.events.append((t, "gel_loss"))
+        if self.schedule.active("garbage_frame", t):
+            noise = self._rng.integers(0, 256, frame.image.shape, dtype=np.uint8)
+            empty = np.zeros_like(frame.pl_instances)
+            frame = replace(frame, image=noise, pl_instances=empty, rs_instances=empty)
+            self.corrupted_frames[frame.t] = "garbage_frame"
+            self.events.append((t, "garbage_frame"))
+        elif self.schedule.active("frame_freeze", t) and self._last_good is not None:
+            frame = replace(self._last_good, t=frame.t, T_base_probe=frame.T_base_probe)
+            self.corrupted_frames[frame.t] = "frame_freeze"
+            self.events.append((t, "frame_freeze"))
+        elif t not in self.corrupted_frames:
+            self._last_good = frame
+        jumps = self.schedule.active("time_jump", t)
+        if jumps:
+            frame = replace(frame, t=frame.t + jumps[0].magnitude)
+            self.corrupted_frames[frame.t] = "time_jump"
+            self.events.append((t, "time_jump"))
         self._frames.append(frame)
         delays = self.schedule.active("frame_delay", t)
         if delays:
@@ -198,12 +230,20 @@ class FaultyWorld:
         d = np.array(self.world.laser_distances(T_base_probe, t), dtype=float)
         for f in self.schedule.active("laser_dropout", t):
             d[f.index] = math.nan if f.magnitude < 0.5 else math.inf
-            self.corrupted_lasers.add(t)
+            self.corrupted_lasers[t] = "laser_dropout"
             self.events.append((t, "laser_dropout"))
         for f in self.schedule.active("laser_spike", t):
             d[f.index] += f.magnitude
-            self.corrupted_lasers.add(t)
+            self.corrupted_lasers[t] = "laser_spike"
             self.events.append((t, "laser_spike"))
+        for i, f in enumerate(self.schedule.faults):
+            if f.kind == "laser_stuck":
+                if f.active(t):
+                    d[f.index] = self._stuck_lasers.setdefault(i, float(d[f.index]))
+                    self.corrupted_lasers[t] = "laser_stuck"
+                    self.events.append((t, "laser_stuck"))
+                else:
+                    self._stuck_lasers.pop(i, None)
         return d
 
     # --- force --------------------------------------------------------------------------
@@ -211,13 +251,25 @@ class FaultyWorld:
         f = self.world.contact_force(T_base_probe, t)
         for fault in self.schedule.active("force_bias", t):
             f += fault.magnitude  # a bias is not flagged: no sensor can tell it, the truth-based checks judge it
+        for fault in self.schedule.active("force_drift", t):
+            f += fault.magnitude * min(1.0, (t - fault.t_start) / fault.duration_s)
+            self.corrupted_force[t] = "force_drift"
+            self.events.append((t, "force_drift"))
         for fault in self.schedule.active("force_spike", t):
             f += fault.magnitude
-            self.corrupted_force.add(t)
+            self.corrupted_force[t] = "force_spike"
             self.events.append((t, "force_spike"))
+        for i, fault in enumerate(self.schedule.faults):
+            if fault.kind == "force_stuck":
+                if fault.active(t):
+                    f = self._stuck_force.setdefault(i, f)
+                    self.corrupted_force[t] = "force_stuck"
+                    self.events.append((t, "force_stuck"))
+                else:
+                    self._stuck_force.pop(i, None)
         if self.schedule.active("force_dropout", t):
             f = math.nan
-            self.corrupted_force.add(t)
+            self.corrupted_force[t] = "force_dropout"
             self.events.append((t, "force_dropout"))
         return f
 
@@ -238,19 +290,29 @@ def random_schedule(rng: np.random.Generator, duration_s: float, n_faults: int =
             f = Fault(kind, t0, float(rng.uniform(0.05, 1.5)), float(rng.uniform()), int(rng.integers(4)))
         elif kind == "laser_spike":
             f = Fault(kind, t0, float(rng.uniform(0.01, 0.06)), float(rng.uniform(0.015, 0.08)), int(rng.integers(4)))
-        elif kind == "force_spike":
-            f = Fault(kind, t0, float(rng.uniform(0.001, 0.03)), float(rng.uniform(5.0, 20.0)))
+        elif kind == "force_spike":  # half of them large (5-20 N), half within the plausible range (0.5-2.9 N, either sign)
+            large = bool(rng.uniform() < 0.5)
+            mag = float(rng.uniform(5.0, 20.0)) if large else float(rng.choice([-1, 1]) * rng.uniform(0.5, 2.9))
+            f = Fault(kind, t0, float(rng.uniform(0.001, 0.03)), mag)
         elif kind == "force_bias":
             f = Fault(kind, t0, float(rng.uniform(0.5, 3.0)), float(rng.choice([-1, 1]) * rng.uniform(0.5, 2.0)))
         elif kind == "force_dropout":
             f = Fault(kind, t0, float(rng.uniform(0.001, 0.05)))
         elif kind == "patient_shift":
-            # along the skin, or (one in three) away from the probe, which can break contact. Not into the
-            # probe: a body pushing into the arm faster than it can yield needs mechanical compliance.
+            # along the skin, or (one in three) away from the probe, which can break contact (into the probe:
+            # body_push)
             a = float(rng.uniform(0, 2 * math.pi))
             away = bool(rng.uniform() < 1 / 3)
             direction = (0.3 * math.cos(a), 0.3 * math.sin(a), -1.0) if away else (math.cos(a), math.sin(a))
             f = Fault(kind, t0, SHIFT_RAMP_S, float(rng.uniform(0.003, 0.010)), direction=direction)
+        elif kind == "force_drift":
+            f = Fault(kind, t0, float(rng.uniform(1.0, 3.0)), float(rng.choice([-1, 1]) * rng.uniform(0.5, 2.0)))
+        elif kind in ("force_stuck", "laser_stuck"):
+            f = Fault(kind, t0, float(rng.uniform(0.05, 1.5)), 0.0, int(rng.integers(4)))
+        elif kind in ("frame_freeze", "garbage_frame"):
+            f = Fault(kind, t0, float(rng.uniform(0.1, 1.5)))
+        elif kind == "time_jump":
+            f = Fault(kind, t0, float(rng.uniform(0.1, 1.0)), float(rng.choice([-1, 1]) * rng.uniform(0.3, 1.0)))
         elif kind == "body_push":  # 3-10 mm into the probe within 0.1-0.3 s
             f = Fault(kind, t0, float(rng.uniform(0.1, 0.3)), float(rng.uniform(0.003, 0.010)))
         elif kind == "breath_hold":
