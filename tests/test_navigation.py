@@ -90,3 +90,35 @@ def test_parallel_trials_match_serial_ones():
     assert len(serial[("human1", 0)].frames) > 0 and serial[("human2", 1)].frames == []  # frames of trial 0 only
     with pytest.raises(ValueError, match="workers=0"):
         next(run_trials(jobs, 3, res, cfg, workers=0))
+
+
+def test_headline_protocol_reaches_a_sip(lusnet_resources):
+    """The paper's protocol, shortened: LUS-Net, d_rib/2 deviation, phantom template; it must end at a SIP."""
+    r = run_trial(get_subject("human4"), 0, 0, lusnet_resources, ExperimentConfig(duration_s=2.5))
+    s = r.summary
+    assert s["outcome"] in ("reference SIP", "neighbouring SIP"), s["outcome"]
+    if s["outcome"] == "reference SIP":
+        assert s["final_trans_mm_breathing"] < 2.0 and s["final_rot_deg_breathing"] < 2.0
+    else:
+        assert s["final_trans_mm_neighbour"] < 2.0 and s["final_rot_deg_neighbour"] < 2.0
+    assert s["rms_true_force_error_n"] < 0.5 and s["perception_errors"] == 0 and s["aborted"] is False
+
+
+def test_reference_image_has_its_own_noise_and_the_same_tissue():
+    cfg = ExperimentConfig(duration_s=0.05, perception="oracle", offset_mm=0.0)
+    r = run_trial(get_subject("human1"), 0, 0, cfg.resources(), cfg)
+    first, ref = r.frames[0].astype(float), r.reference_image.astype(float)
+    assert not np.array_equal(first, ref)  # independent noise (the first frame is at the same pose and time)
+    assert np.corrcoef(first.ravel(), ref.ravel())[0, 1] > 0.8  # the same tissue
+
+
+def test_a_neighbouring_sip_is_checked_as_a_pose():
+    from sipnav.eval.experiment import _trial_summary
+
+    cfg = ExperimentConfig(duration_s=0.5, perception="oracle", offset_mm=0.0)
+    r = run_trial(get_subject("human1"), 0, 0, cfg.resources(), cfg)
+    r.pose_breathing[-1] = dict(r.pose_breathing[-1], trans_mm=32.0, rot_deg=0.3)  # one rib space away...
+    at_sip = _trial_summary(r, cfg, [], [(0.4, 0.3), (64.0, 0.3)])
+    assert at_sip["outcome"] == "neighbouring SIP"
+    tilted = _trial_summary(r, cfg, [], [(0.4, 6.0), (64.0, 6.0)])  # ... but 6 deg off the skin normal: not a SIP
+    assert tilted["outcome"] == "not at a SIP"

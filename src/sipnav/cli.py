@@ -191,14 +191,16 @@ def cmd_demo(args: argparse.Namespace) -> int:
           f"({how}), {cfg.duration_s} s navigation")
     print(f"outcome: {m['outcome']}")
     print(
-        f"final pose error: {m['final_trans_mm_breathing']:.2f} mm, {m['final_rot_deg_breathing']:.2f} deg "
-        f"(vs the static reference pose: {m['final_trans_mm_static']:.2f} mm, {m['final_rot_deg_static']:.2f} deg)"
+        f"final pose error vs the reference pose: {m['final_trans_mm_static']:.2f} mm, {m['final_rot_deg_static']:.2f} deg "
+        f"(breathing-compensated: {m['final_trans_mm_breathing']:.2f} mm, {m['final_rot_deg_breathing']:.2f} deg)"
     )
     print(
         f"similarity start -> end: NCC {m['ncc_start']:.3f} -> {m['ncc_end']:.3f}, NSSD {m['nssd_start']:.3f} -> "
-        f"{m['nssd_end']:.3f}, MI {m['mi_start']:.3f} -> {m['mi_end']:.3f}; RMS force error {m['rms_force_error_n']:.2f} N"
+        f"{m['nssd_end']:.3f}, MI {m['mi_start']:.3f} -> {m['mi_end']:.3f}; RMS force error {m['rms_true_force_error_n']:.2f} N "
+        f"(true force; measured: {m['rms_force_error_n']:.2f} N)"
     )
-    print(f"supervisor: {trial.summary['ended']}")
+    print(f"supervisor: {trial.summary['ended']}; holds {trial.summary['holds']}, perception errors "
+          f"{trial.summary['perception_errors']}")
     rec_note = "" if args.no_record else ", session.mcap"
     print(f"report: {out}/ (curves.png, image_strip.png, metrics.json{rec_note}); wall time {time.perf_counter() - t0:.1f} s")
     return 0
@@ -219,7 +221,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     out = Path(args.out)
     result = run_experiment(subjects, cfg, args.trials, args.seed, args.workers, out / "recordings" if args.record else None)
     text = write_experiment(result, out)
-    print(f"Table II ({_perception_label(cfg.perception)}; pose errors vs the breathing-compensated SIP unless noted)")
+    print(f"Table II ({_perception_label(cfg.perception)}; pose errors vs the static reference pose unless noted)")
     print(text)
     sim_s = result.simulated_s
     print(f"wall time {result.wall_s:.1f} s for {sim_s:.0f} s of navigation ({sim_s / result.wall_s:.2f}x real time, "

@@ -151,6 +151,7 @@ class TrialResult:
     pose_breathing: list[dict]
     force_t: np.ndarray
     force_n: np.ndarray
+    true_force_n: np.ndarray
     pixel_distance_template: dict[str, np.ndarray]
     pixel_distance_reference: dict[str, np.ndarray]
     summary: dict = field(default_factory=dict)
@@ -189,7 +190,11 @@ def run_trial(
     spec = cfg.navigation_spec(subject, trial, seed)
     nav = build_navigation(spec, resources, observers)
     world, perception, template = nav.world, resources.perception, resources.template
-    ref_frame = world.render(nav.T_ref, 0.0)
+    # the reference image (SIP identification happened before this trial): the same tissue, its own noise
+    w = spec.world
+    ref_world = UltrasoundWorld(subject, seed=w.seed, breathing_phase=w.breathing_phase_rad,
+                                noise_seed=(world.noise_seed + 0x5EF) % 2**31)
+    ref_frame = ref_world.render(nav.T_ref, 0.0)
     ref_feats = template.features(perception(ref_frame).centroids)
     meta = {"subject": subject.name, "trial": trial, "seed": seed, "offset_mm": spec.start.offset_x_mm,
             "perception": perception.name, "duration_s": cfg.duration_s}
@@ -212,6 +217,7 @@ def run_trial(
         pose_breathing=[pose_error_mm_deg(world.sip_pose(cfg.force_n, t=t), T) for t, T in zip(trace.t, trace.T_base_probe)],
         force_t=np.asarray(trace.t),
         force_n=np.asarray(trace.force_n),
+        true_force_n=np.asarray(trace.true_force_n),
         pixel_distance_template={},
         pixel_distance_reference={},
         frames=images if keep_frames else [],
@@ -232,10 +238,14 @@ def run_trial(
                 d_r.append(np.nan)
         result.pixel_distance_template[name] = np.array(d_t)
         result.pixel_distance_reference[name] = np.array(d_r)
-    result.summary = _trial_summary(result, cfg, trace.stops, subject.rib_spacing_mm)
+    result.summary = _trial_summary(result, cfg, trace.stops, _neighbour_errors(world, nav, cfg))
     sup = nav.supervisor
+    transitions = sup.transitions if sup else []
     result.summary["ended"] = sup.ended if sup is not None else "unsupervised"
-    result.summary["transitions"] = [f"{x.t:.3f} s {x.target.value}: {x.reason}" for x in (sup.transitions if sup else [])]
+    result.summary["holds"] = sum(x.target.value == "hold" for x in transitions)
+    result.summary["aborted"] = bool(sup is not None and sup.state.value == "abort")
+    result.summary["perception_errors"] = len(trace.perception_errors)
+    result.summary["transitions"] = [f"{x.t:.3f} s {x.target.value}: {x.reason}" for x in transitions]
     return result
 
 
@@ -320,7 +330,7 @@ def run_experiment(
               disable=not progress) as bar:
         for r in run_trials(jobs, seed, resources, cfg, workers, record_dir=record_dir):
             by_subject[r.subject][r.trial] = r
-            bar.set_postfix(subject=r.subject, trans_mm=f"{r.summary['final_trans_mm_breathing']:.2f}")
+            bar.set_postfix(subject=r.subject, trans_mm=f"{r.summary['final_trans_mm_static']:.2f}")
             bar.update()
     ordered = {name: [d[k] for k in range(trials)] for name, d in by_subject.items()}
     return ExperimentResult(cfg, ordered, [summarise_subject(v) for v in ordered.values()], {s.name: s.bmi for s in subjects},
@@ -336,7 +346,21 @@ def _converge_time(t: np.ndarray, trans: np.ndarray, rot: np.ndarray, targets: T
     return float(t[bad[-1] + 1]) if bad.size else float(t[0])
 
 
-def _trial_summary(r: TrialResult, cfg: ExperimentConfig, stops: list, rib_spacing_mm: float) -> dict:
+def _neighbour_errors(world: UltrasoundWorld, nav, cfg: ExperimentConfig) -> list[tuple[float, float]]:
+    """Final pose error [mm, deg] to the SIPs of the two neighbouring intercostal spaces (normal to the skin,
+    pressed to the trial's force, moved with the chest at the final instant)."""
+    t = nav.loop.t
+    T_end = nav.kin.probe_pose(nav.robot.read_state().q)
+    out = []
+    for k in (-1, 1):
+        u = k * world.subject.rib_spacing_mm
+        T = world.surface_pose(u, 0.0, world.indentation_for_force(cfg.force_n, u, 0.0, t), t)
+        e = pose_error_mm_deg(T, T_end)
+        out.append((e["trans_mm"], e["rot_deg"]))
+    return out
+
+
+def _trial_summary(r: TrialResult, cfg: ExperimentConfig, stops: list, neighbours: list[tuple[float, float]]) -> dict:
     def rel(series: np.ndarray) -> float:
         return float(100 * (series[-1] - series[0]) / abs(series[0])) if series[0] != 0 else math.nan
 
@@ -355,6 +379,7 @@ def _trial_summary(r: TrialResult, cfg: ExperimentConfig, stops: list, rib_spaci
         "mi_end": float(r.mi[-1]),
         "delta_mi_pct": rel(r.mi),
         "rms_force_error_n": rms_force_error(r.force_n[r.force_t > 0.0], cfg.force_n),
+        "rms_true_force_error_n": rms_force_error(r.true_force_n[r.force_t > 0.0], cfg.force_n),
         "stops": [s[1] for s in stops],
     }
     for key, series in (("static", r.pose_static), ("breathing", r.pose_breathing)):
@@ -365,12 +390,15 @@ def _trial_summary(r: TrialResult, cfg: ExperimentConfig, stops: list, rib_spaci
         out[f"converge_s_{key}"] = _converge_time(r.pose_t, trans, rot, cfg.targets)
         for axis in ("tx_mm", "ty_mm", "tz_mm", "rx_deg", "ry_deg", "rz_deg"):
             out[f"final_{axis}_{key}"] = float(series[-1][axis])
-    out["success"] = cfg.targets.reached(out["final_trans_mm_breathing"], out["final_rot_deg_breathing"])
-    # The SIP repeats every rib space: a probe one space away found *a* SIP, not the reference one.
-    tx = out["final_tx_mm_breathing"]
-    if out["success"]:
+    # success on the paper's definition: the static reference pose; breathing-compensated beside it
+    out["success"] = cfg.targets.reached(out["final_trans_mm_static"], out["final_rot_deg_static"])
+    out["success_breathing"] = cfg.targets.reached(out["final_trans_mm_breathing"], out["final_rot_deg_breathing"])
+    # The SIP repeats every rib space: a probe at the SIP of a neighbouring space found *a* SIP, not the reference.
+    near = min(neighbours, key=lambda e: e[0])
+    out["final_trans_mm_neighbour"], out["final_rot_deg_neighbour"] = near
+    if out["success_breathing"]:
         out["outcome"] = "reference SIP"
-    elif abs(abs(tx) - rib_spacing_mm) < 0.25 * rib_spacing_mm:
+    elif cfg.targets.reached(*near):
         out["outcome"] = "neighbouring SIP"
     else:
         out["outcome"] = "not at a SIP"
@@ -396,10 +424,16 @@ def summarise_subject(trials: list[TrialResult]) -> dict:
         "final_trans_mm_breathing",
         "final_rot_deg_breathing",
         "rms_force_error_n",
+        "rms_true_force_error_n",
+        "converge_s_static",
         "converge_s_breathing",
     ):
         row[f"{key}_mean"], row[f"{key}_std"] = ms(key)
     row["successes"] = int(sum(x["success"] for x in s))
+    row["successes_breathing"] = int(sum(x["success_breathing"] for x in s))
     row["neighbouring"] = int(sum(x["outcome"] == "neighbouring SIP" for x in s))
+    row["holds"] = int(sum(x.get("holds", 0) for x in s))
+    row["aborts"] = int(sum(x.get("aborted", False) for x in s))
+    row["perception_errors"] = int(sum(x.get("perception_errors", 0) for x in s))
     return row
 

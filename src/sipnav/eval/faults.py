@@ -141,6 +141,10 @@ def run_episode(
         "success": bool(not aborted and cfg.targets.reached(err_mm, err_deg)),
         "transitions": [(round(tr.t, 3), tr.source.value, tr.target.value, tr.reason) for tr in sup.transitions],
         "dropped_frames": loop.trace.dropped_frames,
+        "perception_errors": len(loop.trace.perception_errors),
+        "injected_events": len(getattr(nav.world, "events", [])),
+        "over_force_reactions_ms": [None if e["reaction_s"] is None else round(e["reaction_s"] * 1e3, 1)
+                                    for e in auditor.over_force_events],
     }
 
 
@@ -225,6 +229,7 @@ def summarise_campaign(rows: list[dict]) -> dict:
         "aborts": sum(r["aborted"] for r in rows),
         "recoveries": sum(r["recoveries"] for r in rows),
         "successes": sum(r["success"] for r in rows),
+        "perception_errors": sum(r.get("perception_errors", 0) for r in rows),
     }
     per_kind = {}
     for kind in FAULT_KINDS:
@@ -238,5 +243,8 @@ def summarise_campaign(rows: list[dict]) -> dict:
                 "successes": sum(r["success"] for r in sel),
                 "breaches": sum(r["breaches"] for r in sel),
                 "invalid": sum(r["invalid_commands"] for r in sel),
+                "max_true_force_n": max(r["max_true_force_n"] for r in sel),
+                "backoff_ms_max": max((ms for r in sel for ms in r.get("over_force_reactions_ms", []) if ms is not None),
+                                      default=None),
             }
     return {"total": total, "per_kind": per_kind}

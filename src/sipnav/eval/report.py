@@ -41,7 +41,7 @@ def _band(ax, t: np.ndarray, series: list[np.ndarray], label: str, colour=None) 
     ax.fill_between(t[:n], mean - std, mean + std, alpha=0.2, color=line.get_color())
 
 
-def write_subject_figures(trials: list[TrialResult], out: Path, title: str, pose: str = "breathing") -> list[Path]:
+def write_subject_figures(trials: list[TrialResult], out: Path, title: str, pose: str = "static") -> list[Path]:
     """Fig. 4/5-style panels (mean +- std over trials): similarity, pose error, pixel distance, force."""
     plt = _plt()
     out.mkdir(parents=True, exist_ok=True)
@@ -137,14 +137,18 @@ TABLE2_COLUMNS = [
     ("delta_ncc_pct", "dNCC [%]"),
     ("delta_nssd_pct", "dNSSD [pp]"),
     ("delta_mi_pct", "dMI [%]"),
-    ("final_trans_mm_breathing", "trans [mm]"),
-    ("final_rot_deg_breathing", "rot [deg]"),
-    ("final_trans_mm_static", "trans vs static ref [mm]"),
-    ("final_rot_deg_static", "rot vs static ref [deg]"),
-    ("rms_force_error_n", "RMS force err [N]"),
-    ("converge_s_breathing", "converged [s] (of those that did)"),
+    ("final_trans_mm_static", "trans [mm]"),
+    ("final_rot_deg_static", "rot [deg]"),
+    ("final_trans_mm_breathing", "trans, breathing-comp. [mm]"),
+    ("final_rot_deg_breathing", "rot, breathing-comp. [deg]"),
+    ("rms_true_force_error_n", "RMS force err, true [N]"),
+    ("rms_force_error_n", "RMS force err, measured [N]"),
+    ("converge_s_static", "converged [s] (of those that did)"),
     ("successes", "within 2 mm / 2 deg"),
+    ("successes_breathing", "... breathing-comp."),
     ("neighbouring", "at the next SIP"),
+    ("holds", "holds"),
+    ("perception_errors", "perception errors"),
 ]
 
 
@@ -165,8 +169,10 @@ def write_table2(rows: list[dict], bmis: dict[str, float], out: Path) -> str:
                 val = row["subject"]
             elif key == "bmi":
                 val = f"{bmis.get(row['subject'], float('nan')):.1f}"
-            elif key in ("successes", "neighbouring"):
+            elif key in ("successes", "successes_breathing", "neighbouring"):
                 val = f"{row[key]}/{row['trials']}"
+            elif key in ("holds", "perception_errors"):
+                val = str(row[key])
             elif not math.isfinite(row[key + "_mean"]):
                 val = "never"
             else:
@@ -221,12 +227,14 @@ def format_campaign(summary: dict, seed: int, duration_s: float, perception: str
     lines += [f"  {k.replace('_', ' '):<{width}}  {v}" for k, v in tot.items()]
     lines.append("")
     lines.append(f"  {'fault kind':<14} {'episodes':>8} {'holds':>6} {'aborts':>6} {'recoveries':>10} {'successes':>9} "
-                 f"{'breaches':>8} {'invalid':>7}")
+                 f"{'breaches':>8} {'invalid':>7} {'max true F [N]':>14} {'back-off [ms]':>13}")
     for kind, c in summary["per_kind"].items():
+        backoff = "-" if c.get("backoff_ms_max") is None else f"{c['backoff_ms_max']:.0f}"
         lines.append(
             f"  {kind:<14} {c['episodes']:>8} {c['holds']:>6} {c['aborts']:>6} {c['recoveries']:>10} {c['successes']:>9} "
-            f"{c['breaches']:>8} {c['invalid']:>7}"
+            f"{c['breaches']:>8} {c['invalid']:>7} {c.get('max_true_force_n', float('nan')):>14.2f} {backoff:>13}"
         )
+    lines.append("  (back-off: the longest time from the true force crossing the soft limit to the probe commanded away)")
     return "\n".join(lines)
 
 
