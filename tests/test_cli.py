@@ -43,3 +43,19 @@ def test_demo_writes_its_report_and_recording(tmp_path, capsys):
     out2 = tmp_path / "demo2"
     assert main(["demo", "--duration", "0.4", "--perception", "oracle", "--out", str(out2), "--no-record"]) == 0
     assert not (out2 / "session.mcap").exists()
+
+
+def test_bad_values_exit_2_and_bugs_are_not_called_bad_input(tmp_path, capsys, monkeypatch):
+    assert main(["demo", "--offset-frac", "2", "--out", str(tmp_path)]) == 2
+    assert "offset_frac=2.0" in capsys.readouterr().err
+    assert main(["faults", "--duration", "-1", "--out", str(tmp_path)]) == 2
+    import sipnav.eval.experiment as experiment
+
+    def broken(*args, **kwargs):
+        raise KeyError("a programming error")
+
+    monkeypatch.setattr(experiment, "run_trial", broken)
+    import pytest
+
+    with pytest.raises(KeyError, match="a programming error"):  # not turned into exit 2: the traceback shows
+        main(["demo", "--duration", "0.1", "--perception", "oracle", "--out", str(tmp_path)])

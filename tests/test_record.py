@@ -58,7 +58,7 @@ def test_truncated_and_corrupt_files_give_the_readable_part(recording, tmp_path)
     r = read_recording(tmp_path / "half.mcap")
     assert not r.complete and "truncated or corrupt" in r.error and 0 < len(r.messages["/tf"]) < 150
     bad = bytearray(data)
-    bad[len(data) // 2 : len(data) // 2 + 64] = bytes(64)
+    bad[len(data) // 2 : len(data) // 2 + 4096] = bytes(4096)  # a 4 kB hole: inside a chunk, whatever the layout
     (tmp_path / "bad.mcap").write_bytes(bytes(bad))
     r = read_recording(tmp_path / "bad.mcap")
     assert not r.complete and r.messages
@@ -88,3 +88,15 @@ def test_replay_command_reruns_perception(recording, tmp_path, capsys):
 def test_bad_recorder_arguments():
     with pytest.raises(ValueError, match="step_every=0"):
         McapRecorder("/tmp/x.mcap", step_every=0)
+
+
+def test_the_reader_catches_only_format_errors(recording, monkeypatch):
+    d, row, rec = recording
+    import json as _json
+
+    def broken(*args, **kwargs):
+        raise TypeError("a bug in a decoder")
+
+    monkeypatch.setattr(_json, "loads", broken)
+    with pytest.raises(TypeError, match="a bug"):
+        read_recording(d / "run.mcap")

@@ -1,7 +1,8 @@
 """Command-line interface: ``sipnav <command> ...``.
 
 A thin layer over the library: it parses arguments, reads files, shows progress
-and writes results. Bad input exits with status 2 and a one-line reason.
+and writes results. Bad input (arguments, files, configuration values) exits with
+status 2 and a one-line reason; anything else is a bug: a traceback and status 1.
 """
 
 from __future__ import annotations
@@ -20,6 +21,14 @@ log = logging.getLogger("sipnav")
 
 class CliError(Exception):
     """A user error reported as one line, exit status 2."""
+
+
+def _config(make, *args, **kwargs):
+    """Build a configuration object from the command line; its ValueError (a bad value) is the user's."""
+    try:
+        return make(*args, **kwargs)
+    except ValueError as exc:
+        raise CliError(str(exc)) from exc
 
 
 def _add_subject_args(p: argparse.ArgumentParser) -> None:
@@ -44,7 +53,9 @@ def cmd_sim_render(args: argparse.Namespace) -> int:
 
     if args.frames < 1:
         raise CliError(f"--frames={args.frames} must be >= 1")
-    world = UltrasoundWorld(_load_subject(args), seed=args.seed)
+    if not args.fps > 0:
+        raise CliError(f"--fps={args.fps} must be > 0")
+    world = _config(UltrasoundWorld, _load_subject(args), seed=args.seed)
     s = render_sweep(world, Path(args.out), args.sweep_mm, args.frames, args.fps, args.force)
     print(f"wrote {s['frames']} frames of {s['subject']} ({args.sweep_mm} mm sweep) to {args.out}; overview: "
           f"{Path(args.out) / 'strip.png'}")
@@ -94,7 +105,8 @@ def cmd_dataset_generate(args: argparse.Namespace) -> int:
 def cmd_train(args: argparse.Namespace) -> int:
     from .lusnet.train import TrainConfig, train
 
-    cfg = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed, augment=not args.no_augment)
+    cfg = _config(TrainConfig, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
+                  augment=not args.no_augment)
     summary = train(Path(args.data), Path(args.out), _names(args.subjects) if args.subjects else None,
                     _names(args.val_subjects) if args.val_subjects else None, cfg, resume=args.resume)
     print(f"trained {len(summary['history'])} epochs in {summary['train_minutes']:.1f} min; last epoch {summary['history'][-1]}")
@@ -119,7 +131,8 @@ def cmd_loso(args: argparse.Namespace) -> int:
     subjects = _names(args.subjects)
     if len(subjects) < 2:
         raise CliError(f"--subjects needs at least two subjects for leave-one-out, got {subjects}")
-    _, table = leave_one_subject_out(Path(args.data), subjects, Path(args.out), TrainConfig(epochs=args.epochs, seed=args.seed))
+    _, table = leave_one_subject_out(Path(args.data), subjects, Path(args.out),
+                                     _config(TrainConfig, epochs=args.epochs, seed=args.seed))
     print(table)
     return 0
 
@@ -158,7 +171,8 @@ def cmd_figure_real(args: argparse.Namespace) -> int:
 def _experiment_config(args: argparse.Namespace):
     from .eval.experiment import ExperimentConfig
 
-    return ExperimentConfig(
+    return _config(
+        ExperimentConfig,
         duration_s=args.duration,
         offset_mm=args.offset_mm,
         offset_frac=args.offset_frac,
@@ -266,7 +280,8 @@ def cmd_faults(args: argparse.Namespace) -> int:
     if not (args.duration > 0):
         raise CliError(f"--duration={args.duration} must be > 0 s")
     out = Path(args.out)
-    result = run_campaign(args.episodes, args.seed, args.perception, args.workers, EpisodeConfig(duration_s=args.duration),
+    result = run_campaign(args.episodes, args.seed, args.perception, args.workers,
+                          _config(EpisodeConfig, duration_s=args.duration),
                           record_dir=out / "recordings" if args.record else None)
     print(write_campaign(result, out))
     print(f"wall time {result.wall_s:.1f} s ({result.workers} workers); results in {out}")
@@ -450,11 +465,16 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    from .lusnet.data import DatasetError
+    from .lusnet.weights import WeightsError
+    from .record import RecordingError
+    from .sim import SubjectError
+
     try:
         return int(args.func(args) or 0)
-    except (CliError, ValueError, FileNotFoundError, KeyError) as exc:
+    except (CliError, SubjectError, WeightsError, DatasetError, RecordingError, FileNotFoundError) as exc:
         print(f"sipnav: error: {exc}", file=sys.stderr)
-        return 2
+        return 2  # everything else is a bug: Python prints the traceback and exits with status 1
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -242,9 +242,19 @@ class Recording:
 
 def read_recording(path: str | Path) -> Recording:
     """Read a recording sequentially; a truncated or corrupt file gives its readable part and ``error``."""
+    import struct
+
+    import zstandard
+    from google.protobuf.message import DecodeError
+    from mcap.exceptions import McapError
     from mcap.records import Channel, Footer, Message, Metadata, Schema
-    from mcap.stream_reader import StreamReader
+    from mcap.stream_reader import CRCValidationError, StreamReader
     from mcap_protobuf.decoder import DecoderFactory
+
+    # what a truncated or corrupted file raises: the format's own errors, and those of the record, chunk and
+    # message decoders below it; anything else is a bug and propagates
+    format_errors = (McapError, CRCValidationError, struct.error, zstandard.ZstdError, DecodeError,
+                     json.JSONDecodeError, UnicodeDecodeError, RecordingError)
 
     path = Path(path)
     if not path.is_file():
@@ -281,7 +291,7 @@ def read_recording(path: str | Path) -> Recording:
                         msg = decoders[ch.id](r.data)
                     rec.messages.setdefault(ch.topic, []).append((r.log_time / 1e9, msg))
                 rec.bytes_read = fh.tell()
-        except Exception as exc:  # truncated / corrupt: keep what was read
+        except format_errors as exc:  # truncated / corrupt: keep what was read
             n = sum(len(v) for v in rec.messages.values())
             last = max((m[0] for v in rec.messages.values() for m in v), default=math.nan)
             rec.complete = False
