@@ -288,6 +288,46 @@ def cmd_faults(args: argparse.Namespace) -> int:
     return 0 if result.clean else 1
 
 
+def cmd_episode(args: argparse.Namespace) -> int:
+    from .eval.faults import EpisodeConfig, run_episode
+    from .nav import PerceptionSpec, make_resources
+    from .sim import Fault, FaultSchedule
+
+    faults = []
+    for text in args.fault:
+        parts = text.split(":")
+        try:
+            kind, t0, dur, *rest = parts
+            faults.append(Fault(kind, float(t0), float(dur), float(rest[0]) if rest else 0.0,
+                                int(rest[1]) if len(rest) > 1 else 0))
+        except ValueError as exc:
+            raise CliError(f"--fault {text!r}: expected KIND:T_START:DURATION[:MAGNITUDE[:INDEX]] ({exc})") from exc
+    subject = _load_subject(args)
+    cfg = _config(EpisodeConfig, duration_s=args.duration)
+    res = make_resources(PerceptionSpec(args.perception))
+    row = run_episode(0, args.seed, res, cfg, schedule=FaultSchedule(tuple(faults)), subject_name=subject.name,
+                      record_path=args.record, offset_mm=args.offset_mm)
+    print(json.dumps({k: row[k] for k in ("subject", "offset_mm", "fault_kinds", "ended", "holds", "breaches",
+                                          "invalid_commands", "max_true_force_n", "final_trans_mm", "final_rot_deg")}))
+    if args.record:
+        print(f"recorded to {args.record}")
+    return 0 if row["breaches"] == 0 and row["invalid_commands"] == 0 else 1
+
+
+def cmd_results(args: argparse.Namespace) -> int:
+    from .eval.results import run_results
+
+    root = Path(args.root).resolve()
+    if not (root / "pyproject.toml").is_file() or not (root / "docs").is_dir():
+        raise CliError(f"--root={args.root!r} is not the sipnav repository (no pyproject.toml and docs/)")
+    try:
+        written = run_results(root, _names(args.only) if args.only else None, skip_long=args.skip_long)
+    except ValueError as exc:
+        raise CliError(str(exc)) from exc
+    print(f"wrote {len(written)} files; manifest {root / 'docs/results/MANIFEST.json'}")
+    return 0
+
+
 # --- bench -------------------------------------------------------------------------------
 def _print_bench(result: dict) -> int:
     """Figures one per line, then the whole result as JSON on the last line."""
@@ -444,6 +484,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="results/faults")
     p.add_argument("--record", action="store_true", help="record every episode to OUT/recordings/episode<k>.mcap")
     p.set_defaults(func=cmd_faults)
+
+    p = sub.add_parser("episode", help="one audited, supervised navigation with the faults you name")
+    _add_subject_args(p)
+    p.add_argument("--offset-mm", type=float, default=8.0, help="start along probe x from the SIP")
+    p.add_argument("--fault", action="append", default=[], help="KIND:T_START:DURATION[:MAGNITUDE[:INDEX]] (repeatable)")
+    p.add_argument("--duration", type=float, default=NAVIGATION_S)
+    p.add_argument("--perception", choices=("lusnet", "oracle"), default="lusnet")
+    p.add_argument("--record", default=None, help="record the episode to this MCAP file")
+    p.set_defaults(func=cmd_episode)
+
+    p = sub.add_parser("results", help="regenerate docs/results and the README's figures, stamped (make results)")
+    p.add_argument("--root", default=".", help="the repository (default: here)")
+    p.add_argument("--only", default=None, help="comma-separated jobs (default: all)")
+    p.add_argument("--skip-long", action="store_true", help="skip the jobs that take hours (LUS-Net training)")
+    p.set_defaults(func=cmd_results)
 
     bench = sub.add_parser("bench", help="speed and memory benchmarks").add_subparsers(dest="bench_command", required=True)
     p = bench.add_parser("sim", help="simulator frames/s (256x256 with masks, one core) and memory")

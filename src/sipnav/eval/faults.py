@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -83,7 +83,7 @@ class EpisodeConfig:
 
 def run_episode(
     episode: int, seed: int, resources: Resources, cfg: EpisodeConfig | None = None, schedule: FaultSchedule | None = None,
-    subject_name: str | None = None, observers: list | None = None, record_path=None,
+    subject_name: str | None = None, observers: list | None = None, record_path=None, offset_mm: float | None = None,
 ) -> dict:
     """One audited, supervised navigation with random (or given) faults; returns its row.
 
@@ -92,6 +92,8 @@ def run_episode(
     """
     cfg = cfg or EpisodeConfig()
     spec = cfg.navigation_spec(episode, seed, schedule, subject_name)
+    if offset_mm is not None:
+        spec = replace(spec, start=StartPose(offset_x_mm=offset_mm))
     schedule, name, offset_mm = spec.world.faults, spec.world.subject.name, spec.start.offset_x_mm
     nav = build_navigation(spec, resources)
     auditor = Auditor(nav.world, nav.kin, cfg.limits)

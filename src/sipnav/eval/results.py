@@ -1,0 +1,164 @@
+"""Results that regenerate: every file under ``docs/results/`` and the README's figures, from one command.
+
+``sipnav results`` (``make results``) runs each job's commands in a fresh process,
+copies the files they wrote into ``docs/``, and stamps every file with the command
+that wrote it, the commit (and whether the work tree had changes) and the machine:
+text files get a header line, JSON files a ``"_generated"`` entry, PNG figures a
+text chunk; ``docs/results/MANIFEST.json`` lists them all with their SHA-256.
+Nothing in ``docs/results`` is written any other way.
+"""
+
+from __future__ import annotations
+
+import datetime
+import hashlib
+import json
+import os
+import platform
+import shlex
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+__all__ = ["JOBS", "Job", "run_results", "stamp"]
+
+HUMANS = "human1,human2,human3,human4,human5"
+
+
+@dataclass(frozen=True)
+class Job:
+    """Commands (``sipnav`` argument lists, run in order) and the files to keep: ``{written: kept}``.
+
+    ``stdout_json``: keep the last line of the last command's output (a JSON object) as this file.
+    ``long``: takes hours on the project's 2-core machine (the LUS-Net training).
+    """
+
+    name: str
+    commands: tuple[tuple[str, ...], ...]
+    files: dict[str, str] = field(default_factory=dict)
+    stdout_json: str | None = None
+    long: bool = False
+
+
+def _exp(out: str, *extra: str) -> tuple[str, ...]:
+    return ("experiment", "--seed", "0", "--out", out, *extra)
+
+
+JOBS: tuple[Job, ...] = (
+    Job("faults_500", (("faults", "--episodes", "500", "--seed", "1", "--out", "results/faults500"),),
+        {"results/faults500/summary.txt": "docs/results/faults_500.txt",
+         "results/faults500/summary.json": "docs/results/faults_500.json"}),
+    Job("table2_drib_half", (_exp("results/exp_half"),),
+        {"results/exp_half/table2.txt": "docs/results/table2_drib_half.txt",
+         "results/exp_half/run.json": "docs/results/run_drib_half.json",
+         "results/exp_half/human1/curves.png": "docs/figures/experiment_human1_curves.png",
+         "results/exp_half/human1/image_strip.png": "docs/figures/experiment_human1_strip.png"}),
+    Job("table2_drib_half_tie0", (_exp("results/exp_half_tie0", "--tie-mm", "0"),),
+        {"results/exp_half_tie0/table2.txt": "docs/results/table2_drib_half_tie0.txt"}),
+    Job("table2_0p4drib", (_exp("results/exp_0p4", "--offset-frac", "0.4"),),
+        {"results/exp_0p4/table2.txt": "docs/results/table2_0p4drib.txt",
+         "results/exp_0p4/run.json": "docs/results/run_0p4drib.json"}),
+    Job("lusnet_eval", (("dataset", "generate", "--subjects", HUMANS, "--per-subject", "60", "--seed", "7",
+                         "--out", "results/dataset_eval"),
+                        ("evaluate", "--weights", "src/sipnav/data/lusnet.safetensors", "--data", "results/dataset_eval")),
+        stdout_json="docs/results/lusnet_eval.json"),
+    Job("figures", (("sim", "render", "--subject", "human1", "--sweep-mm", "32", "--frames", "30", "--out", "results/sweep"),
+                    ("sim", "compare-real", "--out", "results/figures/sim_vs_real.png"),
+                    ("figure", "real-seg", "--out", "results/figures/lusnet_real.png")),
+        {"results/sweep/strip.png": "docs/figures/sweep_human1.png",
+         "results/figures/sim_vs_real.png": "docs/figures/sim_vs_real.png",
+         "results/figures/lusnet_real.png": "docs/figures/lusnet_real.png"}),
+    Job("replay_gel_loss", (("episode", "--subject", "human3", "--offset-mm", "8", "--fault", "gel_loss:1.0:1.2",
+                             "--fault", "force_spike:3.0:0.002:12", "--record", "results/replay/gel_loss.mcap"),
+                            ("replay", "results/replay/gel_loss.mcap", "--out", "results/replay/gel_loss")),
+        {"results/replay/gel_loss/replay.png": "docs/figures/replay_gel_loss.png"}),
+    Job("table1_loso", (("dataset", "generate", "--per-subject", "250", "--seed", "0", "--out", "results/dataset"),
+                        ("loso", "--data", "results/dataset", "--epochs", "16", "--seed", "0", "--out", "runs/loso")),
+        {"runs/loso/table1.md": "docs/results/table1_loso.md"}, long=True),
+)
+
+
+def _git(root: Path, *args: str) -> str:
+    try:
+        return subprocess.run(["git", *args], cwd=root, capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return ""
+
+
+def provenance(root: Path, command: str) -> dict:
+    """Who wrote a file: the command, the commit (``+changes`` if the work tree differed), the machine, the time."""
+    commit = _git(root, "rev-parse", "--short=12", "HEAD") or "unknown"
+    if _git(root, "status", "--porcelain", "--untracked-files=no"):
+        commit += "+changes"
+    machine = f"{platform.node()} {platform.machine()} {os.cpu_count()} cores, {platform.platform(terse=True)}, " \
+              f"Python {platform.python_version()}"
+    return {"command": command, "commit": commit, "machine": machine,
+            "time": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
+
+
+def stamp(path: Path, prov: dict) -> None:
+    """Write the provenance into the file itself (text header, JSON entry or PNG text chunk)."""
+    line = f"generated by `{prov['command']}` at commit {prov['commit']} on {prov['machine']}, {prov['time']}"
+    if path.suffix == ".json":
+        data = json.loads(path.read_text())
+        path.write_text(json.dumps({"_generated": prov, **data} if isinstance(data, dict) else
+                                   {"_generated": prov, "data": data}, indent=2) + "\n")
+    elif path.suffix == ".png":
+        from PIL import Image, PngImagePlugin
+
+        info = PngImagePlugin.PngInfo()
+        info.add_text("sipnav:generated", line)
+        with Image.open(path) as im:
+            im.load()
+            im.save(path, pnginfo=info)
+    else:
+        prefix = "<!-- " if path.suffix == ".md" else "# "
+        suffix = " -->" if path.suffix == ".md" else ""
+        path.write_text(f"{prefix}{line}{suffix}\n{path.read_text()}")
+
+
+def run_results(root: Path, only: list[str] | None = None, skip_long: bool = False, log=print,
+                jobs: tuple[Job, ...] = JOBS) -> list[dict]:
+    """Run the jobs (all, or ``only``), keep and stamp their files; returns the manifest entries written."""
+    root = Path(root)
+    names = [j.name for j in jobs]
+    unknown = [n for n in (only or []) if n not in names]
+    if unknown:
+        raise ValueError(f"run_results: only={unknown!r} are not jobs; the jobs are {names}")
+    manifest_path = root / "docs/results/MANIFEST.json"
+    manifest = json.loads(manifest_path.read_text()) if manifest_path.is_file() else {}
+    written = []
+    for job in jobs:
+        if (only and job.name not in only) or (skip_long and job.long and not only):
+            continue
+        command = " && ".join("sipnav " + shlex.join(c) for c in job.commands)
+        log(f"[{job.name}] {command}")
+        t0 = time.perf_counter()
+        out = ""
+        for c in job.commands:
+            proc = subprocess.run([sys.executable, "-m", "sipnav.cli", *c], cwd=root, stdout=subprocess.PIPE, text=True)
+            if proc.returncode not in (0, 1) or (proc.returncode == 1 and c[0] != "faults"):
+                raise RuntimeError(f"results job {job.name}: `sipnav {shlex.join(c)}` exited {proc.returncode}")
+            out = proc.stdout
+        prov = provenance(root, command) | {"wall_s": round(time.perf_counter() - t0, 1)}
+        kept = dict(job.files)
+        if job.stdout_json:
+            tmp = root / "results" / f"{job.name}.json"
+            tmp.parent.mkdir(parents=True, exist_ok=True)
+            tmp.write_text(out.strip().splitlines()[-1] + "\n")
+            kept[str(tmp.relative_to(root))] = job.stdout_json
+        for src, dst in kept.items():
+            target = root / dst
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(root / src, target)
+            stamp(target, prov)
+            entry = prov | {"file": dst, "sha256": hashlib.sha256(target.read_bytes()).hexdigest()}
+            manifest[dst] = entry
+            written.append(entry)
+        manifest_path.parent.mkdir(parents=True, exist_ok=True)
+        manifest_path.write_text(json.dumps(dict(sorted(manifest.items())), indent=2) + "\n")
+        log(f"[{job.name}] kept {len(kept)} files in {prov['wall_s']} s")
+    return written
