@@ -238,3 +238,13 @@ def test_patient_moving_away_breaks_contact_and_the_supervisor_reapproaches(orac
     targets = [tr[2] for tr in r["transitions"]]
     assert r["contact_losses"] >= 1 and "approach" in targets[1:], r["transitions"]
     assert r["state"] in ("servo", "done") and r["recoveries"] >= 1 and r["breaches"] == 0 and r["invalid_commands"] == 0
+
+
+def test_episode_command_runs_the_named_faults(tmp_path, capsys):
+    rec = tmp_path / "ep.mcap"
+    assert main(["episode", "--subject", "human3", "--perception", "oracle", "--duration", "1.0",
+                 "--fault", "frame_drop:0.3:0.4", "--record", str(rec)]) == 0
+    row = json.loads(capsys.readouterr().out.strip().splitlines()[0])
+    assert row["fault_kinds"] == "frame_drop" and row["breaches"] == 0 and rec.is_file()
+    assert main(["episode", "--fault", "frame_drop:soon:1"]) == 2
+    assert "KIND:T_START:DURATION" in capsys.readouterr().err
