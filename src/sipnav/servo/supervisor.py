@@ -555,7 +555,8 @@ class Supervisor:
             used = {}
         elif self.state == State.HOLD and self._hold_kind == "force":
             twist = np.zeros(6)
-            twist[2] = -self._backoff_speed(f)  # over-force: back off along the probe axis, nothing else moves
+            # over-force: back off along the probe axis, nothing else moves; never slower than the force loop
+            twist[2] = -min(max(self._backoff_speed(f), -float(force_law.twist[2])), lim.max_retreat_m_s)
             used = {}
         elif self.state == State.HOLD and self._hold_kind in ("workspace", "joint"):
             twist = fuse_twists(zero, zero, force_law, self.controller.limits.axial_owner)
