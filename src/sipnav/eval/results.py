@@ -91,8 +91,8 @@ def _git(root: Path, *args: str) -> str:
 def provenance(root: Path, command: str) -> dict:
     """Who wrote a file: the command, the commit (``+changes`` if the work tree differed), the machine, the time."""
     commit = _git(root, "rev-parse", "--short=12", "HEAD") or "unknown"
-    if _git(root, "status", "--porcelain", "--untracked-files=no", "--", ".", ":(exclude)docs"):
-        commit += "+changes"  # the code differed from the commit (docs/ is what this command writes)
+    if _git(root, "status", "--porcelain", "--untracked-files=no", "--", "src", "pyproject.toml", "constraints.txt"):
+        commit += "+changes"  # the code that ran differed from the commit
     machine = f"{platform.node()} {platform.machine()} {os.cpu_count()} cores, {platform.platform(terse=True)}, " \
               f"Python {platform.python_version()}"
     return {"command": command, "commit": commit, "machine": machine,
