@@ -101,10 +101,14 @@ class Auditor:
         self._blind_since: float | None = None
         self._force_blind_since: float | None = None
 
-    def _note(self, counter: Counter, key: str, t: float) -> None:
+    def _note(self, counter: Counter, key: str, t: float, detail: str = "") -> None:
         counter[key] += 1
         if len(self.first) < 5:
-            self.first.append(f"t={t:.3f} s {key}")
+            self.first.append(f"t={t:.3f} s {key}" + (f": {detail}" if detail else ""))
+
+    def breach(self, key: str, t: float, detail: str = "") -> None:
+        """Count a breach seen outside the loop (e.g. the world refusing a pose) at time ``t`` [s]."""
+        self._note(self.breaches, key, t, detail)
 
     def _corrupted(self, name: str) -> dict:
         return getattr(self.world, f"corrupted_{name}", {})

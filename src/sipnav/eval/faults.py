@@ -103,8 +103,7 @@ def run_episode(
     try:
         nav.run(cfg.duration_s, record_path, meta, stop_on_stop=False)  # the auditor watches the whole episode
     except PoseError as exc:  # the body pressed the probe deeper than tissue goes: the worst breach, the episode ends
-        auditor._note(auditor.breaches, "probe inside the chest wall", nav.loop.t)
-        auditor.first.append(str(exc))
+        auditor.breach("probe inside the chest wall", nav.loop.t, str(exc))
     loop, sup, world, kin = nav.loop, nav.supervisor, nav.truth, nav.kin
     t_end = loop.t
     T_end = kin.probe_pose(nav.robot.read_state().q)

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..defaults import DESIRED_FORCE_N
 from ..viz import overlay_masks
 
 __all__ = ["REAL_CREDIT", "clip_path", "image_statistics", "read_clip_frame", "real_segmentation_figure", "render_sweep",
@@ -193,8 +194,6 @@ def render_sweep(
 
     import cv2
     from tqdm import tqdm
-
-    from ..defaults import DESIRED_FORCE_N
 
     if not isinstance(frames, int) or frames < 1:
         raise ValueError(f"render_sweep: frames={frames!r} must be an integer >= 1")

@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING, Callable, Protocol
 import numpy as np
 
 from ..perception.afm import AnatomicalFeatureMap
+from ..perception.quality import GARBAGE_FRACTION, lit_outside_fan
 from ..robot.panda import PandaKinematics
 from ..robot.sim_robot import SimulatedRobot
 from ..servo.controller import JointVelocityCommand, ServoController, StopCommand
@@ -242,8 +243,6 @@ class ClosedLoop:
     def _stream_fault(self, image: np.ndarray) -> str:
         """``""``, or why the stream's frame is not a new image: the same pixels as the last frame (a frozen
         stream: live frames always differ in their noise), or lit pixels outside the fan (garbage)."""
-        from ..perception.quality import GARBAGE_FRACTION, lit_outside_fan
-
         last, self._last_image = self._last_image, image
         if last is not None and np.array_equal(last, image):
             return "stream: frozen (the frame repeats the last one)"

@@ -209,7 +209,6 @@ class Supervisor:
         self.transitions: list[Transition] = []
         self.normal_paused: str = ""  # why A-SEE is paused ("" = running)
         self._T_start: np.ndarray | None = None
-        self._since = 0.0  # time the current state began
         self._hold_entered = 0.0  # time the current hold began
         self._hold_before = 0.0  # hold time of the earlier holds of this run
         self._left_hold: float | None = None  # time the last hold ended
@@ -221,7 +220,7 @@ class Supervisor:
         self._lost_since: float | None = None
         self._converged_since: float | None = None
         self._hold_kind = ""
-        self._t0 = 0.0
+        self._last_ok_frame_t = 0.0  # stamp of the newest frame not from the future (first step until one)
         self._force_last: tuple[float, float] | None = None
         self._force_candidate: list | None = None  # [level, readings] of a possible new force level
         self._laser_last: tuple[float, np.ndarray] | None = None
@@ -252,7 +251,7 @@ class Supervisor:
         elif target != State.HOLD and self.state == State.HOLD:
             self._hold_before += t - self._hold_entered
             self._left_hold = t
-        self.state, self.reason, self._since, self._hold_kind = target, reason, t, hold_kind
+        self.state, self.reason, self._hold_kind = target, reason, hold_kind
         if target == State.APPROACH:
             self._approach_from = None
         if target != State.DONE:
@@ -344,7 +343,9 @@ class Supervisor:
         return True, ""
 
     def _check_force(self, force: Stamped | None, now: float) -> str:
-        """``""`` if the force reading is present, fresh, finite and one number; else why not."""
+        """``""`` if the force reading is present, fresh, finite, one number and not stuck; else why not.
+
+        Counts exact repeats of the value (the stuck-sensor rule), so call it once per reading."""
         bad = check_fresh("force", force, now, self.limits.force_timeout_s)
         if bad is not None:
             return bad.reason
@@ -467,8 +468,7 @@ class Supervisor:
         if now - state.t > self.controller.max_state_age_s:
             return self._rest(now, f"robot state: stale ({(now - state.t) * 1e3:.1f} ms old)")
         if self._T_start is None:
-            self._T_start, self._t0 = self.kin.probe_pose(q), now
-            self._last_ok_frame_t = now
+            self._T_start, self._last_ok_frame_t = self.kin.probe_pose(q), now
 
         bad_force = self._check_force(force, now)
         if bad_force:
