@@ -88,6 +88,9 @@ CASES = {
     "soft force limit (back off)": (
         dict(faults=[PUSH]), dict(limits=replace(STATED, force_soft_n=50.0, force_resume_n=49.0, force_hard_n=60.0)),
         "force"),
+    "predictive back-off (a fast push)": (  # the stiffest subject, 10 mm in 0.1 s: the reading alone reacts too late
+        dict(faults=[Fault("body_push", 0.5, 0.1, 0.010)], subject="phantom"),
+        dict(limits=replace(STATED, force_predict_s=1e-9)), "force"),
     "hard force limit (abort and retreat)": (  # a sluggish force loop and no soft limit: only the hard limit is left
         dict(faults=[Fault("body_push", 0.5, 0.3, 0.006)], limits=NO_SOFT, control=ControlSpec(force=ForceGains(kp=0.002))),
         dict(limits=NO_SOFT_NO_HARD), "hard limit unrelieved"),

@@ -164,6 +164,42 @@ def test_over_force_backs_off_before_the_plausibility_gate(setup):
     assert f.sup.state == State.SERVO and "force back" in f.sup.transitions[-1].reason
 
 
+def test_a_fast_sustained_rise_backs_off_before_the_soft_limit(setup):
+    """A body pushing in: the force rises smoothly at 200 N/s; the supervisor backs off on the predicted force."""
+    f = Feed(setup)
+    f.step(40)
+    lim = f.sup.limits
+    for k in range(30):
+        f.force_value = 3.5 + 0.2 * k  # 0.2 N per 1 ms reading
+        cmd = f.step()
+        if f.sup.state == State.HOLD:
+            break
+    assert f.sup.state == State.HOLD and "rising" in f.sup.reason, f.sup.reason
+    assert f.force_value < lim.force_soft_n - 2.0  # well before the reading reaches the soft limit
+    assert twist_of(cmd)[2] <= -lim.backoff_speed_m_s and np.allclose(twist_of(cmd)[[0, 1, 3, 4, 5]], 0)
+    for _ in range(10):  # the body stops: the prediction falls back to the reading, below the resume level
+        cmd = f.step()
+    assert f.sup.state == State.SERVO and "force back" in f.sup.reason
+
+
+@pytest.mark.parametrize("pattern", ["step", "spike", "slow"])
+def test_steps_spikes_and_slow_rises_are_not_a_push(setup, pattern):
+    """Only a sustained fast rise is predicted on: a sensor step (it rises in one reading), a two-reading spike
+    and breathing's slow rise (20 N/s) leave the navigation servoing."""
+    f = Feed(setup)
+    f.step(40)
+    for k in range(40):
+        if pattern == "step":
+            f.force_value = 5.9  # +2.4 N at once (plausible), and it stays there
+        elif pattern == "spike":
+            f.force_value = 3.5 + (2.5 if k in (3, 4) else 0.0)
+        else:
+            f.force_value = 3.5 + 0.02 * k
+        f.step()
+        assert f.sup.state == State.SERVO, (k, f.sup.reason)
+        assert f.sup.predicted_force(f.force_value) < f.sup.limits.force_soft_n
+
+
 @pytest.mark.parametrize(
     "force, why",
     [(None, "missing"), (Stamped(0.0, math.nan), "non-finite"), ("stale", "stale"), (Stamped(0.0, "x"), "not a number")],

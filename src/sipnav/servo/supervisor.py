@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections import deque
 from dataclasses import dataclass
 from enum import Enum
 
@@ -73,7 +74,14 @@ class SupervisorLimits:
         axis at ``backoff_speed_m_s`` (a hold); above the hard one, held for
         ``force_hard_steps`` consecutive readings, the run aborts. Both act on the
         raw reading, before the plausibility gate.
-    force_resume_n: an over-force hold resumes below this.
+    force_resume_n: an over-force hold resumes below this (the reading and its prediction).
+    force_predict_s, force_rate_s: the soft limit also acts on the force predicted
+        ``force_predict_s`` ahead from its rate of rise (the difference of medians of
+        three readings ``force_rate_s`` apart, so one spike does not count): a body pushing
+        into the probe is met before the force gets there. ``force_predict_s`` is about the
+        time the arm needs to reach a back-off speed within its acceleration limits.
+        The rate counts only where the window before also rose by more than ``force_rise_n``
+        (three times the sensor noise): a body moves smoothly, a sensor steps.
     backoff_speed_m_s, backoff_gain_m_s_per_n: while over the soft limit the probe backs off
         at ``backoff_speed_m_s + backoff_gain_m_s_per_n * (f - force_soft_n)`` (a body pushing
         into the probe is followed), at most ``max_retreat_m_s``.
@@ -156,6 +164,9 @@ class SupervisorLimits:
     force_stuck_readings: int = 30
     laser_stuck_readings: int = 25
     force_jump_s: float = 0.05
+    force_predict_s: float = 0.03
+    force_rate_s: float = 0.005
+    force_rise_n: float = 0.15
     laser_jump_m: float = 0.010
     laser_jump_s: float = 0.1
     done_speed_m_s: float = 0.0008
@@ -227,6 +238,7 @@ class Supervisor:
         self._laser_seen_t: float | None = None
         self._laser_jump = False
         self._force_repeat = [math.nan, 0]  # last force value, times seen in a row
+        self._force_recent: deque[tuple[float, float]] = deque(maxlen=64)  # (t, f) of the latest valid readings
         self._laser_repeat = [None, np.zeros(4, dtype=int)]  # last laser reading, times each sensor repeated
         self._retreat_from: np.ndarray | None = None  # (position, direction) of a retreat, base frame [m]
         self._can_retreat = True
@@ -278,6 +290,37 @@ class Supervisor:
         lim = self.limits
         return min(lim.max_retreat_m_s, lim.backoff_speed_m_s + lim.backoff_gain_m_s_per_n * max(f - lim.force_soft_n, 0.0))
 
+    def _note_force(self, force: Stamped) -> None:
+        """Keep a valid reading for the rate estimate (once per reading: a repeated stamp is the same reading)."""
+        rec = self._force_recent
+        if not rec or force.t > rec[-1][0]:
+            rec.append((float(force.t), float(force.value)))
+
+    def force_rate(self) -> float:
+        """Rate of rise [N/s] of the force over the last ``force_rate_s``, counted only where the rise is
+        sustained: the window before rose too, by more than ``force_rise_n``. A push into the body rises
+        smoothly; a sensor step or spike rises in one reading and is not a trend. Medians of three readings
+        at each end, so one wild reading does not count. 0 until there are enough readings."""
+        rec, span = self._force_recent, self.limits.force_rate_s
+        if len(rec) < 3:
+            return 0.0
+        ends = [len(rec) - 1]  # index of the last reading of each triple: now, span earlier, 2 span earlier
+        k = ends[0] - 1
+        for back in (span, 2.0 * span):
+            while k >= 2 and rec[-1][0] - rec[k][0] < back - 1e-9:
+                k -= 1
+            if k < 2 or rec[-1][0] - rec[k][0] < back - 1e-9:
+                return 0.0
+            ends.append(k)
+        m = [_median3(rec[e - 2][1], rec[e - 1][1], rec[e][1]) for e in ends]
+        if m[1] - m[2] <= self.limits.force_rise_n:
+            return 0.0
+        return (m[0] - m[1]) / (rec[ends[0] - 1][0] - rec[ends[1] - 1][0])
+
+    def predicted_force(self, f: float) -> float:
+        """The force ``force_predict_s`` ahead: the reading ``f`` plus the predicted rise (never less than ``f``)."""
+        return f + self.limits.force_predict_s * max(self.force_rate(), 0.0)
+
     def _retreat(self, now: float, state: RobotState, f: float = math.nan) -> JointVelocityCommand | StopCommand:
         """Abort: back away along the probe axis by ``retreat_m`` at ``retreat_speed_m_s`` (faster while a valid
         reading ``f`` is over the soft limit), then a latched stop."""
@@ -293,7 +336,7 @@ class Supervisor:
             self._can_retreat = False
             return stop
         speed = lim.retreat_speed_m_s
-        if math.isfinite(f) and f > lim.force_soft_n:
+        if math.isfinite(f) and f > lim.force_soft_n:  # f: the reading's prediction
             speed = max(speed, self._backoff_speed(f))
         twist = np.array([0.0, 0.0, -speed, 0.0, 0.0, 0.0])
         cmd = self.controller.command(state, twist, {})
@@ -464,7 +507,9 @@ class Supervisor:
             return self._abort(now, "robot state: non-finite joints", state, retreat=False)
         if self.state == State.ABORT:
             ok = not self._check_force(force, now)
-            return self._retreat(now, state, float(force.value) if ok else math.nan)
+            if ok:
+                self._note_force(force)
+            return self._retreat(now, state, self.predicted_force(float(force.value)) if ok else math.nan)
         if now - state.t > self.controller.max_state_age_s:
             return self._rest(now, f"robot state: stale ({(now - state.t) * 1e3:.1f} ms old)")
         if self._T_start is None:
@@ -474,12 +519,17 @@ class Supervisor:
         if bad_force:
             return self._abort(now, bad_force, state)
         f = float(force.value)
+        self._note_force(force)
+        f_ahead = self.predicted_force(f)
         # --- force limits, on the raw reading (before the plausibility gate) ---
         self._hard_count = self._hard_count + 1 if f > lim.force_hard_n else 0
         if self._hard_count >= lim.force_hard_steps:
-            return self._abort(now, f"force {f:.1f} N above the hard limit {lim.force_hard_n} N", state, f=f)
+            return self._abort(now, f"force {f:.1f} N above the hard limit {lim.force_hard_n} N", state, f=f_ahead)
         if f > lim.force_soft_n:
             self._go(now, State.HOLD, f"force {f:.1f} N above the soft limit {lim.force_soft_n} N", "force")
+        elif f_ahead > lim.force_soft_n:
+            self._go(now, State.HOLD, f"force {f:.1f} N rising at {self.force_rate():.0f} N/s: {f_ahead:.1f} N in "
+                                      f"{lim.force_predict_s * 1e3:.0f} ms, above the soft limit {lim.force_soft_n} N", "force")
         over_force = self.state == State.HOLD and self._hold_kind == "force"
         if not over_force:
             implausible = self._force_plausible(f, now)
@@ -520,7 +570,7 @@ class Supervisor:
                 return self._abort(now, f"contact not made within {lim.approach_max_m * 1e3:.0f} mm of approach", state)
         if self.state == State.HOLD:
             kind = self._hold_kind
-            if kind == "force" and f < lim.force_resume_n:
+            if kind == "force" and f_ahead < lim.force_resume_n:
                 self._go(now, State.SERVO, f"force back to {f:.1f} N")
                 self._force_last, self._force_candidate = (now, f), None
             elif kind == "image" and self._image_overdue(features, now) <= 0:
@@ -556,7 +606,7 @@ class Supervisor:
         elif self.state == State.HOLD and self._hold_kind == "force":
             twist = np.zeros(6)
             # over-force: back off along the probe axis, nothing else moves; never slower than the force loop
-            twist[2] = -min(max(self._backoff_speed(f), -float(force_law.twist[2])), lim.max_retreat_m_s)
+            twist[2] = -min(max(self._backoff_speed(f_ahead), -float(force_law.twist[2])), lim.max_retreat_m_s)
             used = {}
         elif self.state == State.HOLD and self._hold_kind in ("workspace", "joint"):
             twist = fuse_twists(zero, zero, force_law, self.controller.limits.axial_owner)
@@ -588,6 +638,10 @@ class Supervisor:
             # sticky: the envelope was reached, so the navigation went wrong; it ends in the hold timeout
             self._go(now, State.HOLD, blocked, "joint" if blocked.startswith("joint") else "workspace")
         return self._out(state, dq_safe, used, twist)
+
+
+def _median3(a: float, b: float, c: float) -> float:
+    return max(min(a, b), min(max(a, b), c))
 
 
 def _offset(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float, np.ndarray]:
