@@ -48,7 +48,7 @@ def _exp(out: str, *extra: str) -> tuple[str, ...]:
 
 
 JOBS: tuple[Job, ...] = (
-    Job("faults_500", (("faults", "--episodes", "500", "--seed", "1", "--out", "results/faults500"),),
+    Job("faults_500", (("faults", "--episodes", "500", "--seed", "2", "--out", "results/faults500"),),
         {"results/faults500/summary.txt": "docs/results/faults_500.txt",
          "results/faults500/summary.json": "docs/results/faults_500.json"}),
     Job("table2_drib_half", (_exp("results/exp_half"),),
