@@ -328,6 +328,87 @@ def cmd_results(args: argparse.Namespace) -> int:
     return 0
 
 
+
+# --- labels on real frames ---------------------------------------------------------------
+def _label_errors():
+    from .lusnet.labels import LabelError
+    from .perception.fan import FanError
+
+    return (LabelError, FanError)
+
+
+def cmd_label_frames(args: argparse.Namespace) -> int:
+    """Frames of clips to annotate: the frame PNG and a gridded, enlarged copy to read coordinates from."""
+    import cv2
+
+    from .lusnet.labels import decode_frame, frame_count, grid_image
+
+    try:
+        fractions = [float(v) for v in args.fractions.split(",")]
+    except ValueError as exc:
+        raise CliError(f"--fractions={args.fractions!r}: expected comma-separated numbers") from exc
+    if not all(0 <= f < 1 for f in fractions):
+        raise CliError(f"--fractions={args.fractions!r}: expected fractions in [0, 1)")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        for clip in args.clips:
+            n = frame_count(clip)
+            if n == 0:
+                raise CliError(f"clip {str(clip)!r}: no decodable frames")
+            for f in fractions:
+                k = int(f * n)
+                frame = decode_frame(clip, k)
+                stem = f"{Path(clip).stem}_f{k:04d}"
+                cv2.imwrite(str(out / f"{stem}.png"), frame)
+                cv2.imwrite(str(out / f"{stem}_grid.png"), grid_image(frame))
+                print(out / f"{stem}.png")
+    except _label_errors() as exc:
+        raise CliError(str(exc)) from exc
+    return 0
+
+
+def cmd_label_check(args: argparse.Namespace) -> int:
+    """Overlay of each annotation's rasterised masks on its frame (to check what was drawn)."""
+    import cv2
+
+    from .lusnet.labels import decode_frame, load_annotation, overlay, rasterise
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        for a in args.annotations:
+            ann = load_annotation(a)
+            frame = decode_frame(Path(args.clips) / ann.clip, ann.frame)
+            pl, rs, s = rasterise(ann, frame)
+            img = overlay(frame, pl, rs)
+            img = cv2.resize(img, (img.shape[1] * 2, img.shape[0] * 2), interpolation=cv2.INTER_NEAREST)
+            cv2.imwrite(str(out / f"{ann.id}_check.png"), img)
+            print(f"{out / (ann.id + '_check.png')}: PL {int(pl.sum())} px, RS {int(rs.sum())} px, {s:.3f} mm/px")
+    except _label_errors() as exc:
+        raise CliError(str(exc)) from exc
+    return 0
+
+
+def cmd_label_build(args: argparse.Namespace) -> int:
+    from .lusnet.labels import build_real_set
+
+    splits = {}
+    for item in args.splits.split(","):
+        subject, _, split = item.partition("=")
+        if not subject or not split:
+            raise CliError(f"--splits: {item!r} is not SUBJECT=SPLIT")
+        splits[subject.strip()] = split.strip()
+    try:
+        rows = build_real_set(args.annotations, args.clips, args.out, splits)
+    except _label_errors() as exc:
+        raise CliError(str(exc)) from exc
+    counts = {}
+    for r in rows:
+        counts[r["split"]] = counts.get(r["split"], 0) + 1
+    print(f"wrote {len(rows)} labelled frames from {len({r['clip'] for r in rows})} clips to {args.out}: {counts}")
+    return 0
+
 # --- bench -------------------------------------------------------------------------------
 def _print_bench(result: dict) -> int:
     """Figures one per line, then the whole result as JSON on the last line."""
@@ -384,6 +465,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="results/dataset")
     p.set_defaults(func=cmd_dataset_generate)
+
+    lab = sub.add_parser("label", help="labels drawn on real frames").add_subparsers(dest="label_command", required=True)
+    p = lab.add_parser("frames", help="extract frames of clips to annotate, with a coordinate grid")
+    p.add_argument("clips", nargs="+", type=Path)
+    p.add_argument("--fractions", default="0.15,0.4,0.65,0.9", help="where in each clip (fractions of its frames)")
+    p.add_argument("--out", default="results/label_frames")
+    p.set_defaults(func=cmd_label_frames)
+    p = lab.add_parser("check", help="overlay annotations (JSON) on their frames")
+    p.add_argument("annotations", nargs="+", type=Path)
+    p.add_argument("--clips", default="../shared/data/lus-real-cc-by/clips", help="folder of the clips the annotations name")
+    p.add_argument("--out", default="results/label_check")
+    p.set_defaults(func=cmd_label_check)
+    p = lab.add_parser("build", help="write the labelled real data set (images, masks, manifest) from annotations")
+    p.add_argument("--annotations", default="data/lus_real_labels/annotations")
+    p.add_argument("--clips", default="../shared/data/lus-real-cc-by/clips")
+    p.add_argument("--splits", required=True, help="SUBJECT=SPLIT,... (splits are by person)")
+    p.add_argument("--out", default="results/real_labels")
+    p.set_defaults(func=cmd_label_build)
 
     p = sub.add_parser("train", help="train LUS-Net (Adam, lr 2e-4, batch 4; resumable)")
     p.add_argument("--data", default="results/dataset")

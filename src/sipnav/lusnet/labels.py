@@ -1,0 +1,205 @@
+"""Labels drawn on real frames: the annotation format, its rasterisation and the data set built from it.
+
+An annotation is one JSON file per frame (pixel coordinates of the frame as decoded)::
+
+    {"clip": "Reg_pat1Image_132943.mpeg", "frame": 42,
+     "pl": [[[x, y], [x, y], ...], ...],    # the pleural line: one centre polyline per visible piece
+     "rs": [[[x, y], [x, y], ...], ...],    # one polygon per rib shadow (top = the rib's surface)
+     "annotator": "...", "notes": "..."}
+
+The protocol (``data/lus_real_labels/README.md``): PL is the bright pleural line between
+the shadows, drawn as its centre line and rasterised as a band :data:`PL_BAND_MM` thick
+along its visible length; RS is the whole shadow region of each rib, from the rib's
+superficial surface to the bottom of the fan (polygons are clipped to the fan). The
+millimetres per pixel come from the frame's fan (:mod:`sipnav.perception.fan`).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..perception.fan import FanError, detect_fan, fan_region, mm_per_px
+from ..viz import overlay_masks
+
+__all__ = ["PL_BAND_MM", "Annotation", "LabelError", "build_real_set", "decode_frame", "grid_image",
+           "load_annotation", "rasterise", "subject_of_clip"]
+
+#: Thickness of the pleural-line band [mm] (the protocol: about 2-3 mm).
+PL_BAND_MM = 2.5
+
+
+class LabelError(ValueError):
+    """An annotation file or the frames it refers to are malformed."""
+
+
+@dataclass
+class Annotation:
+    clip: str
+    frame: int
+    pl: list[np.ndarray] = field(default_factory=list)  # polylines (N, 2) in pixels
+    rs: list[np.ndarray] = field(default_factory=list)  # polygons (N, 2) in pixels
+    annotator: str = ""
+    notes: str = ""
+
+    @property
+    def id(self) -> str:
+        return f"{Path(self.clip).stem}_f{self.frame:04d}"
+
+
+def _points(value, where: str, min_points: int) -> np.ndarray:
+    try:
+        pts = np.asarray(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise LabelError(f"{where}: expected a list of [x, y] points, got {value!r:.80}") from exc
+    if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) < min_points or not np.isfinite(pts).all():
+        raise LabelError(f"{where}: expected at least {min_points} finite [x, y] points, got shape {pts.shape}")
+    return pts
+
+
+def load_annotation(path: str | Path) -> Annotation:
+    """Read and check one annotation file (errors name the file, the key and what was expected)."""
+    path = Path(path)
+    try:
+        raw = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise LabelError(f"annotation {str(path)!r}: not readable JSON ({exc})") from exc
+    if not isinstance(raw, dict):
+        raise LabelError(f"annotation {str(path)!r}: expected a JSON object")
+    for key, kind in (("clip", str), ("frame", int)):
+        if not isinstance(raw.get(key), kind) or isinstance(raw.get(key), bool):
+            raise LabelError(f"annotation {str(path)!r}: {key}={raw.get(key)!r}, expected a {kind.__name__}")
+    if raw["frame"] < 0:
+        raise LabelError(f"annotation {str(path)!r}: frame={raw['frame']} must be >= 0")
+    out = Annotation(raw["clip"], raw["frame"], annotator=str(raw.get("annotator", "")), notes=str(raw.get("notes", "")))
+    for key, min_points in (("pl", 2), ("rs", 3)):
+        items = raw.get(key, [])
+        if not isinstance(items, list):
+            raise LabelError(f"annotation {str(path)!r}: {key} must be a list of point lists")
+        setattr(out, key, [_points(p, f"annotation {str(path)!r}: {key}[{i}]", min_points) for i, p in enumerate(items)])
+    return out
+
+
+def decode_frame(clip: str | Path, index: int) -> np.ndarray:
+    """Grey frame ``index`` of a clip, decoded in order from the start (seeking in MPEG-2 can be off by one)."""
+    clip = Path(clip)
+    if not clip.is_file():
+        raise LabelError(f"clip {str(clip)!r} does not exist")
+    cap = cv2.VideoCapture(str(clip))
+    try:
+        frame = None
+        for _ in range(index + 1):
+            ok, frame = cap.read()
+            if not ok:
+                raise LabelError(f"clip {str(clip)!r}: has no frame {index}")
+    finally:
+        cap.release()
+    return cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
+
+
+def frame_count(clip: str | Path) -> int:
+    cap = cv2.VideoCapture(str(clip))
+    n = 0
+    while cap.grab():
+        n += 1
+    cap.release()
+    return n
+
+
+def grid_image(frame: np.ndarray, step: int = 25, scale: int = 2) -> np.ndarray:
+    """The frame enlarged ``scale`` times with a labelled pixel grid every ``step`` pixels (for drawing labels)."""
+    h, w = frame.shape
+    big = cv2.cvtColor(cv2.resize(frame, (w * scale, h * scale), interpolation=cv2.INTER_NEAREST), cv2.COLOR_GRAY2BGR)
+    for v in range(0, max(h, w), step):
+        strong = v % (4 * step) == 0
+        colour = (0, 200, 255) if strong else (0, 110, 160)
+        if v < w:
+            cv2.line(big, (v * scale, 0), (v * scale, h * scale - 1), colour, 1)
+            cv2.putText(big, str(v), (v * scale + 2, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 255, 255), 1)
+        if v < h:
+            cv2.line(big, (0, v * scale), (w * scale - 1, v * scale), colour, 1)
+            cv2.putText(big, str(v), (2, v * scale - 2), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 255, 255), 1)
+    return big
+
+
+def frame_scale(frame: np.ndarray) -> tuple[float, np.ndarray]:
+    """``(mm per pixel, fan mask)`` of a real frame (the fan detected; else its bright region at the default scale)."""
+    try:
+        fan = detect_fan(frame)
+        return mm_per_px(fan), fan.mask() & fan_region(frame)
+    except FanError as exc:
+        raise LabelError(f"frame: {exc}") from exc
+
+
+def rasterise(ann: Annotation, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """``(pl mask, rs mask, mm per pixel)`` (uint8 0/1, the frame's size) of an annotation."""
+    h, w = frame.shape
+    s, fan = frame_scale(frame)
+    band = max(1, int(round(PL_BAND_MM / s)))
+    pl = np.zeros((h, w), np.uint8)
+    rs = np.zeros((h, w), np.uint8)
+    for name, items in (("pl", ann.pl), ("rs", ann.rs)):
+        for i, p in enumerate(items):
+            if (p[:, 0] < -2 * w).any() or (p[:, 0] > 3 * w).any() or (p[:, 1] < -2 * h).any() or (p[:, 1] > 3 * h).any():
+                raise LabelError(f"annotation {ann.id}: {name}[{i}] has points far outside the {w} x {h} frame")
+    for line in ann.pl:
+        cv2.polylines(pl, [np.round(line).astype(np.int32)], False, 1, thickness=band, lineType=cv2.LINE_8)
+    for poly in ann.rs:
+        cv2.fillPoly(rs, [np.round(poly).astype(np.int32)], 1)
+    pl &= fan.astype(np.uint8)
+    rs &= fan.astype(np.uint8)
+    return pl, rs, s
+
+
+def subject_of_clip(clip: str) -> str:
+    """The person a CC BY clip shows (clips of one person share a subject, so splits are by person)."""
+    stem = Path(clip).stem
+    for k in range(1, 5):
+        if stem.startswith(f"Reg_pat{k}Image"):
+            return f"neuruppin_pat{k}"
+    if stem.startswith("Reg_Image_18"):
+        return "neuruppin_a"
+    if "volpecelli" in stem:
+        return "volpicelli_" + stem.rsplit("_", 1)[-1]
+    return stem
+
+
+def overlay(frame: np.ndarray, pl: np.ndarray, rs: np.ndarray) -> np.ndarray:
+    return overlay_masks(frame, pl, rs)
+
+
+def build_real_set(annotations: str | Path, clips: str | Path, out: str | Path, splits: dict[str, str]) -> list[dict]:
+    """Write the project's data-set layout (``images/``, ``masks/``, ``manifest.csv``) from annotation files.
+
+    ``splits``: subject -> split name (e.g. ``"val"``, ``"test"``); a subject not in it raises."""
+    ann_dir, clips, out = Path(annotations), Path(clips), Path(out)
+    files = sorted(ann_dir.glob("*.json"))
+    if not files:
+        raise LabelError(f"annotations {str(ann_dir)!r}: no *.json files")
+    (out / "images").mkdir(parents=True, exist_ok=True)
+    (out / "masks").mkdir(parents=True, exist_ok=True)
+    rows = []
+    for f in files:
+        ann = load_annotation(f)
+        frame = decode_frame(clips / ann.clip, ann.frame)
+        pl, rs, s = rasterise(ann, frame)
+        subject = subject_of_clip(ann.clip)
+        if subject not in splits:
+            raise LabelError(f"annotation {str(f)!r}: subject {subject!r} has no split (known: {sorted(splits)})")
+        cv2.imwrite(str(out / "images" / f"{ann.id}.png"), frame)
+        cv2.imwrite(str(out / "masks" / f"{ann.id}_pl.png"), pl * 255)
+        cv2.imwrite(str(out / "masks" / f"{ann.id}_rs.png"), rs * 255)
+        rows.append({"id": ann.id, "subject": subject, "image": f"images/{ann.id}.png", "pl": f"masks/{ann.id}_pl.png",
+                     "rs": f"masks/{ann.id}_rs.png", "clip": ann.clip, "frame": ann.frame,
+                     "mm_per_px": round(s, 4), "split": splits[subject]})
+    with (out / "manifest.csv").open("w", newline="") as fh:
+        wr = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        wr.writeheader()
+        wr.writerows(rows)
+    return rows

@@ -1,0 +1,127 @@
+"""Fan detection and physical resampling (sipnav.perception.fan), and labels drawn on real frames."""
+
+import json
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from sipnav.lusnet.labels import PL_BAND_MM, LabelError, load_annotation, rasterise, Annotation
+from sipnav.perception.fan import Fan, FanError, detect_fan, mm_per_px, resample_to_grid
+from sipnav.sim import UltrasoundWorld, get_subject
+from sipnav.sim.world import WorldConfig
+from sipnav.sim.probe import ConvexProbe, ImageGeometry
+
+
+def synthetic_frame(fan: Fan, seed=0, ui=True) -> np.ndarray:
+    """Speckle inside a known fan, dark shadow columns in it, black margins, and (optionally) UI text."""
+    rng = np.random.default_rng(seed)
+    h, w = fan.shape
+    img = np.clip(rng.rayleigh(40.0, (h, w)), 0, 255).astype(np.uint8)
+    r, a = fan.polar(*np.meshgrid(np.arange(w), np.arange(h)))
+    img[(a > -0.25) & (a < -0.12) & (r > fan.r_inner + 40)] //= 8  # a rib shadow: dark, inside the fan
+    img[~fan.mask()] = 0
+    if ui:
+        cv2.putText(img, "C5-2  12cm  FR 25", (5, h - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.4, 255, 1)
+        cv2.rectangle(img, (w - 30, 5), (w - 10, 40), 200, -1)
+    return img
+
+
+TRUE = Fan(apex_x=190.0, apex_y=-150.0, theta_left=math.radians(-30), theta_right=math.radians(30),
+           r_inner=155.0, r_outer=515.0, shape=(380, 380))
+
+
+def test_detect_fan_recovers_a_known_fan_with_ui_and_margins():
+    fan = detect_fan(synthetic_frame(TRUE))
+    assert abs(fan.apex_x - TRUE.apex_x) < 3 and abs(fan.apex_y - TRUE.apex_y) < 6
+    assert abs(fan.theta_left - TRUE.theta_left) < math.radians(1.0)
+    assert abs(fan.theta_right - TRUE.theta_right) < math.radians(1.0)
+    # the scale comes from the radii: within 1.5 %
+    assert abs(fan.r_inner / TRUE.r_inner - 1) < 0.015 and abs(fan.r_outer / TRUE.r_outer - 1) < 0.015
+    iou = (fan.mask() & TRUE.mask()).sum() / (fan.mask() | TRUE.mask()).sum()
+    assert iou > 0.97
+
+
+def test_detect_fan_on_the_simulator_gives_its_probe():
+    probe = ConvexProbe()
+    x0, x1, z0, z1 = probe.fan_bounds_mm()
+    w = 320  # square pixels, so that angles in pixels are angles in mm
+    world = UltrasoundWorld(get_subject("human1"), seed=0,
+                            config=WorldConfig(image_width=w, image_height=round(w * (z1 - z0) / (x1 - x0))))
+    frame = world.render(world.sip_pose()).image
+    fan = detect_fan(frame)
+    assert abs(fan.sector_deg - probe.sector_deg) < 2.0
+    s = mm_per_px(fan, face_radius_mm=probe.radius_mm)
+    assert abs(fan.depth_px * s - probe.depth_mm) / probe.depth_mm < 0.05  # the face radius gives the depth
+
+
+@pytest.mark.parametrize("case,match", [
+    ("black", "no fan"), ("linear", "parallel"), ("cropped", "symmetric|cut by the image border"),
+    ("tiny", "at least 16"), ("nan", "NaN"),
+])
+def test_no_fan_is_a_clear_error(case, match):
+    if case == "black":
+        img = np.zeros((200, 200), np.uint8)
+    elif case == "linear":  # a linear probe's rectangle
+        img = np.zeros((200, 200), np.uint8)
+        img[20:190, 40:160] = np.random.default_rng(0).integers(30, 200, (170, 120))
+    elif case == "cropped":  # the fan's left edge cut away by a crop
+        img = synthetic_frame(TRUE, ui=False)[:, 120:]
+        img = np.ascontiguousarray(np.pad(img, ((0, 0), (3, 0))))
+    elif case == "tiny":
+        img = np.zeros((8, 8), np.uint8)
+    else:
+        img = np.full((100, 100), np.nan)
+    with pytest.raises(FanError, match=match):
+        detect_fan(img)
+
+
+def test_resampling_puts_anatomy_at_its_depth_in_mm_and_maps_masks_back():
+    frame = synthetic_frame(TRUE, ui=False)
+    r, a = TRUE.polar(*np.meshgrid(np.arange(380), np.arange(380)))
+    depth_mm = 120.0
+    s = depth_mm / TRUE.depth_px
+    line = (np.abs(r - (TRUE.r_inner + 40.0 / s)) < 1.5) & TRUE.mask()  # an arc 40 mm below the face
+    frame[line] = 255
+    geom = ImageGeometry.for_probe(ConvexProbe(), 256, 256)
+    grid, mapping = resample_to_grid(frame, TRUE, geom, depth_mm=depth_mm)
+    assert grid.shape == (256, 256) and abs(mapping.mm_per_px - s) < 1e-9
+    col = 128
+    rows = np.nonzero(grid[:, col] > 250)[0]
+    _, z = geom.pixel_to_mm(np.full(len(rows), col), rows)
+    assert rows.size and abs(np.median(z) - 40.0) < 1.0  # probe frame: 40 mm below the face at the centre line
+    back = mapping.to_source(grid > 0)
+    src = TRUE.mask() & (r <= TRUE.r_inner + depth_mm * 1.0 / s)
+    covered = geom.z_max_mm  # the grid covers 100 mm of the 120 mm fan: compare where both exist
+    near = src & (r <= TRUE.r_inner + covered / s - 2) & (np.abs(a) < math.radians(30) - 0.02)
+    assert (back & near).sum() / near.sum() > 0.97
+    with pytest.raises(FanError, match="depth_mm"):
+        resample_to_grid(frame, TRUE, geom, depth_mm=-3.0)
+    with pytest.raises(FanError, match="shape"):
+        mapping.to_source(np.zeros((10, 10), bool))
+
+
+def test_annotation_errors_name_the_file_and_key(tmp_path):
+    bad = {"clip": "x.mpeg", "frame": 3, "pl": [[[1, 2]]], "rs": []}
+    p = tmp_path / "a.json"
+    p.write_text(json.dumps(bad))
+    with pytest.raises(LabelError, match=r"pl\[0\].*at least 2"):
+        load_annotation(p)
+    p.write_text(json.dumps({"frame": 3}))
+    with pytest.raises(LabelError, match="clip=None"):
+        load_annotation(p)
+    p.write_text("{not json")
+    with pytest.raises(LabelError, match="not readable JSON"):
+        load_annotation(p)
+
+
+def test_rasterise_draws_a_band_of_the_protocol_thickness_inside_the_fan():
+    frame = synthetic_frame(TRUE, ui=False)
+    ann = Annotation("x.mpeg", 0, pl=[np.array([[140.0, 200.0], [240.0, 200.0]])],
+                     rs=[np.array([[60.0, 150.0], [120.0, 150.0], [120.0, 600.0], [-50.0, 600.0]])])
+    pl, rs, s = rasterise(ann, frame)
+    thick = pl[:, 190].sum()
+    assert abs(thick - PL_BAND_MM / s) <= 1.5
+    fan = detect_fan(frame).mask()
+    assert rs.any() and not (rs.astype(bool) & ~fan).any()  # clipped to the fan
