@@ -125,3 +125,59 @@ def test_rasterise_draws_a_band_of_the_protocol_thickness_inside_the_fan():
     assert abs(thick - PL_BAND_MM / s) <= 1.5
     fan = detect_fan(frame).mask()
     assert rs.any() and not (rs.astype(bool) & ~fan).any()  # clipped to the fan
+
+
+def write_real_set(root, n=4):
+    """A tiny labelled 'real' set on synthetic fans: a bright PL band and a shadow, splits by subject."""
+    import csv
+
+    (root / "images").mkdir(parents=True)
+    (root / "masks").mkdir()
+    rows = []
+    for k in range(n):
+        fan = Fan(190.0 + 3 * k, -150.0, math.radians(-30), math.radians(30), 155.0, 515.0, (380, 380))
+        frame = synthetic_frame(fan, seed=k, ui=False)
+        ann = Annotation("x.mpeg", k, pl=[np.array([[150.0, 60.0 + 2 * k], [260.0, 60.0 + 2 * k]])],
+                         rs=[np.array([[60.0, 40.0], [120.0, 40.0], [120.0, 600.0], [-50.0, 600.0]])])
+        pl, rs, s = rasterise(ann, frame)
+        frame[pl.astype(bool)] = 250
+        frame[rs.astype(bool)] //= 6
+        cv2.imwrite(str(root / "images" / f"f{k}.png"), frame)
+        cv2.imwrite(str(root / "masks" / f"f{k}_pl.png"), pl * 255)
+        cv2.imwrite(str(root / "masks" / f"f{k}_rs.png"), rs * 255)
+        rows.append({"id": f"x_f{k:04d}", "subject": f"s{k % 2}", "image": f"images/f{k}.png", "pl": f"masks/f{k}_pl.png",
+                     "rs": f"masks/f{k}_rs.png", "mm_per_px": round(s, 4), "split": ("validation", "test")[k % 2]})
+    with (root / "manifest.csv").open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+
+def test_evaluate_real_scores_the_network_and_a_location_prior(tmp_path):
+    from sipnav.lusnet.data import DatasetError
+    from sipnav.lusnet.evaluate_real import evaluate_real
+    from sipnav.lusnet.infer import Segmenter
+
+    write_real_set(tmp_path / "real")
+    seg = Segmenter(threads=1)
+    res = evaluate_real(seg, tmp_path / "real", "test", "validation")
+    assert res["frames"] == 2 and res["subjects"] == ["s1"]
+    for key in ("net", "prior"):
+        assert 0.0 <= res[key]["dice_pl"] <= 1.0 and 0.0 <= res[key]["dice_rs"] <= 1.0
+    # the prior is made of frames whose labels sit where the test frames' do: it must score well
+    assert res["prior"]["dice_rs"] > 0.8 and res["prior"]["pl_line_mm"] < 2.0
+    with pytest.raises(DatasetError, match="no samples in split 'nope'"):
+        evaluate_real(seg, tmp_path / "real", "nope")
+
+
+def test_line_distance_is_the_offset_of_two_lines_in_mm():
+    from sipnav.lusnet.metrics import line_distance_mm
+
+    a = np.zeros((100, 120), bool)
+    a[40:47, 10:110] = True
+    b = np.roll(a, 10, axis=0)
+    assert abs(line_distance_mm(a, b, 0.3) - 3.0) < 0.1
+    assert line_distance_mm(a, a, 0.3) == 0.0
+    assert math.isnan(line_distance_mm(a, np.zeros_like(a)))
+    with pytest.raises(ValueError, match="mm_per_px"):
+        line_distance_mm(a, b, -1.0)

@@ -125,6 +125,29 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_evaluate_real(args: argparse.Namespace) -> int:
+    from .lusnet.evaluate_real import evaluate_real
+    from .lusnet.infer import Segmenter
+    from .perception.fan import FanError
+
+    seg = Segmenter(args.weights, backend="torch" if args.weights else "onnx", threads=args.threads)
+    try:
+        result = evaluate_real(seg, Path(args.data), args.split, args.prior_split or None, args.geometry)
+    except FanError as exc:
+        raise CliError(str(exc)) from exc
+    for key in ("net", "prior"):
+        if key in result:
+            r = result[key]
+            print(f"{key:6s} Dice PL {r['dice_pl']:.3f}  RS {r['dice_rs']:.3f}  PL line {r['pl_line_mm']:.2f} mm "
+                  f"(PL missed in {r['pl_missed']} frames)")
+    print(f"on {result['frames']} frames of {result['clips']} clips, split {result['split']!r}, geometry {result['geometry']}")
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(result, indent=1))
+    print(json.dumps({k: v for k, v in result.items() if k != "rows"}))
+    return 0
+
+
 def cmd_loso(args: argparse.Namespace) -> int:
     from .lusnet.train import TrainConfig, leave_one_subject_out
 
@@ -502,6 +525,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", required=True)
     p.add_argument("--subjects", default=None)
     p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("evaluate-real", help="LUS-Net and a location prior on labelled real frames (Dice, PL line mm)")
+    p.add_argument("--data", default="results/real_labels", help="labelled real set (sipnav label build)")
+    p.add_argument("--split", default="test")
+    p.add_argument("--prior-split", default="validation", help="frames the location prior is made of ('' = none)")
+    p.add_argument("--weights", default=None, help="safetensors weights (default: the shipped model, ONNX)")
+    p.add_argument("--geometry", choices=("physical", "bbox"), default="physical",
+                   help="physical: the fan resampled to the network's mm grid; bbox: its bounding box squashed")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--out", default=None, help="write every frame's scores to this JSON file")
+    p.set_defaults(func=cmd_evaluate_real)
 
     p = sub.add_parser("loso", help="leave-one-subject-out training and Table I")
     p.add_argument("--data", default="results/dataset")

@@ -165,3 +165,26 @@ class Segmenter:
         for c in range(len(CLASSES)):
             prob[c, y0:y1, x0:x1] = cv2.resize(prob_small[c], (x1 - x0, y1 - y0), interpolation=cv2.INTER_LINEAR)
         return Segmentation(pl=prob[0] > self.threshold, rs=prob[1] > self.threshold, prob=prob)
+
+    def network_geometry(self):
+        """The probe-frame grid the network was trained on (the simulator's probe at the working size)."""
+        from ..sim.probe import ConvexProbe, ImageGeometry
+
+        h, w = self.size
+        return ImageGeometry.for_probe(ConvexProbe(), w, h)
+
+    def predict_physical(self, image: np.ndarray, fan=None, depth_mm: float | None = None,
+                         face_radius_mm: float | None = None) -> Segmentation:
+        """Segment a scanner frame at the network's physical scale: find the fan (or take ``fan``),
+        resample it to the training grid in mm (:func:`sipnav.perception.fan.resample_to_grid`), run the
+        network, and map the probabilities back to the frame's pixels. A frame without a detectable fan
+        raises :class:`~sipnav.perception.fan.FanError`."""
+        from ..perception.fan import detect_fan, resample_to_grid
+
+        image = self._check(image)
+        fan = fan if fan is not None else detect_fan(image)
+        grid, mapping = resample_to_grid(image, fan, self.network_geometry(), depth_mm, face_radius_mm)
+        logit = self.logits(grid.astype(np.float32)[None, None] / 255.0)[0]
+        prob_grid = 1.0 / (1.0 + np.exp(-logit))
+        prob = np.stack([mapping.to_source(prob_grid[c]) for c in range(len(CLASSES))])
+        return Segmentation(pl=prob[0] > self.threshold, rs=prob[1] > self.threshold, prob=prob)

@@ -198,7 +198,8 @@ class GridMapping:
     map_y: np.ndarray
 
     def to_source(self, mask: np.ndarray) -> np.ndarray:
-        """A mask on the grid, mapped back to the source frame's pixels (nearest neighbour)."""
+        """A mask (bool, nearest neighbour) or a float map (bilinear) on the grid, mapped back to the
+        source frame's pixels; 0 outside the fan."""
         m = np.asarray(mask)
         if m.shape != (self.geometry.height, self.geometry.width):
             raise FanError(f"mask: shape {m.shape}, expected the grid's {(self.geometry.height, self.geometry.width)}")
@@ -211,9 +212,13 @@ class GridMapping:
         x_mm = r * s * np.sin(a)
         z_mm = r * s * np.cos(a) - r_face_mm  # probe frame: the face centre at z = 0, depth along +z
         col, row = g.mm_to_pixel(x_mm, z_mm)
-        out = cv2.remap(m.astype(np.uint8), col.astype(np.float32), row.astype(np.float32), cv2.INTER_NEAREST,
-                        borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        return (out > 0) & self.fan.mask()
+        if m.dtype == bool:
+            out = cv2.remap(m.astype(np.uint8), col.astype(np.float32), row.astype(np.float32), cv2.INTER_NEAREST,
+                            borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            return (out > 0) & self.fan.mask()
+        out = cv2.remap(m.astype(np.float32), col.astype(np.float32), row.astype(np.float32), cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+        return np.where(self.fan.mask(), out, 0.0).astype(np.float32)
 
 
 #: Face radius [mm] assumed when neither the depth nor the radius of a frame's probe is known: a

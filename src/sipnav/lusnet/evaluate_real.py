@@ -1,0 +1,101 @@
+"""LUS-Net on labelled real frames: Dice at the frames' own resolution, the PL as a line, and a prior.
+
+The data set is the project's layout with ``mm_per_px`` and ``split`` columns (what
+``sipnav label build`` writes). Each frame is segmented at the network's physical scale
+(:meth:`~sipnav.lusnet.infer.Segmenter.predict_physical`) or, for comparison, with its
+fan's bounding box squashed to the input size (``geometry="bbox"``, the old way).
+
+Beside the network, a **location prior** that never looks at the image: the mean label of
+the ``prior_split`` frames on the network's grid, thresholded at 0.5, mapped into each
+frame's fan. A network below it has learnt nothing about real images.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from ..perception.fan import detect_fan, resample_to_grid
+from .data import DatasetError, load_sample, read_manifest
+from .metrics import dice, line_distance_mm
+
+__all__ = ["evaluate_real", "location_prior"]
+
+
+def _split(samples, split: str | None, root) -> list:
+    if split is None:
+        return samples
+    if any("split" not in s.meta for s in samples):
+        raise DatasetError(f"data set {str(root)!r}: no 'split' column (build it with 'sipnav label build')")
+    out = [s for s in samples if s.meta["split"] == split]
+    if not out:
+        raise DatasetError(f"data set {str(root)!r}: no samples in split {split!r} "
+                           f"(splits: {sorted({s.meta['split'] for s in samples})})")
+    return out
+
+
+def location_prior(samples, geometry) -> np.ndarray:
+    """``(2, h, w)`` bool: where PL and RS are on the network's grid in at least half of these frames."""
+    acc = np.zeros((2, geometry.height, geometry.width))
+    for s in samples:
+        img, masks = load_sample(s)
+        fan = detect_fan(img)
+        for c in range(2):
+            grid, _ = resample_to_grid(masks[c] * 255, fan, geometry, face_radius_mm=None)
+            acc[c] += grid > 127
+    return acc / len(samples) >= 0.5
+
+
+def _scores(pred_pl, pred_rs, masks, s_mm) -> dict:
+    d = dice(np.stack([pred_pl, pred_rs]), masks.astype(bool))
+    return {"dice_pl": float(d[0]), "dice_rs": float(d[1]), "pl_line_mm": line_distance_mm(pred_pl, masks[0], s_mm)}
+
+
+def _summary(rows: list[dict], key: str) -> dict:
+    pl = [r[key]["dice_pl"] for r in rows]
+    rs = [r[key]["dice_rs"] for r in rows]
+    line = [r[key]["pl_line_mm"] for r in rows if math.isfinite(r[key]["pl_line_mm"])]
+    missed = sum(1 for r in rows if r["label_pl"] and not math.isfinite(r[key]["pl_line_mm"]))
+    return {"dice_pl": float(np.mean(pl)), "dice_rs": float(np.mean(rs)),
+            "pl_line_mm": float(np.mean(line)) if line else float("nan"), "pl_missed": missed}
+
+
+def evaluate_real(segmenter, data: str | Path, split: str | None = "test", prior_split: str | None = "validation",
+                  geometry: str = "physical") -> dict:
+    """Scores of ``segmenter`` (a :class:`~sipnav.lusnet.infer.Segmenter`) and of the location prior on
+    the ``split`` frames of a labelled real data set: per frame and mean (Dice per class at the frames'
+    resolution; the PL line distance in mm over frames where both lines exist, and how many frames with
+    a labelled PL got none)."""
+    if geometry not in ("physical", "bbox"):
+        raise ValueError(f"geometry={geometry!r}: expected 'physical' or 'bbox'")
+    root = Path(data)
+    samples = read_manifest(root)
+    test = _split(samples, split, root)
+    grid = segmenter.network_geometry()
+    prior = location_prior(_split(samples, prior_split, root), grid) if prior_split else None
+    rows = []
+    for s in test:
+        img, masks = load_sample(s)
+        try:
+            s_mm = float(s.meta.get("mm_per_px", "nan"))
+        except ValueError as exc:
+            raise DatasetError(f"{s.id}: mm_per_px={s.meta.get('mm_per_px')!r} is not a number") from exc
+        if not (math.isfinite(s_mm) and s_mm > 0):
+            raise DatasetError(f"{s.id}: needs a positive mm_per_px column, got {s.meta.get('mm_per_px')!r}")
+        seg = segmenter.predict_physical(img) if geometry == "physical" else segmenter.predict(img, crop_fan=True)
+        row = {"id": s.id, "subject": s.subject, "label_pl": bool(masks[0].any()), "label_rs": bool(masks[1].any()),
+               "net": _scores(seg.pl, seg.rs, masks, s_mm)}
+        if prior is not None:
+            fan = detect_fan(img)
+            _, mapping = resample_to_grid(img, fan, grid)
+            row["prior"] = _scores(mapping.to_source(prior[0]), mapping.to_source(prior[1]), masks, s_mm)
+        rows.append(row)
+    out = {"split": split, "frames": len(rows), "clips": len({r["id"].rsplit("_f", 1)[0] for r in rows}),
+           "subjects": sorted({r["subject"] for r in rows}), "geometry": geometry,
+           "net": _summary(rows, "net"), "rows": rows}
+    if prior is not None:
+        out["prior"] = _summary(rows, "prior")
+        out["prior_from"] = prior_split
+    return out
