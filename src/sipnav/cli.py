@@ -102,13 +102,26 @@ def cmd_dataset_generate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_dataset_import(args: argparse.Namespace) -> int:
+    from .lusnet.importer import import_dataset
+
+    rows = import_dataset(args.images, args.out, args.pl_masks, args.rs_masks, args.pl_suffix, args.rs_suffix,
+                          args.subject_pattern, args.subject)
+    subjects = sorted({r["subject"] for r in rows})
+    print(f"imported {len(rows)} images of {len(subjects)} subject(s) {subjects[:8]} to {args.out}")
+    return 0
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     from .lusnet.train import TrainConfig, train
 
     cfg = _config(TrainConfig, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
                   augment=not args.no_augment)
+    if args.init is not None and not Path(args.init).is_file():
+        raise CliError(f"--init={str(args.init)!r}: no such weights file")
     summary = train(Path(args.data), Path(args.out), _names(args.subjects) if args.subjects else None,
-                    _names(args.val_subjects) if args.val_subjects else None, cfg, resume=args.resume)
+                    _names(args.val_subjects) if args.val_subjects else None, cfg, resume=args.resume,
+                    init=args.init, physical=args.physical)
     print(f"trained {len(summary['history'])} epochs in {summary['train_minutes']:.1f} min; last epoch {summary['history'][-1]}")
     print(f"weights: {Path(args.out) / 'model.safetensors'}")
     return 0
@@ -488,6 +501,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="results/dataset")
     p.set_defaults(func=cmd_dataset_generate)
+    p = ds.add_parser("import", help="import an image folder and one mask folder per class into sipnav's layout")
+    p.add_argument("--images", required=True, type=Path)
+    p.add_argument("--pl-masks", type=Path, default=None, help="folder of pleural-line masks")
+    p.add_argument("--rs-masks", type=Path, default=None, help="folder of rib-shadow masks")
+    p.add_argument("--pl-suffix", default="", help="mask stem = image stem + this (write --pl-suffix=-pleural_line)")
+    p.add_argument("--rs-suffix", default="")
+    p.add_argument("--subject-pattern", default=None, help="regex on the image stem; its first group is the subject")
+    p.add_argument("--subject", default="imported", help="subject of every image without --subject-pattern")
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=cmd_dataset_import)
 
     lab = sub.add_parser("label", help="labels drawn on real frames").add_subparsers(dest="label_command", required=True)
     p = lab.add_parser("frames", help="extract frames of clips to annotate, with a coordinate grid")
@@ -518,6 +541,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-augment", action="store_true")
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    p.add_argument("--init", type=Path, default=None, help="start from these weights (fine-tuning)")
+    p.add_argument("--physical", action="store_true",
+                   help="scanner frames: resample each fan to the network's grid in mm (sipnav evaluate-real does)")
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("evaluate", help="Dice per class of a model on a data set")

@@ -103,21 +103,27 @@ def load_sample(sample: Sample) -> tuple[np.ndarray, np.ndarray]:
 class SegmentationDataset:
     """PyTorch-style data set: ``(image (1, H, W) float32 [0, 1], masks (2, H, W) float32)``.
 
-    Loads all samples once (and checks them) at construction. ``augment`` is a
-    callable ``(image, masks, rng) -> (image, masks)`` on uint8 arrays;
-    ``size`` resizes to the network's working resolution.
+    Loads all samples once (and checks them) at construction, and resizes them once:
+    ``size`` is the network's working resolution; with ``physical`` each frame's fan is found
+    and resampled to the simulator probe's grid in mm (real frames of any scanner and size),
+    otherwise the image is resized as it is (simulated sets are on that grid already).
+    ``augment`` is a callable ``(image, masks, rng) -> (image, masks)`` on uint8 arrays.
     """
 
-    def __init__(self, samples: list[Sample], size: tuple[int, int] = (256, 256), augment=None, seed: int = 0) -> None:
+    def __init__(self, samples: list[Sample], size: tuple[int, int] = (256, 256), augment=None, seed: int = 0,
+                 physical: bool = False) -> None:
         self.samples = samples
         self.size = size
         self.augment = augment
         self.seed = seed
         self.epoch = 0
+        self.physical = physical
         self._cache = []
         for s in samples:
             img, masks = load_sample(s)
-            if img.shape != tuple(size):
+            if physical:  # a scanner frame: its fan onto the network's probe-frame grid in mm, once
+                img, masks = _to_network_grid(img, masks, size, s)
+            elif img.shape != tuple(size):
                 img = cv2.resize(img, size[::-1], interpolation=cv2.INTER_AREA)
                 masks = np.stack([cv2.resize(m, size[::-1], interpolation=cv2.INTER_NEAREST) for m in masks])
             self._cache.append((img, masks))
@@ -135,3 +141,17 @@ class SegmentationDataset:
         x = torch.from_numpy(img.astype(np.float32) / 255.0)[None]
         y = torch.from_numpy(masks.astype(np.float32))
         return x, y
+
+
+def _to_network_grid(img: np.ndarray, masks: np.ndarray, size: tuple[int, int], sample: Sample):
+    from ..perception.fan import FanError, detect_fan, resample_to_grid
+    from ..sim.probe import ConvexProbe, ImageGeometry
+
+    geometry = ImageGeometry.for_probe(ConvexProbe(), size[1], size[0])
+    try:
+        fan = detect_fan(img)
+    except FanError as exc:
+        raise DatasetError(f"{str(sample.image)!r}: {exc}") from exc
+    grid, _ = resample_to_grid(img, fan, geometry)
+    out = [resample_to_grid(m * 255, fan, geometry)[0] > 127 for m in masks]
+    return grid, np.stack(out).astype(np.uint8)

@@ -54,9 +54,10 @@ class TrainConfig:
 
 
 @torch.inference_mode()
-def evaluate(model: LUSNet, data_dir: Path, subjects: list[str] | None = None, batch_size: int = 8) -> dict[str, float]:
-    """Mean Dice per class (threshold 0.5) of ``model`` on a data set."""
-    ds = SegmentationDataset(read_manifest(data_dir, subjects), size=model.config.input_size)
+def evaluate(model: LUSNet, data_dir: Path, subjects: list[str] | None = None, batch_size: int = 8,
+             physical: bool = False) -> dict[str, float]:
+    """Mean Dice per class (threshold 0.5) of ``model`` on a data set (on the network's grid)."""
+    ds = SegmentationDataset(read_manifest(data_dir, subjects), size=model.config.input_size, physical=physical)
     model.eval()
     scores = []
     for i in range(0, len(ds), batch_size):
@@ -76,9 +77,15 @@ def train(
     model_config: LUSNetConfig | None = None,
     resume: bool = False,
     progress: bool = True,
+    init: Path | None = None,
+    physical: bool = False,
 ) -> dict:
     """Train LUS-Net; checkpoints ``out_dir/last.pt`` every epoch (resumable), writes
-    ``out_dir/model.safetensors`` and ``out_dir/history.json``. Returns the summary."""
+    ``out_dir/model.safetensors`` and ``out_dir/history.json``. Returns the summary.
+
+    ``init``: start from these weights (fine-tuning; their architecture, ``model_config`` must
+    be None). ``physical``: the data are scanner frames, resampled through their fans to the
+    network's grid in mm (see :class:`~sipnav.lusnet.data.SegmentationDataset`)."""
     from tqdm import tqdm
 
     cfg = config or TrainConfig()
@@ -86,7 +93,15 @@ def train(
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
-    model = LUSNet(model_config)
+    if init is not None:
+        from .weights import load_lusnet
+
+        if model_config is not None:
+            raise ValueError("train: give init weights or a model_config, not both (the weights fix the architecture)")
+        model, _ = load_lusnet(init)
+        log.info("fine-tuning from %s", init)
+    else:
+        model = LUSNet(model_config)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     start_epoch, history = 0, []
     ckpt_path = out_dir / "last.pt"
@@ -99,7 +114,8 @@ def train(
         start_epoch, history = int(ckpt["epoch"]) + 1, json.loads(ckpt["history"])
         log.info("resuming from epoch %d", start_epoch)
     samples = read_manifest(data_dir, train_subjects)
-    ds = SegmentationDataset(samples, size=model.config.input_size, augment=USAugment() if cfg.augment else None, seed=cfg.seed)
+    ds = SegmentationDataset(samples, size=model.config.input_size, augment=USAugment() if cfg.augment else None, seed=cfg.seed,
+                             physical=physical)
     t0 = time.perf_counter()
     for epoch in range(start_epoch, cfg.epochs):
         ds.epoch = epoch
@@ -117,7 +133,7 @@ def train(
             bar.set_postfix(loss=f"{np.mean(losses[-20:]):.4f}")
         entry = {"epoch": epoch + 1, "loss": float(np.mean(losses)), "elapsed_s": time.perf_counter() - t0}
         if val_subjects:
-            entry |= evaluate(model, data_dir, val_subjects)
+            entry |= evaluate(model, data_dir, val_subjects, physical=physical)
         history.append(entry)
         log.info("epoch %s", entry)
         torch.save(
@@ -134,6 +150,7 @@ def train(
         "train_subjects": train_subjects,
         "val_subjects": val_subjects,
         "train_config": asdict(cfg),
+        "init": None if init is None else str(init),
         "history": history,
         "train_minutes": history[-1]["elapsed_s"] / 60 if history else 0.0,
     }

@@ -1,0 +1,86 @@
+"""Bring your own labels: sipnav dataset import, then fine-tuning from shipped weights on scanner frames."""
+
+import cv2
+import numpy as np
+import pytest
+
+from sipnav.cli import main
+from sipnav.lusnet.data import DatasetError, SegmentationDataset, read_manifest
+from sipnav.lusnet.importer import import_dataset
+
+
+def layout(root, n=3, size=(800, 1000), suffix="-pleural_line"):
+    """image folder + one mask folder per class; the RS mask of the last image is missing (an empty class)."""
+    rng = np.random.default_rng(0)
+    for d in ("images", "pl", "rs"):
+        (root / d).mkdir(parents=True)
+    for k in range(n):
+        stem = f"patient{k % 2}_frame{k:03d}"
+        img = rng.integers(0, 255, size, dtype=np.uint8)
+        cv2.imwrite(str(root / "images" / f"{stem}.jpg"), img)
+        pl = np.zeros(size, np.uint8)
+        pl[100:110, 200:600] = 255
+        cv2.imwrite(str(root / "pl" / f"{stem}{suffix}.png"), pl)
+        if k < n - 1:
+            rs = np.zeros(size, np.uint8)
+            rs[150:, 50:150] = 1  # 0/1 masks are binary too
+            cv2.imwrite(str(root / "rs" / f"{stem}.png"), rs)
+    return root
+
+
+def test_import_matches_by_stem_and_suffix_missing_mask_is_empty(tmp_path):
+    src = layout(tmp_path / "src")
+    rows = import_dataset(src / "images", tmp_path / "out", src / "pl", src / "rs", pl_suffix="-pleural_line",
+                          subject_pattern=r"^(patient\d+)_")
+    assert {r["id"]: r["subject"] for r in rows} == {"patient0_frame000": "patient0", "patient0_frame002": "patient0",
+                                                     "patient1_frame001": "patient1"}
+    samples = read_manifest(tmp_path / "out")
+    ds = SegmentationDataset(samples, size=(256, 256))
+    x, y = ds[[s.id for s in samples].index("patient0_frame002")]
+    assert x.shape == (1, 256, 256) and y[0].sum() > 0 and y[1].sum() == 0  # the missing RS mask: empty
+    assert all(img.shape == (256, 256) for img, _ in ds._cache)  # resized once, at load: every epoch is small
+
+
+@pytest.mark.parametrize("case,match", [
+    ("empty", "holds no images"), ("suffix", "layout does not match"), ("size", "is 100 x 80"),
+    ("corrupt", "not a readable image"), ("grey", "not binary"), ("pattern", "does not match its stem"),
+])
+def test_import_errors_name_the_file_and_the_problem(tmp_path, case, match):
+    src = layout(tmp_path / "src", n=2)
+    kw = dict(pl_suffix="-pleural_line")
+    if case == "empty":
+        for p in (src / "images").iterdir():
+            p.unlink()
+    elif case == "suffix":
+        kw = dict(pl_suffix="_pl")
+    elif case == "size":
+        cv2.imwrite(str(src / "rs" / "patient0_frame000.png"), np.zeros((80, 100), np.uint8))
+    elif case == "corrupt":
+        (src / "images" / "patient0_frame000.jpg").write_bytes(b"not a jpeg")
+    elif case == "grey":
+        cv2.imwrite(str(src / "rs" / "patient0_frame000.png"), np.arange(800 * 1000).reshape(800, 1000).astype(np.uint8))
+    else:
+        kw |= dict(subject_pattern=r"^subj(\d+)")
+    with pytest.raises(DatasetError, match=match):
+        import_dataset(src / "images", tmp_path / "out", src / "pl", src / "rs", **kw)
+    assert main(["dataset", "import", "--images", str(src / "images"), "--pl-masks", str(src / "pl"),
+                 "--rs-masks", str(src / "rs"), "--out", str(tmp_path / "o2"),
+                 f"--pl-suffix={kw['pl_suffix']}",
+                 *([f"--subject-pattern={kw['subject_pattern']}"] if "subject_pattern" in kw else [])]) == 2
+
+
+def test_fine_tuning_from_the_shipped_weights_on_scanner_frames(tmp_path):
+    """--init starts from the weights (not from scratch) and --physical resamples each fan to the network's grid."""
+    from sipnav.lusnet.infer import default_weights_path
+    from sipnav.lusnet.weights import load_lusnet
+    from test_fan import write_real_set
+
+    write_real_set(tmp_path / "real", n=2)
+    out = tmp_path / "ft"
+    assert main(["train", "--data", str(tmp_path / "real"), "--out", str(out), "--epochs", "1", "--init",
+                 str(default_weights_path()), "--physical", "--lr", "1e-6"]) == 0
+    base, _ = load_lusnet(default_weights_path())
+    tuned, _ = load_lusnet(out / "model.safetensors")
+    diffs = [float((a - b).abs().max()) for a, b in zip(base.parameters(), tuned.parameters())]
+    assert 0 < max(diffs) < 1e-4  # one Adam step of 1e-6 from the shipped weights, not re-initialised
+    assert main(["train", "--data", str(tmp_path / "real"), "--out", str(out), "--init", str(tmp_path / "nope")]) == 2
