@@ -53,7 +53,8 @@ def test_detect_fan_on_the_simulator_gives_its_probe():
     fan = detect_fan(frame)
     assert abs(fan.sector_deg - probe.sector_deg) < 2.0
     s = mm_per_px(fan, face_radius_mm=probe.radius_mm)
-    assert abs(fan.depth_px * s - probe.depth_mm) / probe.depth_mm < 0.05  # the face radius gives the depth
+    # the face radius gives the depth: the face's arc is found to ~3 px (of 87 here), so within 7 %
+    assert abs(fan.depth_px * s - probe.depth_mm) / probe.depth_mm < 0.07
 
 
 @pytest.mark.parametrize("case,match", [
@@ -88,9 +89,9 @@ def test_resampling_puts_anatomy_at_its_depth_in_mm_and_maps_masks_back():
     grid, mapping = resample_to_grid(frame, TRUE, geom, depth_mm=depth_mm)
     assert grid.shape == (256, 256) and abs(mapping.mm_per_px - s) < 1e-9
     col = 128
-    rows = np.nonzero(grid[:, col] > 250)[0]
-    _, z = geom.pixel_to_mm(np.full(len(rows), col), rows)
-    assert rows.size and abs(np.median(z) - 40.0) < 1.0  # probe frame: 40 mm below the face at the centre line
+    row = int(np.argmax(grid[:, col].astype(int)))  # the arc, after anti-aliasing
+    _, z = geom.pixel_to_mm(col, row)
+    assert grid[row, col] > 150 and abs(float(z) - 40.0) < 1.0  # probe frame: 40 mm below the face, centre line
     back = mapping.to_source(grid > 0)
     src = TRUE.mask() & (r <= TRUE.r_inner + depth_mm * 1.0 / s)
     covered = geom.z_max_mm  # the grid covers 100 mm of the 120 mm fan: compare where both exist

@@ -408,7 +408,7 @@ def cmd_label_check(args: argparse.Namespace) -> int:
     """Overlay of each annotation's rasterised masks on its frame (to check what was drawn)."""
     import cv2
 
-    from .lusnet.labels import decode_frame, load_annotation, overlay, rasterise
+    from .lusnet.labels import clip_fan, decode_frame, load_annotation, overlay, rasterise
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -416,7 +416,7 @@ def cmd_label_check(args: argparse.Namespace) -> int:
         for a in args.annotations:
             ann = load_annotation(a)
             frame = decode_frame(Path(args.clips) / ann.clip, ann.frame)
-            pl, rs, s = rasterise(ann, frame)
+            pl, rs, s = rasterise(ann, frame, clip_fan(Path(args.clips) / ann.clip))
             img = overlay(frame, pl, rs)
             img = cv2.resize(img, (img.shape[1] * 2, img.shape[0] * 2), interpolation=cv2.INTER_NEAREST)
             cv2.imwrite(str(out / f"{ann.id}_check.png"), img)

@@ -17,8 +17,8 @@ millimetres per pixel come from the frame's fan (:mod:`sipnav.perception.fan`).
 from __future__ import annotations
 
 import csv
+import functools
 import json
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -128,19 +128,49 @@ def grid_image(frame: np.ndarray, step: int = 25, scale: int = 2) -> np.ndarray:
     return big
 
 
-def frame_scale(frame: np.ndarray) -> tuple[float, np.ndarray]:
-    """``(mm per pixel, fan mask)`` of a real frame (the fan detected; else its bright region at the default scale)."""
+@functools.lru_cache(maxsize=64)
+def clip_fan(clip: str | Path, samples: int = 24):
+    """The fan of a clip, found on the brightest value of each pixel over ``samples`` frames spread through it.
+
+    A clip's geometry does not change; over many frames the fan is filled (no dark shadow or near field
+    happens to hide its border), so every frame of the clip gets the same, steadier scale."""
+    clip = Path(clip)
+    n = frame_count(clip)
+    if n == 0:
+        raise LabelError(f"clip {str(clip)!r}: no decodable frames")
+    want = set(np.linspace(0, n - 1, min(samples, n)).astype(int).tolist())
+    cap = cv2.VideoCapture(str(clip))
+    acc = None
     try:
-        fan = detect_fan(frame)
+        for k in range(n):
+            ok, f = cap.read()
+            if not ok:
+                break
+            if k in want:
+                g = cv2.cvtColor(f, cv2.COLOR_BGR2GRAY)
+                acc = g if acc is None else np.maximum(acc, g)
+    finally:
+        cap.release()
+    try:
+        return detect_fan(acc)
+    except FanError as exc:
+        raise LabelError(f"clip {str(clip)!r}: {exc}") from exc
+
+
+def frame_scale(frame: np.ndarray, fan=None) -> tuple[float, np.ndarray]:
+    """``(mm per pixel, fan mask)`` of a real frame (``fan``, e.g. its clip's, or the one detected in it)."""
+    try:
+        fan = fan if fan is not None else detect_fan(frame)
         return mm_per_px(fan), fan.mask() & fan_region(frame)
     except FanError as exc:
         raise LabelError(f"frame: {exc}") from exc
 
 
-def rasterise(ann: Annotation, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-    """``(pl mask, rs mask, mm per pixel)`` (uint8 0/1, the frame's size) of an annotation."""
+def rasterise(ann: Annotation, frame: np.ndarray, fan=None) -> tuple[np.ndarray, np.ndarray, float]:
+    """``(pl mask, rs mask, mm per pixel)`` (uint8 0/1, the frame's size) of an annotation; ``fan``: the
+    geometry to use (default: detected in the frame)."""
     h, w = frame.shape
-    s, fan = frame_scale(frame)
+    s, fan = frame_scale(frame, fan)
     band = max(1, int(round(PL_BAND_MM / s)))
     pl = np.zeros((h, w), np.uint8)
     rs = np.zeros((h, w), np.uint8)
@@ -188,7 +218,7 @@ def build_real_set(annotations: str | Path, clips: str | Path, out: str | Path, 
     for f in files:
         ann = load_annotation(f)
         frame = decode_frame(clips / ann.clip, ann.frame)
-        pl, rs, s = rasterise(ann, frame)
+        pl, rs, s = rasterise(ann, frame, clip_fan(clips / ann.clip))
         subject = subject_of_clip(ann.clip)
         if subject not in splits:
             raise LabelError(f"annotation {str(f)!r}: subject {subject!r} has no split (known: {sorted(splits)})")

@@ -174,13 +174,21 @@ def detect_fan(image: np.ndarray, min_area_frac: float = 0.1, min_sector_deg: fl
     # top and bottom boundaries, in columns well inside the sector
     cols = np.arange(w)
     has = region.any(axis=0)
-    bright = fan_region(img, hull=False)  # the face's arc is concave: the hull would fill it
-    first = np.argmax(bright, axis=0).astype(float)
+    # The face's arc is concave: the hull fills it (its top is the chord), the bright region follows it
+    # but can start deep where the near field is dark. Take the bright top where it lies no deeper than
+    # the arc's sag below the hull's top, else the hull's top (a frame cropped flat through the near field).
+    hull_first = np.argmax(region, axis=0).astype(float)
+    bright = fan_region(img, hull=False)
+    bright_first = np.where(bright.any(axis=0), np.argmax(bright, axis=0), h).astype(float)
+    r_hull = np.hypot(cols - apex_x, hull_first - apex_y)
+    sag = r_hull * (1.0 / max(math.cos(max(-theta_l, theta_r)), 0.2) - 1.0) + 3.0
+    first = np.where(bright_first - hull_first <= sag, bright_first, hull_first)
     last = (h - 1 - np.argmax(region[::-1], axis=0)).astype(float)
     r_top, a_top = np.hypot(cols - apex_x, first - apex_y), np.arctan2(cols - apex_x, first - apex_y)
     r_bot, a_bot = np.hypot(cols - apex_x, last - apex_y), np.arctan2(cols - apex_x, last - apex_y)
     inner = 0.8 * theta_l, 0.8 * theta_r
-    sel_top = has & bright.any(axis=0) & (a_top > inner[0]) & (a_top < inner[1]) & (first > 0)
+    centre = 0.5 * theta_l, 0.5 * theta_r  # the face's arc is clearest in the middle of the sector
+    sel_top = has & (a_top > centre[0]) & (a_top < centre[1]) & (first > 0)
     sel_bot = has & (a_bot > inner[0]) & (a_bot < inner[1]) & (last < h - 1)
     r_inner = float(np.median(r_top[sel_top])) if sel_top.any() else max(0.0, float(top - apex_y))
     r_outer = float(np.median(r_bot[sel_bot])) if sel_bot.any() else float(np.hypot(w / 2 - apex_x, h - 1 - apex_y))
@@ -256,7 +264,9 @@ def resample_to_grid(image: np.ndarray, fan: Fan, geometry: ImageGeometry, depth
     ang = np.arctan2(x_mm, z_mm + r_face_mm)
     map_x = (fan.apex_x + rho * np.sin(ang)).astype(np.float32)
     map_y = (fan.apex_y + rho * np.cos(ang)).astype(np.float32)
-    out = cv2.remap(img, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    shrink = math.sqrt(g.dx_mm * g.dz_mm) / s  # grid pixel / source pixel
+    src = cv2.GaussianBlur(img, (0, 0), 0.45 * shrink) if shrink > 1.2 else img  # anti-aliasing, like INTER_AREA
+    out = cv2.remap(src, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
     inside = (rho >= fan.r_inner) & (rho <= fan.r_outer) & (ang >= fan.theta_left) & (ang <= fan.theta_right)
     out[~inside] = 0
     return out, GridMapping(fan, g, s, map_x, map_y)
