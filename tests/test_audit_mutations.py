@@ -68,6 +68,12 @@ def no_jerk_limit(sup):
     sup.limiter.step = lambda target: np.asarray(target, dtype=float)
 
 
+def forget_future_stamps(sup):
+    from collections import deque
+
+    sup._future_stamps = deque(maxlen=0)  # remembers nothing
+
+
 def no_retreat(sup):
     sup._can_retreat = False
 
@@ -108,6 +114,12 @@ CASES = {
     "image watchdog": (
         dict(offset_mm=12.0, faults=[Fault("frame_drop", 0.2, 1.0)], control=STALE_OK),
         dict(limits=replace(STATED, image_timeout_s=1e3)), "v_x without valid ibvs"),
+    "frame re-acquisition (two frames in a row after a gap)": (  # a frozen source behind a dropout
+        dict(offset_mm=12.0, faults=[Fault("frame_drop", 0.4, 0.6), Fault("frame_freeze", 0.7, 0.7)], duration=2.0),
+        dict(limits=replace(STATED, max_frame_gap_s=1e3)), "v_x without valid ibvs"),
+    "a frame once stamped in the future is never used": (  # a clock 20 ms ahead: each frame comes due stale
+        dict(offset_mm=12.0, faults=[Fault("time_jump", 0.4, 0.5, 0.02)], duration=1.5),
+        dict(mutate=forget_future_stamps), "v_x without valid ibvs"),
     "laser validity (A-SEE pauses)": (
         dict(faults=[Fault("laser_spike", 0.5, 0.06, 0.05, index=0)]), dict(mutate=lasers_always_valid),
         "w_x without valid lasers"),

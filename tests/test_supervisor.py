@@ -18,6 +18,13 @@ from sipnav.sim import UltrasoundWorld, get_subject
 DT = 0.001
 
 
+class _Law0:
+    twist = np.zeros(6)
+
+
+LAW0 = _Law0()
+
+
 @pytest.fixture(scope="module")
 def setup():
     kin = PandaKinematics()
@@ -256,8 +263,36 @@ def test_image_watchdog_holds_and_resumes(setup):
     cmd = f.step()
     assert not np.any(cmd.laws["ibvs"].twist)  # no in-plane motion from old features
     f.images = True
-    f.step(40)
+    last = f.frame_t
+    while f.frame_t == last:  # up to the first frame after the gap
+        f.step()
+    f.step(5)
+    assert f.sup.state == State.HOLD  # one frame after a gap may be stale content under a new stamp
+    f.step(40)  # the second frame in a row confirms the stream
     assert f.sup.state == State.SERVO and f.sup.transitions[-1].reason == "images back"
+
+
+def test_a_frozen_source_after_a_gap_and_a_clock_jump_give_no_in_plane_motion(setup):
+    """The two holes the 500-episode campaign on seed 2 found: the first frame after a dropout is a frozen
+    source's stale image (its repeat is caught only on the next frame), and a frame stamped in the future
+    whose stamp later comes due."""
+    f = Feed(setup)
+    f.step(70)
+    assert f.sup.state == State.SERVO
+    stale = Stamped(f.t + 0.3, f.feats)  # seen first 0.3 s ahead of the clock
+    for _ in range(300):
+        cmd = f.step(features=stale)
+        assert not np.any(cmd.laws.get("ibvs", LAW0).twist) if hasattr(cmd, "laws") else True
+    assert f.t > stale.t  # its stamp has come due: still never used
+    g = Feed(setup)
+    g.step(70)
+    g.images = False
+    g.step(300)  # a dropout
+    frozen = Stamped(g.t, g.feats)  # the first frame after it; the source then repeats it (no new features)
+    for _ in range(60):
+        cmd = g.step(features=frozen)
+        assert not np.any(cmd.laws["ibvs"].twist) if hasattr(cmd, "laws") else True
+    assert g.sup.state == State.HOLD
 
 
 def test_anatomy_lost_holds_then_aborts(setup):

@@ -29,8 +29,10 @@ one is a spike (no motion) unless it stays at its new level for
 ``force_level_readings`` readings; robot state non-finite -> stop (no retreat
 without a state); lasers missing, stale, NaN or out of range -> A-SEE pauses (its
 twist is zero) while the rest goes on; no fresh image within ``image_timeout_s``
--> hold; no PL and no RS for ``anatomy_lost_frames`` frames -> hold, and abort
-after ``anatomy_abort_s``. No motion is ever computed from an invalid input: a
+-> hold; after a gap of more than ``max_frame_gap_s`` between frames the first frame
+is not used (the stream must show two in a row: a frozen source repeats itself on the
+second), and a frame once seen stamped in the future (a clock jump) is never used; no PL
+and no RS for ``anatomy_lost_frames`` frames -> hold, and abort after ``anatomy_abort_s``. No motion is ever computed from an invalid input: a
 law whose input is invalid contributes a zero twist or the step does not move.
 """
 
@@ -100,6 +102,8 @@ class SupervisorLimits:
     joint_velocity_fraction: commanded joint speeds stay within this fraction of the limits.
     horizon_s: look-ahead for the position checks (one command period plus the arm's lag).
     image_timeout_s: hold if no fresh frame arrived for this long.
+    max_frame_gap_s: a frame is used only if the frame before it came at most this much earlier (after a
+        gap the stream must show two frames in a row again; a frozen source reveals itself on the second).
     laser_timeout_s, force_timeout_s: older readings are stale.
     anatomy_lost_frames: hold after this many frames with no PL and no RS.
     anatomy_abort_s: abort if the anatomy stays lost this long.
@@ -145,6 +149,7 @@ class SupervisorLimits:
     joint_velocity_fraction: float = 0.9
     horizon_s: float = 0.02
     image_timeout_s: float = 0.2
+    max_frame_gap_s: float = 0.1
     laser_timeout_s: float = 0.1
     force_timeout_s: float = 0.005
     anatomy_lost_frames: int = 10
@@ -239,6 +244,8 @@ class Supervisor:
         self._laser_jump = False
         self._force_repeat = [math.nan, 0]  # last force value, times seen in a row
         self._force_recent: deque[tuple[float, float]] = deque(maxlen=64)  # (t, f) of the latest valid readings
+        self._frame_stamps: deque[float] = deque(maxlen=2)  # stamps of the last two frames used or seen
+        self._future_stamps: deque[float] = deque(maxlen=256)  # frames seen stamped in the future
         self._laser_repeat = [None, np.zeros(4, dtype=int)]  # last laser reading, times each sensor repeated
         self._retreat_from: np.ndarray | None = None  # (position, direction) of a retreat, base frame [m]
         self._can_retreat = True
@@ -418,6 +425,29 @@ class Supervisor:
             return ""
         return f"force: implausible jump {last[1]:.1f} -> {f:.1f} N"
 
+    def _frame_gate(self, features: Stamped | None, now: float) -> Stamped | None:
+        """The features if their frame may be used at all: present, finitely stamped, not stamped in the
+        future, and not a frame that was once seen stamped in the future (a clock jump: when its stamp comes
+        due it is still an old frame, so it never counts)."""
+        if features is None or not math.isfinite(features.t):
+            return None
+        if features.t > now + 1e-9:
+            self._future_stamps.append(features.t)
+            return None
+        if features.t in self._future_stamps:
+            return None
+        self._last_ok_frame_t = max(self._last_ok_frame_t, features.t)
+        return features
+
+    def _frame_confirmed(self, features: Stamped) -> bool:
+        """A frame is used only when the one before it arrived at most ``max_frame_gap_s`` earlier: after a gap
+        in the stream (a dropout, a restart) the first frame may be stale content under a new stamp (a frozen
+        source shows this only on its next frame), so the stream must show two frames in a row again."""
+        stamps = self._frame_stamps
+        if not stamps or features.t > stamps[-1]:
+            stamps.append(features.t)
+        return len(stamps) >= 2 and stamps[-1] == features.t and stamps[-1] - stamps[-2] <= self.limits.max_frame_gap_s
+
     def _watch_images(self, features: Stamped | None) -> bool:
         """Anatomy present (not lost for ``anatomy_lost_frames`` frames); counts frames without anatomy."""
         if features is None or not math.isfinite(features.t):
@@ -545,12 +575,9 @@ class Supervisor:
             else:
                 log.warning("t=%.3f s A-SEE pauses: %s", now, laser_reason)
         self.normal_paused = "" if lasers_ok else laser_reason
-        if features is not None and math.isfinite(features.t) and features.t <= now + 1e-9:
-            self._last_ok_frame_t = max(self._last_ok_frame_t, features.t)
-        else:
-            features = None  # missing, or stamped in the future: no image
+        features = self._frame_gate(features, now)
         anatomy = self._watch_images(features)
-        fresh = features is not None and self._image_overdue(features, now) <= 0
+        fresh = features is not None and self._image_overdue(features, now) <= 0 and self._frame_confirmed(features)
 
         if self.state in (State.SERVO, State.DONE, State.HOLD) and f < lim.contact_lost_n:
             self._low_since = now if self._low_since is None else self._low_since
@@ -573,7 +600,7 @@ class Supervisor:
             if kind == "force" and f_ahead < lim.force_resume_n:
                 self._go(now, State.SERVO, f"force back to {f:.1f} N")
                 self._force_last, self._force_candidate = (now, f), None
-            elif kind == "image" and self._image_overdue(features, now) <= 0:
+            elif kind == "image" and fresh:
                 self._go(now, State.SERVO, "images back")
             elif kind == "anatomy" and anatomy and fresh:
                 self._go(now, State.SERVO, "anatomy found again")
