@@ -215,6 +215,10 @@ def test_segment_command_on_images_and_video(tmp_path, world):
     assert (out / "scan_overlay.png").is_file() and json.loads((out / "scan_centroids.json").read_text())["size"] == list(big.shape)
     assert (out / "clip_f0002_rs.png").is_file()
     assert main(["segment", str(tmp_path / "nope.png"), "--out", str(out), "--weights", str(w), "--backend", "torch"]) == 2
+    cv2.imwrite(str(tmp_path / "black.png"), np.zeros((200, 200), np.uint8))  # no fan: a clear error, exit 2
+    assert main(["segment", str(tmp_path / "black.png"), "--out", str(out), "--weights", str(w), "--backend", "torch"]) == 2
+    assert main(["segment", str(tmp_path / "black.png"), "--out", str(out), "--weights", str(w), "--backend", "torch",
+                 "--geometry", "bbox"]) == 0  # the old squash works on anything
 
 
 def test_shipped_model_is_small_safe_and_onnx_matches_pytorch(world):

@@ -131,8 +131,9 @@ def test_speckle_is_fixed_in_tissue_and_decorrelates_with_motion(world):
     near = ncc(ref, img(0.0005))
     far = ncc(ref, img(0.004))
     assert same == pytest.approx(1.0)
-    # Horizontal fascia layers stay; the speckle itself decorrelates within millimetres.
-    assert near > 0.9 and far < 0.7, (near, far)
+    # Speckle decorrelates over about the beam's width: a 0.5 mm move keeps much of it (the lateral FWHM is
+    # 1.3-3 mm), a 4 mm move little (the fasciae, which stay, keep it above 0).
+    assert near > 0.5 and far < 0.5 and near > far + 0.15, (near, far)
 
 
 def test_lifted_probe_loses_echo_and_one_sided_lift_darkens_one_side(world):

@@ -97,7 +97,10 @@ def cmd_dataset_generate(args: argparse.Namespace) -> int:
     from .lusnet.generate import generate_dataset
 
     subjects = _pick_subjects(_names(args.subjects), _subjects_file(args.subjects_file), "--subjects")
-    manifest = generate_dataset(subjects, Path(args.out), args.per_subject, seed=args.seed)
+    from .lusnet.generate import ScannerSampling
+
+    manifest = generate_dataset(subjects, Path(args.out), args.per_subject, seed=args.seed,
+                                scanner=ScannerSampling() if args.randomise else None)
     print(f"wrote {args.per_subject * len(subjects)} samples; manifest {manifest}")
     return 0
 
@@ -116,7 +119,10 @@ def cmd_train(args: argparse.Namespace) -> int:
     from .lusnet.train import TrainConfig, train
 
     cfg = _config(TrainConfig, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
-                  augment=not args.no_augment)
+                  augment=not args.no_augment, style_clips=args.style_clips, threads=args.threads,
+                  style_exclude=tuple(_names(args.style_exclude)) if args.style_exclude else ())
+    if args.style_clips and not Path(args.style_clips).is_dir():
+        raise CliError(f"--style-clips={args.style_clips!r} is not a folder of clips")
     if args.init is not None and not Path(args.init).is_file():
         raise CliError(f"--init={str(args.init)!r}: no such weights file")
     summary = train(Path(args.data), Path(args.out), _names(args.subjects) if args.subjects else None,
@@ -161,6 +167,23 @@ def cmd_evaluate_real(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_realism(args: argparse.Namespace) -> int:
+    from .eval.realism import run_realism
+
+    sets = {}
+    for item in args.sim:
+        name, _, path = item.partition("=")
+        if not name or not path:
+            raise CliError(f"--sim {item!r}: expected NAME=DATASET_DIR")
+        sets[name] = path
+    if not Path(args.clips).is_dir():
+        raise CliError(f"--clips={args.clips!r} is not a folder (expected the CC BY clips)")
+    res = run_realism(sets, args.clips, args.out, args.real_labels, every=args.every, seed=args.seed)
+    print((Path(args.out) / "realism.md").read_text())
+    print(json.dumps({n: s["classifier"] for n, s in res["sim"].items()}))
+    return 0
+
+
 def cmd_loso(args: argparse.Namespace) -> int:
     from .lusnet.train import TrainConfig, leave_one_subject_out
 
@@ -177,8 +200,14 @@ def cmd_segment(args: argparse.Namespace) -> int:
     from .lusnet.infer import Segmenter
     from .lusnet.segment_files import segment_paths
 
+    from .perception.fan import FanError
+
     seg = Segmenter(args.weights, backend=args.backend, onnx_path=args.onnx)
-    n = segment_paths([Path(p) for p in args.paths], Path(args.out), seg, every=args.every)
+    try:
+        n = segment_paths([Path(p) for p in args.paths], Path(args.out), seg, every=args.every, geometry=args.geometry,
+                          depth_mm=args.depth_mm, radius_mm=args.radius_mm)
+    except FanError as exc:
+        raise CliError(str(exc)) from exc
     print(f"segmented {n} frames into {args.out}")
     return 0
 
@@ -500,6 +529,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--per-subject", type=int, default=250)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="results/dataset")
+    p.add_argument("--randomise", action="store_true",
+                   help="domain randomisation: probes, scanner settings, tissue looks and export effects vary")
     p.set_defaults(func=cmd_dataset_generate)
     p = ds.add_parser("import", help="import an image folder and one mask folder per class into sipnav's layout")
     p.add_argument("--images", required=True, type=Path)
@@ -542,6 +573,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-augment", action="store_true")
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
     p.add_argument("--init", type=Path, default=None, help="start from these weights (fine-tuning)")
+    p.add_argument("--threads", type=int, default=2, help="torch CPU threads (1 on a busy machine)")
+    p.add_argument("--style-clips", default=None,
+                   help="unlabelled real clips whose low-frequency spectrum half the training images take (FDA)")
+    p.add_argument("--style-exclude", default=None, help="people whose clips are left out of --style-clips (held out)")
     p.add_argument("--physical", action="store_true",
                    help="scanner frames: resample each fan to the network's grid in mm (sipnav evaluate-real does)")
     p.set_defaults(func=cmd_train)
@@ -563,6 +598,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="write every frame's scores to this JSON file")
     p.set_defaults(func=cmd_evaluate_real)
 
+    p = sub.add_parser("realism", help="statistics of simulated vs real frames and a sim-vs-real classifier")
+    p.add_argument("--sim", action="append", required=True, help="NAME=DATASET_DIR of simulated frames (repeatable)")
+    p.add_argument("--clips", default="../shared/data/lus-real-cc-by/clips")
+    p.add_argument("--real-labels", default=None, help="the labelled real set (PL / shadow statistics)")
+    p.add_argument("--every", type=int, default=10, help="take every n-th frame of the clips")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="results/realism")
+    p.set_defaults(func=cmd_realism)
+
     p = sub.add_parser("loso", help="leave-one-subject-out training and Table I")
     p.add_argument("--data", default="results/dataset")
     p.add_argument("--subjects", default="train1,train2,train3,train4")
@@ -578,6 +622,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--backend", choices=("onnx", "torch"), default="onnx")
     p.add_argument("--onnx", default=None, help="ONNX file (default: next to the weights)")
     p.add_argument("--every", type=int, default=1, help="use every N-th video frame")
+    p.add_argument("--geometry", choices=("physical", "bbox"), default="physical",
+                   help="physical: find the fan, resample it to the network's mm grid; bbox: squash its bounding box")
+    p.add_argument("--depth-mm", type=float, default=None, help="imaging depth of the frames, if known")
+    p.add_argument("--radius-mm", type=float, default=None, help="probe face radius (default 50 mm) when the depth is not known")
     p.set_defaults(func=cmd_segment)
 
     p = sub.add_parser("export-onnx", help="export LUS-Net weights to ONNX")

@@ -26,6 +26,9 @@ from pathlib import Path
 __all__ = ["JOBS", "Job", "run_results", "stamp"]
 
 HUMANS = "human1,human2,human3,human4,human5"
+#: The labelled real set's split by person (data/lus_real_labels/README.md): test is held out.
+REAL_SPLITS = ("neuruppin_pat1=validation,neuruppin_pat2=validation,neuruppin_pat4=validation,volpicelli_v1=validation,"
+               "Cov_recommendations_lightbeam_mov6=validation,neuruppin_pat3=test,volpicelli_v5=test")
 
 
 @dataclass(frozen=True)
@@ -48,7 +51,7 @@ def _exp(out: str, *extra: str) -> tuple[str, ...]:
 
 
 JOBS: tuple[Job, ...] = (
-    Job("faults_500", (("faults", "--episodes", "500", "--seed", "2", "--out", "results/faults500"),),
+    Job("faults_500", (("faults", "--episodes", "500", "--seed", "3", "--out", "results/faults500"),),
         {"results/faults500/summary.txt": "docs/results/faults_500.txt",
          "results/faults500/summary.json": "docs/results/faults_500.json"}),
     Job("table2_drib_half", (_exp("results/exp_half"),),
@@ -75,6 +78,22 @@ JOBS: tuple[Job, ...] = (
                              "--fault", "force_spike:3.0:0.002:12", "--record", "results/replay/gel_loss.mcap"),
                             ("replay", "results/replay/gel_loss.mcap", "--out", "results/replay/gel_loss")),
         {"results/replay/gel_loss/replay.png": "docs/figures/replay_gel_loss.png"}),
+    Job("lusnet_real", (("label", "build", "--splits", REAL_SPLITS, "--out", "results/real_labels"),
+                        ("evaluate-real", "--data", "results/real_labels", "--split", "test",
+                         "--out", "results/real_eval/test.json"),
+                        ("evaluate-real", "--data", "results/real_labels", "--split", "test", "--geometry", "bbox")),
+        {"results/real_eval/test.json": "docs/results/lusnet_real_test.json"},
+        stdout_json="docs/results/lusnet_real_test_bbox.json"),
+    Job("realism", (("dataset", "generate", "--subjects", HUMANS, "--per-subject", "60", "--seed", "7",
+                     "--out", "results/realism/sim"),
+                    ("dataset", "generate", "--subjects", HUMANS, "--per-subject", "60", "--seed", "7", "--randomise",
+                     "--out", "results/realism/sim_randomised"),
+                    ("label", "build", "--splits", REAL_SPLITS, "--out", "results/real_labels"),
+                    ("realism", "--sim", "sim=results/realism/sim", "--sim", "sim_randomised=results/realism/sim_randomised",
+                     "--real-labels", "results/real_labels", "--out", "results/realism/out")),
+        {"results/realism/out/realism.md": "docs/results/realism.md",
+         "results/realism/out/realism.json": "docs/results/realism.json",
+         "results/realism/out/realism.png": "docs/figures/realism.png"}),
     Job("table1_loso", (("dataset", "generate", "--per-subject", "250", "--seed", "0", "--out", "results/dataset"),
                         ("loso", "--data", "results/dataset", "--epochs", "16", "--seed", "0", "--out", "runs/loso")),
         {"runs/loso/table1.md": "docs/results/table1_loso.md"}, long=True),
@@ -137,13 +156,16 @@ def run_results(root: Path, only: list[str] | None = None, skip_long: bool = Fal
         command = " && ".join("sipnav " + shlex.join(c) for c in job.commands)
         log(f"[{job.name}] {command}")
         t0 = time.perf_counter()
+        started = provenance(root, command)  # the code that runs is the code at the start
         out = ""
         for c in job.commands:
             proc = subprocess.run([sys.executable, "-m", "sipnav.cli", *c], cwd=root, stdout=subprocess.PIPE, text=True)
             if proc.returncode not in (0, 1) or (proc.returncode == 1 and c[0] != "faults"):
                 raise RuntimeError(f"results job {job.name}: `sipnav {shlex.join(c)}` exited {proc.returncode}")
             out = proc.stdout
-        prov = provenance(root, command) | {"wall_s": round(time.perf_counter() - t0, 1)}
+        if provenance(root, command)["commit"] != started["commit"]:
+            started["commit"] += " (the work tree changed while it ran)"
+        prov = started | {"wall_s": round(time.perf_counter() - t0, 1)}
         kept = dict(job.files)
         if job.stdout_json:
             tmp = root / "results" / f"{job.name}.json"

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["USAugment"]
+__all__ = ["FourierStyle", "USAugment"]
 
 
 @dataclass(frozen=True)
@@ -87,3 +87,36 @@ class USAugment:
         x = self.intensity(image=x)["image"]
         x = np.where(fan > 0, x, 0.0)
         return (np.clip(x, 0, 1) * 255 + 0.5).astype(np.uint8), msk
+
+
+class FourierStyle:
+    """Fourier-domain adaptation (Yang & Soatto, FDA, CVPR 2020) from unlabelled real frames.
+
+    With probability ``p`` the low-frequency amplitude spectrum of a training image (a square of
+    half-width ``beta`` times the image size, ``beta`` drawn in ``beta_range``) is replaced by that of a
+    random real frame, its phase kept: the real scanner's brightness, gain curve and texture statistics,
+    the simulated anatomy. Inside the image's own fan only; labels are unchanged.
+
+    ``real``: ``(N, H, W)`` uint8 real frames on the network's grid (see :func:`sipnav.eval.realism.real_frames`).
+    """
+
+    def __init__(self, real: np.ndarray, p: float = 0.5, beta_range: tuple[float, float] = (0.005, 0.05)) -> None:
+        real = np.asarray(real)
+        if real.ndim != 3 or not len(real):
+            raise ValueError(f"FourierStyle: real frames must be (N, H, W), got shape {real.shape}")
+        self.amp = np.abs(np.fft.fft2(real.astype(np.float32)))
+        self.p, self.beta_range = float(p), beta_range
+
+    def __call__(self, image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        if rng.random() >= self.p or image.shape != self.amp.shape[1:]:
+            return image
+        h, w = image.shape
+        f = np.fft.fft2(image.astype(np.float32))
+        amp, pha = np.abs(f), np.angle(f)
+        b = max(1, int(rng.uniform(*self.beta_range) * min(h, w)))
+        src = self.amp[int(rng.integers(len(self.amp)))]
+        for ys in (slice(0, b), slice(h - b, h)):  # the four corners of the unshifted spectrum: low frequencies
+            for xs in (slice(0, b), slice(w - b, w)):
+                amp[ys, xs] = src[ys, xs]
+        out = np.real(np.fft.ifft2(amp * np.exp(1j * pha)))
+        return np.where(image > 3, np.clip(out, 0, 255), 0).astype(np.uint8)

@@ -37,15 +37,23 @@ def _split(samples, split: str | None, root) -> list:
 
 
 def location_prior(samples, geometry) -> np.ndarray:
-    """``(2, h, w)`` bool: where PL and RS are on the network's grid in at least half of these frames."""
+    """``(2, h, w)`` bool: the most frequent places of PL and RS on the network's grid in these frames,
+    as large as their mean labelled area (a thin PL is rarely at one place in half the frames)."""
     acc = np.zeros((2, geometry.height, geometry.width))
     for s in samples:
         img, masks = load_sample(s)
         fan = detect_fan(img)
         for c in range(2):
-            grid, _ = resample_to_grid(masks[c] * 255, fan, geometry, face_radius_mm=None)
+            grid, _ = resample_to_grid(masks[c] * 255, fan, geometry)
             acc[c] += grid > 127
-    return acc / len(samples) >= 0.5
+    freq = acc / len(samples)
+    out = np.zeros(freq.shape, bool)
+    for c in range(2):
+        area = int(round(acc[c].sum() / len(samples)))
+        if area > 0:
+            order = np.argsort(freq[c], axis=None)[::-1][:area]
+            out[c].flat[order] = freq[c].flat[order] > 0
+    return out
 
 
 def _scores(pred_pl, pred_rs, masks, s_mm) -> dict:

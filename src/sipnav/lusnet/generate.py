@@ -11,9 +11,12 @@ import cv2
 import numpy as np
 
 from ..sim import UltrasoundWorld
+from ..sim.bmode import BModeSettings
+from ..sim.probe import ConvexProbe, ImageGeometry
 from ..sim.subject import Subject
+from ..sim.world import WorldConfig
 
-__all__ = ["PoseSampling", "generate_dataset"]
+__all__ = ["PoseSampling", "ScannerSampling", "generate_dataset"]
 
 
 @dataclass(frozen=True)
@@ -36,6 +39,105 @@ class PoseSampling:
     spaces: tuple[int, ...] = (-1, 0, 1)
 
 
+@dataclass(frozen=True)
+class ScannerSampling:
+    """Domain randomisation: every ``chunk`` frames a new probe, scanner setting and tissue look is drawn
+    (uniform in each range), the frames are rendered at their physical scale onto the network's grid
+    (the default probe's fan, where :meth:`~sipnav.lusnet.infer.Segmenter.predict_physical` puts real
+    frames), then passed through what exports do to images (crops of the fan, text and markers, JPEG).
+
+    Attributes
+    ----------
+    radius_mm, sector_deg, depth_mm, frequency_mhz: the probe.
+    gain_db, tgc, dynamic_range_db, focus_mm, bandwidth, speckle_reduction, clutter, near_field_reverb,
+        display_gamma: the scanner.
+    fat_fraction, pleura_irregularity_mm, comet_tails_per_cm, b_lines: the tissue (b_lines: how many).
+    p_default: probability that a chunk keeps the simulator's own probe, scanner and tissue look
+        (what the navigation sees), so randomisation widens the training domain without leaving it.
+    p_crop, p_text, p_jpeg: probability of each export effect per frame.
+    """
+
+    radius_mm: tuple[float, float] = (20.0, 60.0)
+    sector_deg: tuple[float, float] = (55.0, 100.0)
+    depth_mm: tuple[float, float] = (60.0, 180.0)
+    frequency_mhz: tuple[float, float] = (2.0, 6.0)
+    gain_db: tuple[float, float] = (-8.0, 8.0)
+    tgc: tuple[float, float] = (0.3, 0.9)
+    dynamic_range_db: tuple[float, float] = (45.0, 75.0)
+    focus_mm: tuple[float, float] = (30.0, 110.0)
+    bandwidth: tuple[float, float] = (0.35, 0.8)
+    speckle_reduction: tuple[float, float] = (0.0, 1.6)
+    clutter: tuple[float, float] = (0.08, 0.4)
+    near_field_reverb: tuple[float, float] = (0.0, 0.8)
+    display_gamma: tuple[float, float] = (0.7, 1.5)
+    fat_fraction: tuple[float, float] = (0.1, 0.6)
+    pleura_irregularity_mm: tuple[float, float] = (0.1, 1.0)
+    comet_tails_per_cm: tuple[float, float] = (0.0, 1.5)
+    b_lines: tuple[int, int] = (0, 3)
+    chunk: int = 10
+    p_default: float = 0.25
+    p_crop: float = 0.4
+    p_text: float = 0.3
+    p_jpeg: float = 0.4
+
+    def draw(self, subject: Subject, rng: np.random.Generator) -> tuple[Subject, WorldConfig]:
+        """A subject with another tissue look and a world config with another probe and scanner."""
+        from dataclasses import replace
+
+        def u(r):
+            return float(rng.uniform(*r))
+
+        if rng.uniform() < self.p_default:
+            return subject, WorldConfig()
+
+        sector = u(self.sector_deg)
+        probe = ConvexProbe(radius_mm=u(self.radius_mm), sector_deg=sector, depth_mm=u(self.depth_mm),
+                            n_lines=int(round(128 * sector / 70.0)), frequency_mhz=u(self.frequency_mhz))
+        bmode = BModeSettings(tgc_compensation=u(self.tgc), focus_mm=u(self.focus_mm), bandwidth=u(self.bandwidth),
+                              speckle_reduction=u(self.speckle_reduction), clutter=u(self.clutter),
+                              near_field_reverb=u(self.near_field_reverb), display_gamma=u(self.display_gamma),
+                              gain_db=u(self.gain_db))
+        n_b = int(rng.integers(self.b_lines[0], self.b_lines[1] + 1))
+        b_lines = tuple(float(x) for x in rng.uniform(-2.5, 2.5, n_b) * subject.rib_spacing_mm)
+        sub = replace(subject, fat_fraction=u(self.fat_fraction), pleura_irregularity_mm=u(self.pleura_irregularity_mm),
+                      comet_tails_per_cm=u(self.comet_tails_per_cm), dynamic_range_db=u(self.dynamic_range_db),
+                      b_lines_mm=b_lines)
+        grid = ImageGeometry.for_probe(ConvexProbe(), 256, 256)  # the network's grid
+        return sub, WorldConfig(probe=probe, bmode=bmode, geometry=grid)
+
+    def export(self, image: np.ndarray, masks: tuple[np.ndarray, np.ndarray], rng: np.random.Generator):
+        """What scanners and exports do to a frame: a crop through the fan (the cut part is black and has
+        no labels), burnt-in text and markers (labels unchanged: the anatomy is still there), JPEG."""
+        img, pl, rs = image.copy(), masks[0].copy(), masks[1].copy()
+        h, w = img.shape
+        if rng.uniform() < self.p_crop:
+            keep = np.ones((h, w), bool)
+            side = rng.integers(4)
+            cut = int(rng.uniform(0.04, 0.2) * (h if side < 2 else w))
+            if side == 0:
+                keep[:cut] = False  # through the near field (many exports start below the face)
+            elif side == 1:
+                keep[h - cut:] = False
+            elif side == 2:
+                keep[:, :cut] = False
+            else:
+                keep[:, w - cut:] = False
+            img[~keep], pl[~keep], rs[~keep] = 0, False, False
+        if rng.uniform() < self.p_text:
+            for _ in range(int(rng.integers(1, 4))):
+                x, y = int(rng.integers(0, w - 40)), int(rng.integers(8, h))
+                text = "".join(rng.choice(list("0123456789 cmHzdBGAIN"), int(rng.integers(3, 9))))
+                cv2.putText(img, text, (x, y), cv2.FONT_HERSHEY_SIMPLEX, float(rng.uniform(0.25, 0.45)),
+                            int(rng.integers(150, 256)), 1)
+            if rng.uniform() < 0.5:  # a focus or depth marker
+                x, y = int(rng.integers(0, w)), int(rng.integers(0, h))
+                cv2.drawMarker(img, (x, y), int(rng.integers(150, 256)), cv2.MARKER_TRIANGLE_DOWN, 6, 1)
+        if rng.uniform() < self.p_jpeg:
+            ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, int(rng.integers(25, 90))])
+            img = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE)
+        return img, pl, rs
+
+
 def generate_dataset(
     subjects: list[Subject],
     out: Path,
@@ -43,8 +145,12 @@ def generate_dataset(
     seed: int = 0,
     sampling: PoseSampling | None = None,
     progress: bool = True,
+    scanner: ScannerSampling | None = None,
 ) -> Path:
-    """Write ``per_subject`` frames per subject to ``out`` in the :mod:`~sipnav.lusnet.data` format."""
+    """Write ``per_subject`` frames per subject to ``out`` in the :mod:`~sipnav.lusnet.data` format.
+
+    ``scanner``: domain randomisation (:class:`ScannerSampling`); default: the simulator's own probe
+    and scanner (the paper's data)."""
     from tqdm import tqdm
 
     if per_subject < 1:
@@ -57,8 +163,13 @@ def generate_dataset(
     bar = tqdm(total=per_subject * len(subjects), desc="generate", unit="img", disable=not progress)
     for si, subject in enumerate(subjects):
         rng = np.random.default_rng([seed, si])
-        world = UltrasoundWorld(subject, seed=seed * 1000 + si, breathing_phase=float(rng.uniform(0, 2 * math.pi)))
+        phase = float(rng.uniform(0, 2 * math.pi))
+        world = UltrasoundWorld(subject, seed=seed * 1000 + si, breathing_phase=phase)
+        look = subject
         for i in range(per_subject):
+            if scanner is not None and i % scanner.chunk == 0:
+                look, cfg = scanner.draw(subject, rng)
+                world = UltrasoundWorld(look, config=cfg, seed=seed * 1000 + si, breathing_phase=phase)
             space = int(rng.choice(sampling.spaces))
             u = space * subject.rib_spacing_mm + rng.uniform(-sampling.offset_mm, sampling.offset_mm)
             v = rng.uniform(-sampling.lateral_mm, sampling.lateral_mm)
@@ -67,10 +178,13 @@ def generate_dataset(
             t = rng.uniform(0, 1.0 / subject.breathing_rate_hz)
             delta = world.indentation_for_force(force, u, v, t)
             frame = world.render(world.surface_pose(u, v, delta, t, tilt_x_rad=tx, tilt_y_rad=ty), t)
+            image, pl, rs = frame.image, frame.pl_mask, frame.rs_mask
+            if scanner is not None:
+                image, pl, rs = scanner.export(image, (pl, rs), rng)
             sid = f"{subject.name}_{i:05d}"
-            cv2.imwrite(str(out / "images" / f"{sid}.png"), frame.image)
-            cv2.imwrite(str(out / "masks" / f"{sid}_pl.png"), frame.pl_mask.astype(np.uint8) * 255)
-            cv2.imwrite(str(out / "masks" / f"{sid}_rs.png"), frame.rs_mask.astype(np.uint8) * 255)
+            cv2.imwrite(str(out / "images" / f"{sid}.png"), image)
+            cv2.imwrite(str(out / "masks" / f"{sid}_pl.png"), pl.astype(np.uint8) * 255)
+            cv2.imwrite(str(out / "masks" / f"{sid}_rs.png"), rs.astype(np.uint8) * 255)
             rows.append(
                 {
                     "id": sid,

@@ -233,3 +233,36 @@ def build_real_set(annotations: str | Path, clips: str | Path, out: str | Path, 
         wr.writeheader()
         wr.writerows(rows)
     return rows
+
+
+def real_grid_frames(clips_dir: str | Path, geometry, every: int = 10, exclude_people: tuple[str, ...] = (),
+                     progress: bool = True) -> list[tuple[str, np.ndarray]]:
+    """``(clip name, frame on ``geometry``)`` for every ``every``-th frame of each clip whose fan is found
+    (through the clip's fan, :func:`clip_fan`), leaving out the clips of ``exclude_people``
+    (:func:`subject_of_clip`), e.g. the people of a held-out test set."""
+    from tqdm import tqdm
+
+    from ..perception.fan import resample_to_grid
+
+    clips = sorted(p for p in Path(clips_dir).iterdir() if p.suffix.lower() in (".mp4", ".mpeg", ".mov", ".avi"))
+    if not clips:
+        raise FileNotFoundError(f"clips folder {str(clips_dir)!r} holds no video clips")
+    out = []
+    for clip in tqdm(clips, desc="real clips", unit="clip", disable=not progress):
+        if subject_of_clip(clip.name) in exclude_people:
+            continue
+        try:
+            fan = clip_fan(clip)
+        except LabelError:
+            continue  # cropped through the fan's edges: its geometry is unknown
+        cap = cv2.VideoCapture(str(clip))
+        k = 0
+        while True:
+            ok, f = cap.read()
+            if not ok:
+                break
+            if k % every == 0:
+                out.append((clip.name, resample_to_grid(cv2.cvtColor(f, cv2.COLOR_BGR2GRAY), fan, geometry)[0]))
+            k += 1
+        cap.release()
+    return out

@@ -58,16 +58,32 @@ def iter_frames(paths: list[Path], every: int = 1) -> Iterator[tuple[str, np.nda
             )
 
 
-def segment_paths(paths: list[Path], out: Path, segmenter: Segmenter, every: int = 1, progress: bool = True) -> int:
+def segment_paths(paths: list[Path], out: Path, segmenter: Segmenter, every: int = 1, progress: bool = True,
+                  geometry: str = "physical", depth_mm: float | None = None, radius_mm: float | None = None) -> int:
     """Segment every frame; writes ``<stem>_pl.png``, ``<stem>_rs.png`` (0/255, input size),
-    ``<stem>_overlay.png`` and ``<stem>_centroids.json`` (pixel centroids per instance). Returns the count."""
+    ``<stem>_overlay.png`` and ``<stem>_centroids.json`` (pixel centroids per instance). Returns the count.
+
+    ``geometry="physical"`` (default): each frame's fan is found and resampled to the network's grid in mm
+    (scale from ``depth_mm``, else ``radius_mm``, else the default face radius), the masks mapped back;
+    a frame without a detectable fan is a :class:`~sipnav.perception.fan.FanError` naming it.
+    ``"bbox"``: the fan's bounding box squashed to the network's input (any image, no physical scale)."""
     from tqdm import tqdm
 
+    from ..perception.fan import FanError
+
+    if geometry not in ("physical", "bbox"):
+        raise ValueError(f"geometry={geometry!r}: expected 'physical' or 'bbox'")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     n = 0
     for stem, frame in tqdm(iter_frames(paths, every), desc="segment", unit="frame", disable=not progress):
-        seg = segmenter.predict(frame)
+        if geometry == "physical":
+            try:
+                seg = segmenter.predict_physical(frame, depth_mm=depth_mm, face_radius_mm=radius_mm)
+            except FanError as exc:
+                raise FanError(f"{stem}: {exc} (or use --geometry bbox)") from exc
+        else:
+            seg = segmenter.predict(frame)
         cv2.imwrite(str(out / f"{stem}_pl.png"), seg.pl.astype(np.uint8) * 255)
         cv2.imwrite(str(out / f"{stem}_rs.png"), seg.rs.astype(np.uint8) * 255)
         cv2.imwrite(str(out / f"{stem}_overlay.png"), overlay_masks(frame, seg.pl, seg.rs))

@@ -36,6 +36,9 @@ class TrainConfig:
     seed: seeds weights, shuffling and augmentation.
     augment: use the flip/rotation + ultrasound augmentation.
     threads: torch CPU threads.
+    style_clips, style_exclude, style_p: unlabelled real frames (every 10th frame of these clips, without
+        the clips of the ``style_exclude`` people) lend their low-frequency spectrum to a ``style_p`` share
+        of the training images (:class:`~sipnav.lusnet.augment.FourierStyle`).
     """
 
     epochs: int = 16
@@ -45,6 +48,9 @@ class TrainConfig:
     seed: int = 0
     augment: bool = True
     threads: int = 2
+    style_clips: str | None = None
+    style_exclude: tuple[str, ...] = ()
+    style_p: float = 0.5
 
     def __post_init__(self) -> None:
         if self.epochs < 1 or self.batch_size < 1:
@@ -66,6 +72,17 @@ def evaluate(model: LUSNet, data_dir: Path, subjects: list[str] | None = None, b
         scores.append(dice(prob > 0.5, torch.stack(ys).numpy() > 0.5))
     s = np.concatenate(scores)
     return {f"dice_{c}": float(s[:, k].mean()) for k, c in enumerate(CLASSES)} | {"images": int(len(s))}
+
+
+class _StyledAugment:
+    """Real frames' style first, then the geometric and ultrasound augmentation."""
+
+    def __init__(self, style, augment) -> None:
+        self.style, self.augment = style, augment
+
+    def __call__(self, image, masks, rng):
+        image = self.style(image, rng)
+        return self.augment(image, masks, rng) if self.augment is not None else (image, masks)
 
 
 def train(
@@ -114,7 +131,20 @@ def train(
         start_epoch, history = int(ckpt["epoch"]) + 1, json.loads(ckpt["history"])
         log.info("resuming from epoch %d", start_epoch)
     samples = read_manifest(data_dir, train_subjects)
-    ds = SegmentationDataset(samples, size=model.config.input_size, augment=USAugment() if cfg.augment else None, seed=cfg.seed,
+    augment = USAugment() if cfg.augment else None
+    if cfg.style_clips:
+        from ..sim.probe import ConvexProbe, ImageGeometry
+        from .augment import FourierStyle
+        from .labels import real_grid_frames
+
+        h, w = model.config.input_size
+        real = real_grid_frames(cfg.style_clips, ImageGeometry.for_probe(ConvexProbe(), w, h), every=10,
+                                exclude_people=tuple(cfg.style_exclude), progress=progress)
+        if not real:
+            raise ValueError(f"style_clips={cfg.style_clips!r}: no clip with a detectable fan")
+        log.info("Fourier style from %d real frames of %d clips", len(real), len({c for c, _ in real}))
+        augment = _StyledAugment(FourierStyle(np.stack([f for _, f in real]), p=cfg.style_p), augment)
+    ds = SegmentationDataset(samples, size=model.config.input_size, augment=augment, seed=cfg.seed,
                              physical=physical)
     t0 = time.perf_counter()
     for epoch in range(start_epoch, cfg.epochs):

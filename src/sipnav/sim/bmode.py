@@ -20,6 +20,7 @@ come from the same geometry.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import cv2
@@ -42,6 +43,14 @@ class BModeSettings:
     noise_db: electronic noise level (dB re. mean soft tissue).
     gel_gap_mm: largest face-to-skin gap that gel still couples.
     pl_mask_half_mm: half thickness of the pleural-line ground-truth band.
+    bandwidth: fractional -6 dB bandwidth of the pulse (its length sets the axial resolution).
+    focus_mm, aperture_mm: transmit focus depth and active aperture (the lateral beam width:
+        narrowest at the focus, wider off it).
+    display_gamma: the scanner's display map (grey = compressed level ** gamma).
+    gain_db: receive gain added to the subject's.
+    near_field_reverb: strength of the reverberation bands just below the face.
+    speckle_reduction: width [samples] of the scanner's smoothing of the compressed image (0 = none).
+    clutter: level of the side-lobe and multipath haze (re. soft tissue) that fills the shadows.
     """
 
     tgc_compensation: float = 0.55
@@ -49,8 +58,24 @@ class BModeSettings:
     noise_db: float = -29.0
     gel_gap_mm: float = 4.0
     pl_mask_half_mm: float = 1.4
+    bandwidth: float = 0.5
+    focus_mm: float = 60.0
+    aperture_mm: float = 20.0
+    display_gamma: float = 1.0
+    gain_db: float = 0.0
+    near_field_reverb: float = 0.25
+    speckle_reduction: float = 0.8
+    clutter: float = 0.18
 
     def __post_init__(self) -> None:
+        for key in ("bandwidth", "focus_mm", "aperture_mm", "display_gamma"):
+            value = getattr(self, key)
+            if not (np.isfinite(value) and value > 0):
+                raise ValueError(f"BModeSettings: {key}={value!r} must be a finite number > 0")
+        for key in ("near_field_reverb", "speckle_reduction", "clutter"):
+            value = getattr(self, key)
+            if not (np.isfinite(value) and value >= 0):
+                raise ValueError(f"BModeSettings: {key}={value!r} must be a finite number >= 0")
         if not 0.0 <= self.tgc_compensation <= 1.0:
             raise ValueError(f"BModeSettings: tgc_compensation={self.tgc_compensation!r} must lie in [0, 1]")
         if not self.gel_gap_mm >= 0:
@@ -72,15 +97,44 @@ class PolarScan:
 
 def relabel_left_to_right(labels: np.ndarray) -> np.ndarray:
     """Map arbitrary positive labels to 1..n ordered by mean column (0 stays 0)."""
-    values, inverse = np.unique(labels, return_inverse=True)
-    inverse = inverse.reshape(labels.shape)
-    cols = np.broadcast_to(np.arange(labels.shape[1]), labels.shape)
+    lab = np.asarray(labels)
+    if lab.size and int(lab.min()) >= 0 and int(lab.max()) < 4096:  # small labels: counting, no sort
+        flat = lab.ravel().astype(np.intp)
+        cols = np.broadcast_to(np.arange(lab.shape[1]), lab.shape).ravel()
+        count = np.bincount(flat)
+        mean_col = np.bincount(flat, weights=cols) / np.maximum(count, 1)
+        fg = np.nonzero(count[1:])[0] + 1
+        lut = np.zeros(len(count), dtype=np.uint8)
+        lut[fg[np.argsort(mean_col[fg], kind="stable")]] = np.arange(1, len(fg) + 1)
+        return lut[flat].reshape(lab.shape)
+    values, inverse = np.unique(lab, return_inverse=True)
+    inverse = inverse.reshape(lab.shape)
+    cols = np.broadcast_to(np.arange(lab.shape[1]), lab.shape)
     mean_col = np.bincount(inverse.ravel(), weights=cols.ravel(), minlength=len(values))
     mean_col /= np.maximum(np.bincount(inverse.ravel(), minlength=len(values)), 1)
     fg = np.nonzero(values > 0)[0]
     lut = np.zeros(len(values), dtype=np.uint8)
     lut[fg[np.argsort(mean_col[fg], kind="stable")]] = np.arange(1, len(fg) + 1)
     return lut[inverse]
+
+
+@functools.lru_cache(maxsize=4)
+def _scatter_table(seed: int) -> np.ndarray:
+    """2^20 complex Gaussian scatterers (8 MiB) for a seed, indexed by a hash of the tissue cell."""
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 0x5CA77]))
+    table = (rng.standard_normal(1 << 20) + 1j * rng.standard_normal(1 << 20)) / np.sqrt(2)
+    table = table.astype(np.complex64)
+    table.setflags(write=False)
+    return table
+
+
+@functools.lru_cache(maxsize=1)
+def _noise_table() -> np.ndarray:
+    """4 M complex Gaussian values (32 MiB); a frame's electronic noise is a random stretch of it."""
+    rng = np.random.default_rng(np.random.SeedSequence([0x401CE]))
+    table = ((rng.standard_normal(1 << 22) + 1j * rng.standard_normal(1 << 22)) / np.sqrt(2)).astype(np.complex64)
+    table.setflags(write=False)
+    return table
 
 
 class BModeSimulator:
@@ -95,6 +149,7 @@ class BModeSimulator:
         probe: ConvexProbe,
         geometry: ImageGeometry,
         settings: BModeSettings | None = None,
+        seed: int = 0,
     ) -> None:
         self.chest = chest
         self.speckle = speckle
@@ -113,6 +168,92 @@ class BModeSimulator:
         att_db = 2 * s.attenuation_db_cm_mhz * probe.frequency_mhz * (r / 10.0)
         residual_db = (1 - self.settings.tgc_compensation) * att_db
         self._depth_gain = (10 ** (-residual_db / 20) / np.sqrt(1 + r / 60.0)).astype(np.float32)[None, :]
+        # Point-spread function on the scan-line grid (c = 1.54 mm/us).
+        st = self.settings
+        lam = 1.54 / probe.frequency_mhz
+        dr = probe.depth_mm / probe.n_samples
+        pulse_fwhm_mm = 1.54 / (2.0 * st.bandwidth * probe.frequency_mhz)
+        self._axial_sigma = pulse_fwhm_mm / 2.355 / dr  # [samples]
+        f_number = st.focus_mm / st.aperture_mm
+        w_focus = 1.02 * lam * f_number  # lateral FWHM at the focus [mm]
+        dof = 7.0 * lam * f_number**2  # depth of field [mm]
+        width = w_focus * np.sqrt(1.0 + ((r - st.focus_mm) / dof) ** 2)
+        spacing = np.radians(probe.sector_deg) / max(probe.n_lines - 1, 1) * (probe.radius_mm + r)
+        sigma_lines = np.clip(width / 2.355 / spacing, 0.3, 12.0)
+        self.lateral_fwhm_mm = width.astype(np.float32)
+        levels = np.geomspace(sigma_lines.min(), sigma_lines.max() * 1.0001, 4) if np.ptp(sigma_lines) > 1e-3 else \
+            np.array([sigma_lines.min()])
+        k = np.clip(np.searchsorted(levels, sigma_lines) - 1, 0, max(len(levels) - 2, 0))
+        if len(levels) == 1:
+            self._lat_w = [np.ones(len(r), np.float32)]
+        else:
+            t = np.clip((sigma_lines - levels[k]) / (levels[k + 1] - levels[k]), 0, 1)
+            self._lat_w = [np.where(k == j, 1 - t, 0) + np.where(k + 1 == j, t, 0) for j in range(len(levels))]
+            self._lat_w = [w.astype(np.float32) for w in self._lat_w]
+        self._lat_levels = [float(v) for v in levels]
+        # Diffuse scatterers are white: a Gaussian of width sigma (unit sum) keeps 1 / sqrt(2 sqrt(pi) sigma) of
+        # their amplitude. Undo that per depth, so speckle brightness does not depend on the beam (a specular,
+        # coherent reflector keeps its amplitude under a unit-sum kernel).
+        ax = self._axial_sigma if self._axial_sigma >= 0.3 else None
+        g = np.sqrt(2 * np.sqrt(np.pi) * sigma_lines) * (np.sqrt(2 * np.sqrt(np.pi) * ax) if ax else 1.0)
+        self._diffuse_gain = g.astype(np.float32)[None, :]
+        self._lat_used = [j for j, w in enumerate(self._lat_w) if w.any()]
+        self._table = _scatter_table(int(seed))
+        self._coherent_phase = np.complex64(1.0)
+
+    # --- beam formation helpers -----------------------------------------------------------
+    def _scatterers(self, u: np.ndarray, v: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """Complex Gaussian scatterers, white, fixed in the tissue (a table indexed by a hash of the cell)."""
+        iu = np.floor(u * (1 / 0.3)).astype(np.int64)
+        iv = np.floor(v * (1 / 0.5)).astype(np.int64)
+        idd = np.floor(d * (1 / 0.2)).astype(np.int64)
+        h = (iu * 0x9E3779B1) ^ (iv * 0x85EBCA77) ^ (idd * 0xC2B2AE3D)
+        h ^= h >> 15
+        h *= 0x2C1B3C6D
+        h ^= h >> 12
+        self._last_index = h
+        return self._table[h & ((1 << 20) - 1)]
+
+    def _comet_tails(self, u_pl: np.ndarray, per_cm: float) -> np.ndarray:
+        """Profile across the lines of comet tails fixed on the lung surface (``per_cm`` of them)."""
+        if per_cm <= 0:
+            return np.zeros(len(u_pl), np.float32)
+        cell = np.floor(u_pl / 2.0).astype(np.int64)
+        h = (cell * 0x9E3779B1) ^ 0x7F4A7C15
+        h ^= h >> 15
+        h *= 0x2C1B3C6D
+        h ^= h >> 12
+        chosen = ((h & 0xFFFF) / 65536.0) < per_cm * 0.2
+        return np.where(chosen, np.exp(-0.5 * ((u_pl - (cell + 0.5) * 2.0) / 0.45) ** 2), 0.0).astype(np.float32)
+
+    def _axial(self, field: np.ndarray) -> np.ndarray:
+        """The pulse: Gaussian along each line (complex, as two channels)."""
+        sig = self._axial_sigma
+        if sig < 0.3:
+            return field
+        two = np.stack([field.real, field.imag], axis=-1).astype(np.float32)
+        k = 2 * int(np.ceil(3 * sig)) + 1
+        two = cv2.GaussianBlur(two, (k, 1), sigmaX=sig, sigmaY=1e-6)
+        return two[..., 0] + 1j * two[..., 1]
+
+    def _lateral(self, field: np.ndarray) -> np.ndarray:
+        """The beam: Gaussian across the lines, as wide as the beam at each depth (blend of a few widths)."""
+        cplx = np.iscomplexobj(field)
+        src = np.stack([field.real, field.imag], axis=-1).astype(np.float32) if cplx else field.astype(np.float32)
+        out = None
+        for j in self._lat_used:
+            sig = self._lat_levels[j]
+            k = 2 * int(np.ceil(3 * sig)) + 1
+            b = cv2.GaussianBlur(src, (1, k), sigmaX=1e-6, sigmaY=sig, borderType=cv2.BORDER_REFLECT)
+            w = self._lat_w[j][None, :, None] if cplx else self._lat_w[j][None, :]
+            out = b * w if out is None else out + b * w
+        return out[..., 0] + 1j * out[..., 1] if cplx else out
+
+    def _noise(self, rng: np.random.Generator, L: int, S: int) -> np.ndarray:
+        """Electronic noise: complex Gaussian, a random stretch of a long table (fresh per frame)."""
+        table = _noise_table()
+        start = int(rng.integers(len(table) - L * S))
+        return table[start:start + L * S].reshape(L, S)
 
     # ------------------------------------------------------------------------------------
     def face_indentation_mm(self, R: np.ndarray, p_mm: np.ndarray, rise_mm: float) -> np.ndarray:
@@ -155,27 +296,42 @@ class BModeSimulator:
         top = sub.rib_centre_depth_mm - half_t * np.sqrt(np.clip(1 - du_rib * du_rib, 0, 1))
         s_in = d - top  # depth below the rib's superficial surface
 
-        # --- reflectivity -----------------------------------------------------------------
+        # --- echogenicity: the mean echo of each tissue, and its specular (coherent) part ---
         d_pl = sub.pleura_depth_mm
-        spk = self.speckle.sample(u, v, d)
-        # Chest wall: speckle modulated by horizontal muscle/fascia striation.
-        streak = self.speckle.sample(u * 0.12, v + 9.0, d * 0.9)
-        wall = sub.soft_tissue_echo * spk * (0.35 + 0.45 * streak * streak)
         T = sub.chest_wall_thickness_mm
-        for depth, gain, width in ((0.6, 2.0, 0.5), (0.33 * T, 1.0, 0.5), (0.68 * T, 1.4, 0.6)):
-            wall = wall * (1.0 + gain * np.exp(-(((d - depth) / width) ** 2)))
-        refl = np.where((d >= 0) & (d < d_pl), wall, 0.0)
+        streak = self.speckle.sample(u * 0.12, v + 9.0, d * 0.9)  # smooth texture, elongated along the skin
+        # slow textures along the skin, one value per line (taken where the line crosses the chest wall)
+        k_wall = np.clip(np.argmax(d >= 0.5 * sub.pleura_depth_mm, axis=1), 0, S - 1)
+        u_w, v_w = u[rows, k_wall][:, None], v[rows, k_wall][:, None]
+        wobble = self.speckle.sample(u_w * 0.05, v_w + 3.0, np.full_like(u_w, 7.0)) - 1.0  # slow undulation, ~0
+        skin = 1.5 + 0.0 * d
+        fat_end = 1.5 + sub.fat_fraction * (T - 1.5)
+        fat = 0.35 * (0.6 + 0.8 * streak)
+        muscle = 0.85 * (0.45 + 0.55 * streak * streak)
+        diffuse = np.where(d < 1.5, skin, np.where(d < fat_end, fat, muscle)) * sub.soft_tissue_echo
+        specular = np.zeros_like(d)
+        # fasciae: thin bright lines at the layer boundaries, slightly irregular
+        patchy = np.clip(self.speckle.sample(u_w * 0.25, v_w + 5.0, np.full_like(u_w, 11.0)), 0.0, 2.5)  # bright/faint stretches
+        for n, (depth, gain) in enumerate(((fat_end, 1.6), (fat_end + 0.45 * (T - fat_end), 0.9), (T - 1.2, 1.3))):
+            bend = (1.2 + 0.4 * n) * wobble
+            specular = specular + gain * patchy * np.exp(-(((d - depth - bend) / 0.45) ** 2))
+        in_wall = (d >= 0) & (d < d_pl)
+        diffuse = np.where(in_wall, diffuse, 0.0)
+        specular = np.where(in_wall, specular, 0.0)
 
-        # Rib: bright superficial surface, dim interior.
-        rib_surface = sub.rib_echo * (0.5 + 0.5 * spk) * np.exp(-np.clip(s_in, 0, None) / 1.2)
-        rib_inside = (1.0 - sub.rib_shadow) * sub.soft_tissue_echo * spk
-        refl = np.where(in_rib, rib_surface + rib_inside, refl)
+        # Rib: only its superficial surface echoes (a bright curve); bone absorbs the rest.
+        rib_surface = 2.5 * sub.rib_echo * np.exp(-np.clip(s_in, 0, None) / 0.5) * (s_in > -0.4)
+        specular = np.where(in_rib, rib_surface, specular)
+        diffuse = np.where(in_rib, (1.0 - sub.rib_shadow) * 0.3 * sub.soft_tissue_echo, diffuse)
 
-        # Pleural line and lung (texture slides with the lung).
+        # Pleural line: thin, bright, slightly irregular (its depth wanders along the lung).
         spk_lung = self.speckle.sample(u - slide, v + 16.0, d)
-        pleura = sub.pleura_echo * (0.4 + 0.6 * spk_lung) * np.exp(-(((d - d_pl) / 1.1) ** 2))
-        below = d > d_pl
-        # Face-to-pleura range per line, for the reverberations (A-lines).
+        k_pl = np.clip(np.argmax(d >= d_pl, axis=1), 0, S - 1)
+        u_p, v_p = u[rows, k_pl][:, None] - slide, v[rows, k_pl][:, None]
+        irregular = sub.pleura_irregularity_mm * (self.speckle.sample(u_p * 0.6, v_p + 21.0, np.full_like(u_p, 3.0)) - 1.0)
+        d_line = d_pl + irregular
+        pleura = sub.pleura_echo * np.exp(-(((d - d_line) / 0.55) ** 2))
+        below = d > d_line + 0.6
         first_pl = np.argmax(d >= d_pl, axis=1)
         reaches = (d >= d_pl).any(axis=1)
         r_pl = np.where(reaches, self._ranges[first_pl], np.inf)[:, None]
@@ -183,33 +339,53 @@ class BModeSimulator:
         b = np.zeros(L, dtype=np.float32)
         for b_u in sub.b_lines_mm:
             b = np.maximum(b, np.exp(-0.5 * ((u_pl - b_u) / 1.6) ** 2))
+        comet = self._comet_tails(u_pl, sub.comet_tails_per_cm)
         b = np.where(reaches, b, 0.0)[:, None]
+        comet = np.where(reaches, comet, 0.0)[:, None]
         r = self._ranges[None, :]
         alines = np.zeros((L, S), dtype=np.float32)
-        for m in (2, 3, 4, 5):
-            alines += (0.6 ** (m - 2)) * np.exp(-(((r - m * r_pl) / (1.2 + 0.4 * m)) ** 2))
-        haze = np.exp(-(d - d_pl) / 45.0)
-        lung = sub.lung_echo * spk_lung * haze * (1 - 0.7 * b)
-        lung = lung + sub.a_line_strength * sub.pleura_echo * spk_lung * alines * (1 - b) * (0.5 + 0.5 * streak)
-        lung = lung + 0.7 * sub.pleura_echo * b * spk_lung * np.exp(-(d - d_pl) / 160.0)
-        refl = np.where(below & ~in_rib, lung, refl) + np.where(in_rib, 0.0, pleura)
+        for m in (2, 3, 4, 5):  # reverberations between the face and the pleura
+            alines += (0.6 ** (m - 2)) * np.exp(-(((r - m * r_pl) / (0.8 + 0.5 * m)) ** 2))
+        depth_below = d - d_pl
+        lung = sub.lung_echo * np.exp(-depth_below / 45.0) * (1 - 0.7 * b) * (0.6 + 0.4 * spk_lung)
+        lung_spec = sub.a_line_strength * sub.pleura_echo * alines * (1 - b)
+        lung_spec = lung_spec + 0.7 * sub.pleura_echo * b * np.exp(-depth_below / 160.0)  # B-lines: to the bottom
+        lung_spec = lung_spec + 0.8 * sub.pleura_echo * comet * np.exp(-depth_below / 6.0)  # comet tails: short
+        not_rib = ~in_rib
+        diffuse = np.where(below & not_rib, lung, diffuse)
+        specular = np.where(below & not_rib, lung_spec, specular) + np.where(not_rib, pleura, 0.0)
+        # near-field reverberation between the face and the skin's first layers
+        near = st.near_field_reverb * np.exp(-r / 6.0) * (0.6 + 0.4 * np.cos(2 * np.pi * r / 2.6))
+        specular = specular + np.where(d >= 0, near, 0.0)
 
-        # --- propagation ------------------------------------------------------------------
-        # rib_shadow is the fraction of the wave the rib stops each way: round trip squares it.
+        # --- propagation: two-way transmission past the ribs, blurred by the beam's width ---
         transmission = (1.0 - sub.rib_shadow) ** 2
-        after_rib = hit & ~in_rib
-        amp = refl * np.where(after_rib, transmission, 1.0)
-        # Side-lobe / multipath clutter that fills shadows with a dim haze.
-        amp = amp + np.where(d > 0, 0.1 * sub.soft_tissue_echo * spk_lung, 0.0)
-        amp = amp * self._depth_gain * coupling[:, None].astype(np.float32)
+        after_rib = hit & ~(in_rib & (s_in < 0.8))
+        # the path through the bone is shorter near a rib's rounded edges: partial shadow there
+        chord = np.sqrt(np.clip(1.0 - du_rib[rows, first] ** 2, 0.0, 1.0))[:, None]
+        trans = np.where(after_rib, transmission ** chord, 1.0).astype(np.float32)
+        trans = self._lateral(trans)  # the beam's width softens the shadow's edges
+
+        # --- beam formation: complex scatterers fixed in the tissue, convolved with the PSF ---
+        z = self._scatterers(u, v, d)
+        field = z * (diffuse.astype(np.float32) * self._diffuse_gain) + specular.astype(np.float32) * self._coherent_phase
+        field = field * trans
+        clutter = self._table[(self._last_index + 524287) & ((1 << 20) - 1)]  # other scatterers, same tissue
+        field = field + np.where(d > 0, st.clutter * sub.soft_tissue_echo, 0.0).astype(np.float32) * clutter * \
+            self._diffuse_gain
+        # (side-lobe / multipath clutter: fills the shadows with a dim haze)
+        rf = self._axial(field)
+        rf = self._lateral(rf)
+        env = np.abs(rf) * self._depth_gain * coupling[:, None].astype(np.float32)
         noise_amp = 10 ** (st.noise_db / 20)
-        noise = noise_rng.rayleigh(noise_amp, size=(L, S)).astype(np.float32)
-        env = amp + noise
-        db = 20 * np.log10(env + 1e-6) + sub.gain_db
+        env = np.abs(env + noise_amp * self._noise(noise_rng, L, S))
+        db = 20 * np.log10(env + 1e-6) + sub.gain_db + st.gain_db
         lo = st.display_top_db - sub.dynamic_range_db
-        intensity = np.clip((db - lo) / sub.dynamic_range_db, 0.0, 1.0) * 255.0
-        # The scanner's speckle-reduction filter: a light smoothing on the line grid.
-        intensity = cv2.GaussianBlur(intensity.astype(np.float32), (3, 3), 0.7)
+        x = np.clip((db - lo) / sub.dynamic_range_db, 0.0, 1.0).astype(np.float32)
+        if st.speckle_reduction > 0:  # the scanner's smoothing of the compressed image
+            sr = st.speckle_reduction
+            x = cv2.GaussianBlur(x, (2 * int(np.ceil(2 * sr)) + 1, 3), sigmaX=sr, sigmaY=0.6)
+        intensity = (x ** st.display_gamma) * 255.0
 
         # --- ground truth -----------------------------------------------------------------
         seen = (coupling > 0.5)[:, None]

@@ -71,6 +71,9 @@ class Subject:
         face-averaged indentation^1.5.
     dynamic_range_db: log-compression dynamic range (lower = more contrast).
     gain_db: overall receive gain.
+    fat_fraction: part of the chest wall above the muscle that is (hypoechoic) fat.
+    pleura_irregularity_mm: how far the pleural line's depth wanders along the lung.
+    comet_tails_per_cm: short vertical reverberation artefacts from the pleura, per cm of it.
     """
 
     name: str
@@ -97,6 +100,9 @@ class Subject:
     tissue_stiffness: float = 1.2
     dynamic_range_db: float = 55.0
     gain_db: float = 0.0
+    fat_fraction: float = 0.35
+    pleura_irregularity_mm: float = 0.35
+    comet_tails_per_cm: float = 0.3
     description: str = ""
 
     def __post_init__(self) -> None:
@@ -126,7 +132,11 @@ class Subject:
             "breathing_amplitude_mm",
             "pleura_slide_mm",
             "attenuation_db_cm_mhz",
+            "pleura_irregularity_mm",
+            "comet_tails_per_cm",
         ]
+        if not 0.0 <= self.fat_fraction < 1.0:
+            raise SubjectError(f"subject {self.name!r}: fat_fraction={self.fat_fraction!r} must lie in [0, 1)")
         for key in non_negative:
             value = getattr(self, key)
             if not math.isfinite(value) or value < 0:

@@ -80,6 +80,8 @@ class WorldConfig:
     layout: A-SEE laser ring geometry.
     lasers, force: sensor noise models.
     T_base_chest: pose of the chest frame in the robot base frame.
+    geometry: the image grid (default: the probe's fan at ``image_width x image_height``). Another
+        probe's frames can be rendered onto a fixed grid, e.g. the network's, at their physical scale.
     """
 
     probe: ConvexProbe = field(default_factory=ConvexProbe)
@@ -90,6 +92,7 @@ class WorldConfig:
     lasers: LaserModel = field(default_factory=LaserModel)
     force: ForceModel = field(default_factory=ForceModel)
     T_base_chest: np.ndarray = field(default_factory=lambda: DEFAULT_T_BASE_CHEST.copy())
+    geometry: ImageGeometry | None = None
 
     def __post_init__(self) -> None:
         T = np.asarray(self.T_base_chest, dtype=float)
@@ -132,9 +135,11 @@ class UltrasoundWorld:
         self.config = config or WorldConfig()
         self.seed = int(seed)
         self.chest = Chest(subject, breathing_phase=breathing_phase)
-        self.geometry = ImageGeometry.for_probe(self.config.probe, self.config.image_width, self.config.image_height)
+        self.geometry = self.config.geometry or ImageGeometry.for_probe(self.config.probe, self.config.image_width,
+                                                                        self.config.image_height)
         self.speckle = speckle_field(self.seed)
-        self.bmode = BModeSimulator(self.chest, self.speckle, self.config.probe, self.geometry, self.config.bmode)
+        self.bmode = BModeSimulator(self.chest, self.speckle, self.config.probe, self.geometry, self.config.bmode,
+                                    seed=self.seed)
         self.noise_seed = self.seed if noise_seed is None else int(noise_seed)
         self._sensor_rng = np.random.default_rng(np.random.SeedSequence([self.noise_seed, 0x1A5E7]))
         self._force_bias = 0.0
