@@ -149,6 +149,29 @@ def cmd_evaluate_real(args: argparse.Namespace) -> int:
     from .lusnet.infer import Segmenter
     from .perception.fan import FanError
 
+    if args.compare:
+        rows = []
+        for item in args.compare:
+            name, _, path = item.partition("=")
+            if not name or not path or not Path(path).is_file():
+                raise CliError(f"--compare {item!r}: expected NAME=WEIGHTS with an existing weights file")
+            try:
+                r = evaluate_real(Segmenter(path, backend="torch", threads=args.threads), Path(args.data), args.split,
+                                  args.prior_split or None, args.geometry)
+            except FanError as exc:
+                raise CliError(str(exc)) from exc
+            rows.append((name, r["net"]))
+        if "prior" in r:
+            rows.append((f"location prior (from {args.prior_split})", r["prior"]))
+        table = ["| model | Dice PL | Dice RS | PL line [mm] | PL missed |", "|---|---|---|---|---|"]
+        table += [f"| {n} | {v['dice_pl']:.3f} | {v['dice_rs']:.3f} | {v['pl_line_mm']:.2f} | {v['pl_missed']} |"
+                  for n, v in rows]
+        text = "\n".join(table) + f"\n\n{r['frames']} frames of {r['clips']} clips, split {args.split!r}\n"
+        print(text)
+        if args.out:
+            Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+            Path(args.out).write_text(text)
+        return 0
     seg = Segmenter(args.weights, backend="torch" if args.weights else "onnx", threads=args.threads)
     try:
         result = evaluate_real(seg, Path(args.data), args.split, args.prior_split or None, args.geometry)
@@ -595,7 +618,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--geometry", choices=("physical", "bbox"), default="physical",
                    help="physical: the fan resampled to the network's mm grid; bbox: its bounding box squashed")
     p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--out", default=None, help="write every frame's scores to this JSON file")
+    p.add_argument("--out", default=None, help="write every frame's scores to this JSON file (--compare: the table)")
+    p.add_argument("--compare", action="append", default=None,
+                   help="NAME=WEIGHTS (repeatable): a markdown table of these models and the prior")
     p.set_defaults(func=cmd_evaluate_real)
 
     p = sub.add_parser("realism", help="statistics of simulated vs real frames and a sim-vs-real classifier")

@@ -29,6 +29,7 @@ HUMANS = "human1,human2,human3,human4,human5"
 #: The labelled real set's split by person (data/lus_real_labels/README.md): test is held out.
 REAL_SPLITS = ("neuruppin_pat1=validation,neuruppin_pat2=validation,neuruppin_pat4=validation,volpicelli_v1=validation,"
                "Cov_recommendations_lightbeam_mov6=validation,neuruppin_pat3=test,volpicelli_v5=test")
+REAL_VALIDATION = "neuruppin_pat1,neuruppin_pat2,neuruppin_pat4,volpicelli_v1,Cov_recommendations_lightbeam_mov6"
 
 
 @dataclass(frozen=True)
@@ -84,6 +85,15 @@ JOBS: tuple[Job, ...] = (
                         ("evaluate-real", "--data", "results/real_labels", "--split", "test", "--geometry", "bbox")),
         {"results/real_eval/test.json": "docs/results/lusnet_real_test.json"},
         stdout_json="docs/results/lusnet_real_test_bbox.json"),
+    Job("lusnet_real_compare", (
+        ("label", "build", "--splits", REAL_SPLITS, "--out", "results/real_labels"),
+        ("train", "--data", "results/real_labels", "--subjects", REAL_VALIDATION, "--init", "src/sipnav/data/lusnet.safetensors",
+         "--physical", "--epochs", "40", "--lr", "1e-4", "--seed", "0", "--threads", "1", "--out", "runs/ft_val"),
+        ("evaluate-real", "--data", "results/real_labels", "--split", "test", "--threads", "1",
+         "--compare", "shipped (simulator + randomisation)=src/sipnav/data/lusnet.safetensors",
+         "--compare", "+ fine-tuning on the validation clips=runs/ft_val/model.safetensors",
+         "--out", "results/real_eval/compare_test.md")),
+        {"results/real_eval/compare_test.md": "docs/results/lusnet_real_compare.md"}, long=True),
     Job("realism", (("dataset", "generate", "--subjects", HUMANS, "--per-subject", "60", "--seed", "7",
                      "--out", "results/realism/sim"),
                     ("dataset", "generate", "--subjects", HUMANS, "--per-subject", "60", "--seed", "7", "--randomise",
