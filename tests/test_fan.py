@@ -182,3 +182,19 @@ def test_line_distance_is_the_offset_of_two_lines_in_mm():
     assert math.isnan(line_distance_mm(a, np.zeros_like(a)))
     with pytest.raises(ValueError, match="mm_per_px"):
         line_distance_mm(a, b, -1.0)
+
+
+def test_evaluate_real_compare_writes_one_table(tmp_path):
+    from sipnav.cli import main
+    from sipnav.lusnet.infer import default_weights_path
+
+    write_real_set(tmp_path / "real")
+    w = str(default_weights_path())
+    out = tmp_path / "t.md"
+    assert main(["evaluate-real", "--data", str(tmp_path / "real"), "--threads", "1", "--compare", f"a={w}",
+                 "--compare", f"b={w}", "--out", str(out)]) == 0
+    lines = out.read_text().splitlines()
+    assert lines[0].startswith("| model |") and lines[2].startswith("| a |") and lines[3].startswith("| b |")
+    assert lines[2].split("|")[2:] == lines[3].split("|")[2:]  # the same weights, the same scores
+    assert "location prior" in lines[4]
+    assert main(["evaluate-real", "--data", str(tmp_path / "real"), "--compare", "a=/nope.safetensors"]) == 2
