@@ -243,6 +243,7 @@ def real_grid_frames(clips_dir: str | Path, geometry, every: int = 10, exclude_p
     from tqdm import tqdm
 
     from ..perception.fan import resample_to_grid
+    from .segment_files import iter_frames
 
     clips = sorted(p for p in Path(clips_dir).iterdir() if p.suffix.lower() in (".mp4", ".mpeg", ".mov", ".avi"))
     if not clips:
@@ -255,14 +256,6 @@ def real_grid_frames(clips_dir: str | Path, geometry, every: int = 10, exclude_p
             fan = clip_fan(clip)
         except LabelError:
             continue  # cropped through the fan's edges: its geometry is unknown
-        cap = cv2.VideoCapture(str(clip))
-        k = 0
-        while True:
-            ok, f = cap.read()
-            if not ok:
-                break
-            if k % every == 0:
-                out.append((clip.name, resample_to_grid(cv2.cvtColor(f, cv2.COLOR_BGR2GRAY), fan, geometry)[0]))
-            k += 1
-        cap.release()
+        for _, grey in iter_frames([clip], every):
+            out.append((clip.name, resample_to_grid(grey, fan, geometry)[0]))
     return out
