@@ -429,3 +429,28 @@ def test_transitions_are_logged_with_reasons(setup, caplog):
 def test_bad_limits_are_clear_errors(kw, match):
     with pytest.raises(ValueError, match=match):
         SupervisorLimits(**kw)
+
+
+def test_a_stream_too_slow_to_confirm_ends_in_an_image_hold(setup):
+    """Frames 150 ms apart (a 7 Hz source) never confirm one another: the watchdog holds instead of the run
+    servoing blind until its end."""
+    f = Feed(setup)
+    f.step(70)
+    assert f.sup.state == State.SERVO
+    f.images = False
+    frame_t = f.t
+    for _ in range(400):
+        if f.t - frame_t >= 0.15:
+            frame_t = f.t
+        f.step(features=Stamped(frame_t, f.feats))
+    assert f.sup.state in (State.HOLD, State.ABORT) and "image watchdog" in " ".join(t.reason for t in f.sup.transitions)
+
+
+def test_future_stamps_are_remembered_once_each(setup):
+    f = Feed(setup)
+    f.step(40)
+    for k in range(300):  # 300 distinct future frames, each seen for 33 steps
+        stamp = f.t + 0.5
+        for _ in range(3):
+            f.step(features=Stamped(stamp, f.feats))
+    assert len(set(f.sup._future_stamps)) == len(f.sup._future_stamps)

@@ -432,11 +432,11 @@ class Supervisor:
         if features is None or not math.isfinite(features.t):
             return None
         if features.t > now + 1e-9:
-            self._future_stamps.append(features.t)
+            if features.t not in self._future_stamps:
+                self._future_stamps.append(features.t)
             return None
         if features.t in self._future_stamps:
             return None
-        self._last_ok_frame_t = max(self._last_ok_frame_t, features.t)
         return features
 
     def _frame_confirmed(self, features: Stamped) -> bool:
@@ -446,7 +446,10 @@ class Supervisor:
         stamps = self._frame_stamps
         if not stamps or features.t > stamps[-1]:
             stamps.append(features.t)
-        return len(stamps) >= 2 and stamps[-1] == features.t and stamps[-1] - stamps[-2] <= self.limits.max_frame_gap_s
+        ok = len(stamps) >= 2 and stamps[-1] == features.t and stamps[-1] - stamps[-2] <= self.limits.max_frame_gap_s
+        if ok:  # only confirmed frames feed the watchdog: a stream too slow to confirm ends in a hold
+            self._last_ok_frame_t = max(self._last_ok_frame_t, features.t)
+        return ok
 
     def _watch_images(self, features: Stamped | None) -> bool:
         """Anatomy present (not lost for ``anatomy_lost_frames`` frames); counts frames without anatomy."""
@@ -577,7 +580,10 @@ class Supervisor:
         self.normal_paused = "" if lasers_ok else laser_reason
         features = self._frame_gate(features, now)
         anatomy = self._watch_images(features)
-        fresh = features is not None and self._image_overdue(features, now) <= 0 and self._frame_confirmed(features)
+        confirmed = features is not None and self._frame_confirmed(features)
+        if not confirmed:
+            features = None  # an unconfirmed frame is no frame, for the laws and for the watchdog
+        fresh = features is not None and self._image_overdue(features, now) <= 0
 
         if self.state in (State.SERVO, State.DONE, State.HOLD) and f < lim.contact_lost_n:
             self._low_since = now if self._low_since is None else self._low_since
