@@ -198,3 +198,15 @@ def test_evaluate_real_compare_writes_one_table(tmp_path):
     assert lines[2].split("|")[2:] == lines[3].split("|")[2:]  # the same weights, the same scores
     assert "location prior" in lines[4]
     assert main(["evaluate-real", "--data", str(tmp_path / "real"), "--compare", "a=/nope.safetensors"]) == 2
+
+
+def test_float_and_16_bit_frames_and_numpy_scalars_are_accepted():
+    frame = synthetic_frame(TRUE)
+    ref = detect_fan(frame)
+    for img in (frame.astype(np.float32) / 255.0, frame.astype(np.uint16) * 257,
+                np.repeat((frame.astype(np.float64) / 255.0)[..., None], 3, axis=2)):
+        fan = detect_fan(img)
+        assert abs(fan.r_outer - ref.r_outer) < 3 and abs(fan.apex_x - ref.apex_x) < 3
+    assert mm_per_px(ref, depth_mm=np.float32(120.0)) == pytest.approx(120.0 / ref.depth_px)
+    with pytest.raises(FanError, match="depth_mm"):
+        mm_per_px(ref, depth_mm=np.float64(-1.0))

@@ -84,3 +84,14 @@ def test_fine_tuning_from_the_shipped_weights_on_scanner_frames(tmp_path):
     diffs = [float((a - b).abs().max()) for a, b in zip(base.parameters(), tuned.parameters())]
     assert 0 < max(diffs) < 1e-4  # one Adam step of 1e-6 from the shipped weights, not re-initialised
     assert main(["train", "--data", str(tmp_path / "real"), "--out", str(out), "--init", str(tmp_path / "nope")]) == 2
+
+
+def test_import_refuses_two_files_with_one_stem_or_one_id(tmp_path):
+    src = layout(tmp_path / "src", n=2)
+    cv2.imwrite(str(src / "images" / "patient0_frame000.png"), np.zeros((800, 1000), np.uint8))  # beside the .jpg
+    with pytest.raises(DatasetError, match="one stem"):
+        import_dataset(src / "images", tmp_path / "out", src / "pl", src / "rs", pl_suffix="-pleural_line")
+    (src / "images" / "patient0_frame000.png").unlink()
+    cv2.imwrite(str(src / "images" / "patient0 frame000.png"), np.zeros((800, 1000), np.uint8))  # same id once sanitised
+    with pytest.raises(DatasetError, match="one id"):
+        import_dataset(src / "images", tmp_path / "out", src / "pl", src / "rs", pl_suffix="-pleural_line")

@@ -26,6 +26,7 @@ import numpy as np
 
 from ..lusnet.data import load_sample, read_manifest
 from ..lusnet.labels import clip_fan, frame_count, real_grid_frames, subject_of_clip
+from ..lusnet.segment_files import VIDEO_SUFFIXES
 from ..perception.fan import resample_to_grid
 from ..sim.probe import ConvexProbe, ImageGeometry
 
@@ -55,7 +56,7 @@ def _hwhm_mm(patch: np.ndarray, axis: int, step_mm: float) -> float:
     ac = np.fft.irfft(f * np.conj(f), axis=axis).mean(axis=1 - axis)
     ac = ac[: x.shape[axis]] / max(ac[0], 1e-12)
     below = np.nonzero(ac < 0.5)[0]
-    if not below.size:
+    if not below.size or below[0] == 0:  # no fall to half, or a flat patch (no speckle at all)
         return float("nan")
     k = below[0]
     frac = (ac[k - 1] - 0.5) / (ac[k - 1] - ac[k])  # linear between the samples around the half maximum
@@ -151,7 +152,8 @@ def summarise(rows: list[dict]) -> dict[str, tuple[float, float]]:
     return out
 
 
-def dataset_frames(root: str | Path, limit: int | None = None) -> list[tuple[str, np.ndarray, np.ndarray]]:
+def dataset_frames(root: str | Path, limit: int | None = None,
+                   clips_dir: str | Path = "../shared/data/lus-real-cc-by/clips") -> list[tuple[str, np.ndarray, np.ndarray]]:
     """``(subject, image, masks)`` of a data set on the grid (a simulated set, or a labelled real set
     resampled through each frame's clip fan)."""
     out = []
@@ -162,7 +164,7 @@ def dataset_frames(root: str | Path, limit: int | None = None) -> list[tuple[str
             clip = s.meta.get("clip")
             if not clip:
                 raise ValueError(f"{s.id}: image {img.shape} is not on the grid and names no clip to find its fan")
-            fan = clip_fan(Path(s.meta.get("clips_dir", "../shared/data/lus-real-cc-by/clips")) / clip)
+            fan = clip_fan(Path(clips_dir) / clip)
             img = resample_to_grid(img, fan, GRID)[0]
             masks = np.stack([resample_to_grid(m * 255, fan, GRID)[0] > 127 for m in masks])
         out.append((s.subject, img, masks.astype(bool)))
@@ -227,7 +229,7 @@ def train_classifier(real: list[tuple[str, np.ndarray]], sim: list[tuple[str, np
 
 
 def clip_count(clips_dir: str | Path) -> int:
-    return sum(frame_count(p) for p in Path(clips_dir).iterdir() if p.suffix.lower() in (".mp4", ".mpeg", ".mov"))
+    return sum(frame_count(p) for p in Path(clips_dir).iterdir() if p.suffix.lower() in VIDEO_SUFFIXES)
 
 
 def run_realism(sim_sets: dict[str, str | Path], clips_dir: str | Path, out: str | Path,
@@ -246,7 +248,7 @@ def run_realism(sim_sets: dict[str, str | Path], clips_dir: str | Path, out: str
     result = {"real": {"frames": len(real), "clips": len({c for c, _ in real}),
                        "stats": summarise([frame_statistics(img, fan) for _, img in real])}, "sim": {}}
     if real_labels is not None:
-        lab = dataset_frames(real_labels)
+        lab = dataset_frames(real_labels, clips_dir=Path(clips_dir))
         result["real"]["labelled"] = summarise([labelled_statistics(img, m[0], m[1]) for _, img, m in lab])
     hist = {"real": np.mean([np.bincount(img[fan & (img > 0)], minlength=256) / max((fan & (img > 0)).sum(), 1)
                              for _, img in real], axis=0)}

@@ -5,9 +5,10 @@ The data set is the project's layout with ``mm_per_px`` and ``split`` columns (w
 (:meth:`~sipnav.lusnet.infer.Segmenter.predict_physical`) or, for comparison, with its
 fan's bounding box squashed to the input size (``geometry="bbox"``, the old way).
 
-Beside the network, a **location prior** that never looks at the image: the mean label of
-the ``prior_split`` frames on the network's grid, thresholded at 0.5, mapped into each
-frame's fan. A network below it has learnt nothing about real images.
+Beside the network, a **location prior** that never looks at the image: the places most
+often labelled in the ``prior_split`` frames on the network's grid, as many pixels as their
+mean labelled area, mapped into each frame's fan. A network below it has learnt nothing about
+real images. Frames whose manifest names their clip use the clip's fan (as their labels did).
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..perception.fan import detect_fan, resample_to_grid
+from ..perception.fan import FanError, detect_fan, resample_to_grid
 from .data import DatasetError, load_sample, read_manifest
 from .metrics import dice, line_distance_mm
 
@@ -36,13 +37,26 @@ def _split(samples, split: str | None, root) -> list:
     return out
 
 
-def location_prior(samples, geometry) -> np.ndarray:
+def _fan_of(sample, img, clips_dir):
+    """The fan a labelled frame's masks were drawn in: its clip's (``clip_fan``) when known, else its own."""
+    clip = sample.meta.get("clip")
+    if clip and clips_dir is not None and (Path(clips_dir) / clip).is_file():
+        from .labels import clip_fan
+
+        return clip_fan(Path(clips_dir) / clip)
+    try:
+        return detect_fan(img)
+    except FanError as exc:
+        raise DatasetError(f"{sample.id}: {exc}") from exc
+
+
+def location_prior(samples, geometry, clips_dir=None) -> np.ndarray:
     """``(2, h, w)`` bool: the most frequent places of PL and RS on the network's grid in these frames,
     as large as their mean labelled area (a thin PL is rarely at one place in half the frames)."""
     acc = np.zeros((2, geometry.height, geometry.width))
     for s in samples:
         img, masks = load_sample(s)
-        fan = detect_fan(img)
+        fan = _fan_of(s, img, clips_dir)
         for c in range(2):
             grid, _ = resample_to_grid(masks[c] * 255, fan, geometry)
             acc[c] += grid > 127
@@ -71,7 +85,7 @@ def _summary(rows: list[dict], key: str) -> dict:
 
 
 def evaluate_real(segmenter, data: str | Path, split: str | None = "test", prior_split: str | None = "validation",
-                  geometry: str = "physical") -> dict:
+                  geometry: str = "physical", clips_dir: str | Path | None = "../shared/data/lus-real-cc-by/clips") -> dict:
     """Scores of ``segmenter`` (a :class:`~sipnav.lusnet.infer.Segmenter`) and of the location prior on
     the ``split`` frames of a labelled real data set: per frame and mean (Dice per class at the frames'
     resolution; the PL line distance in mm over frames where both lines exist, and how many frames with
@@ -82,7 +96,7 @@ def evaluate_real(segmenter, data: str | Path, split: str | None = "test", prior
     samples = read_manifest(root)
     test = _split(samples, split, root)
     grid = segmenter.network_geometry()
-    prior = location_prior(_split(samples, prior_split, root), grid) if prior_split else None
+    prior = location_prior(_split(samples, prior_split, root), grid, clips_dir) if prior_split else None
     rows = []
     for s in test:
         img, masks = load_sample(s)
@@ -96,7 +110,7 @@ def evaluate_real(segmenter, data: str | Path, split: str | None = "test", prior
         row = {"id": s.id, "subject": s.subject, "label_pl": bool(masks[0].any()), "label_rs": bool(masks[1].any()),
                "net": _scores(seg.pl, seg.rs, masks, s_mm)}
         if prior is not None:
-            fan = detect_fan(img)
+            fan = _fan_of(s, img, clips_dir)
             _, mapping = resample_to_grid(img, fan, grid)
             row["prior"] = _scores(mapping.to_source(prior[0]), mapping.to_source(prior[1]), masks, s_mm)
         rows.append(row)

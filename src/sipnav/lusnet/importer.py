@@ -43,7 +43,12 @@ def _read(path: Path, what: str) -> np.ndarray:
 def _files(folder: Path, what: str) -> dict[str, Path]:
     if not folder.is_dir():
         raise DatasetError(f"{what}: {str(folder)!r} is not a folder")
-    out = {p.stem: p for p in sorted(folder.iterdir()) if p.suffix.lower() in IMAGE_SUFFIXES}
+    out: dict[str, Path] = {}
+    for p in sorted(folder.iterdir()):
+        if p.suffix.lower() in IMAGE_SUFFIXES:
+            if p.stem in out:
+                raise DatasetError(f"{what}: {out[p.stem].name!r} and {p.name!r} have one stem: which is meant?")
+            out[p.stem] = p
     return out
 
 
@@ -95,7 +100,7 @@ def import_dataset(
         masks[name] = matched
     (out / "images").mkdir(parents=True, exist_ok=True)
     (out / "masks").mkdir(parents=True, exist_ok=True)
-    rows = []
+    rows, ids = [], {}
     for stem, path in imgs.items():
         img = _read(path, "image")
         subject = default_subject
@@ -104,7 +109,11 @@ def import_dataset(
             if m is None:
                 raise DatasetError(f"image {path.name!r}: subject_pattern {subject_pattern!r} does not match its stem")
             subject = m.group(1) if m.groups() else m.group(0)
-        row = {"id": re.sub(r"[^A-Za-z0-9_.-]", "_", stem), "subject": subject, "image": f"images/{stem}.png"}
+        sid = re.sub(r"[^A-Za-z0-9_.-]", "_", stem)
+        if sid in ids:
+            raise DatasetError(f"images {ids[sid]!r} and {path.name!r} map to one id {sid!r}: rename one")
+        ids[sid] = path.name
+        row = {"id": sid, "subject": subject, "image": f"images/{sid}.png"}
         cv2.imwrite(str(out / row["image"]), img)
         for name in ("pl", "rs"):
             mask = np.zeros_like(img)

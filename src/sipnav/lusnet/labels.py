@@ -135,6 +135,8 @@ def clip_fan(clip: str | Path, samples: int = 24):
     A clip's geometry does not change; over many frames the fan is filled (no dark shadow or near field
     happens to hide its border), so every frame of the clip gets the same, steadier scale."""
     clip = Path(clip)
+    if not clip.is_file():
+        raise LabelError(f"clip {str(clip)!r} does not exist")
     n = frame_count(clip)
     if n == 0:
         raise LabelError(f"clip {str(clip)!r}: no decodable frames")
@@ -243,9 +245,9 @@ def real_grid_frames(clips_dir: str | Path, geometry, every: int = 10, exclude_p
     from tqdm import tqdm
 
     from ..perception.fan import resample_to_grid
-    from .segment_files import iter_frames
+    from .segment_files import VIDEO_SUFFIXES, iter_frames
 
-    clips = sorted(p for p in Path(clips_dir).iterdir() if p.suffix.lower() in (".mp4", ".mpeg", ".mov", ".avi"))
+    clips = sorted(p for p in Path(clips_dir).iterdir() if p.suffix.lower() in VIDEO_SUFFIXES)
     if not clips:
         raise FileNotFoundError(f"clips folder {str(clips_dir)!r} holds no video clips")
     out = []

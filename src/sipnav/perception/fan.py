@@ -15,6 +15,7 @@ Image work is OpenCV (morphology, contours, robust line fits, ``remap``).
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass
 
 import cv2
@@ -111,15 +112,17 @@ def fan_region(image: np.ndarray, threshold: int | None = None, hull: bool = Tru
 
 def _grey(image: np.ndarray, name: str) -> np.ndarray:
     img = np.asarray(image)
-    if img.ndim == 3 and img.shape[2] in (3, 4):
-        img = cv2.cvtColor(img[..., :3], cv2.COLOR_BGR2GRAY)
-    if img.ndim != 2 or min(img.shape) < 16:
+    if img.ndim not in (2, 3) or (img.ndim == 3 and img.shape[2] not in (3, 4)) or min(img.shape[:2]) < 16:
         raise FanError(f"{name}: expected a grey (H, W) or colour (H, W, 3) image of at least 16 x 16, "
                        f"got shape {np.shape(image)}")
     if img.dtype != np.uint8:
-        if not np.isfinite(img).all():
-            raise FanError(f"{name}: contains NaN or infinite values")
-        img = np.clip(img, 0, 255).astype(np.uint8)
+        if not np.issubdtype(img.dtype, np.number) or not np.isfinite(img).all():
+            raise FanError(f"{name}: contains NaN or infinite values, or is not numeric ({img.dtype})")
+        img = img.astype(np.float32)
+        top = float(img.max())
+        img = (img * (255.0 if top <= 1.0 else 255.0 / top)).clip(0, 255).astype(np.uint8)  # [0, 1] or any range
+    if img.ndim == 3:
+        img = cv2.cvtColor(np.ascontiguousarray(img[..., :3]), cv2.COLOR_BGR2GRAY)
     return img
 
 
@@ -238,7 +241,7 @@ def mm_per_px(fan: Fan, depth_mm: float | None = None, face_radius_mm: float | N
     """Scale of a frame [mm per pixel]: from the imaging depth if known, else from the probe's face
     radius (default :data:`DEFAULT_FACE_RADIUS_MM`) and the fan's inner radius."""
     for name, v in (("depth_mm", depth_mm), ("face_radius_mm", face_radius_mm)):
-        if v is not None and not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
+        if v is not None and not (isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
             raise FanError(f"{name}={v!r}: expected a length in mm (> 0)")
     if depth_mm is not None:
         return float(depth_mm) / fan.depth_px
