@@ -24,15 +24,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..lusnet.data import load_sample, read_manifest
-from ..lusnet.labels import clip_fan, frame_count, real_grid_frames, subject_of_clip
-from ..lusnet.segment_files import VIDEO_SUFFIXES
+from ..lusnet.data import load_sample, network_grid, read_manifest
+from ..lusnet.labels import clip_fan, real_grid_frames, subject_of_clip
 from ..perception.fan import resample_to_grid
-from ..sim.probe import ConvexProbe, ImageGeometry
+from ..sim.probe import ConvexProbe
 
 __all__ = ["GRID", "real_frames", "frame_statistics", "labelled_statistics", "train_classifier", "summarise"]
 
-GRID = ImageGeometry.for_probe(ConvexProbe(), 256, 256)
+GRID = network_grid()
 #: The window (rows, columns as fractions of the grid) the classifier sees: inside the fans of the real clips
 #: and of the simulator, below the near field, so that the fan's outline and a crop's edge say nothing.
 CONTENT = (0.12, 0.75, 0.36, 0.64)
@@ -226,10 +225,6 @@ def train_classifier(real: list[tuple[str, np.ndarray]], sim: list[tuple[str, np
     return {"accuracy": 0.5 * (acc_real + acc_sim), "accuracy_real": acc_real, "accuracy_sim": acc_sim,
             "train_frames": int(len(tr)), "test_frames": int(len(te)),
             "test_real": int((truth == 0).sum()), "test_sim": int((truth == 1).sum())}
-
-
-def clip_count(clips_dir: str | Path) -> int:
-    return sum(frame_count(p) for p in Path(clips_dir).iterdir() if p.suffix.lower() in VIDEO_SUFFIXES)
 
 
 def run_realism(sim_sets: dict[str, str | Path], clips_dir: str | Path, out: str | Path,

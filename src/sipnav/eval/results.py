@@ -29,7 +29,7 @@ HUMANS = "human1,human2,human3,human4,human5"
 #: The labelled real set's split by person (data/lus_real_labels/README.md): test is held out.
 REAL_SPLITS = ("neuruppin_pat1=validation,neuruppin_pat2=validation,neuruppin_pat4=validation,volpicelli_v1=validation,"
                "Cov_recommendations_lightbeam_mov6=validation,neuruppin_pat3=test,volpicelli_v5=test")
-REAL_VALIDATION = "neuruppin_pat1,neuruppin_pat2,neuruppin_pat4,volpicelli_v1,Cov_recommendations_lightbeam_mov6"
+REAL_VALIDATION = ",".join(s for s, split in (item.split("=") for item in REAL_SPLITS.split(",")) if split == "validation")
 
 
 @dataclass(frozen=True)

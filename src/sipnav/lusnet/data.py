@@ -21,7 +21,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-__all__ = ["DatasetError", "Sample", "read_manifest", "load_sample", "SegmentationDataset", "REQUIRED_COLUMNS"]
+from ..sim.probe import ConvexProbe, ImageGeometry
+
+__all__ = ["network_grid", "DatasetError", "Sample", "read_manifest", "load_sample", "SegmentationDataset", "REQUIRED_COLUMNS"]
 
 REQUIRED_COLUMNS = ("id", "subject", "image", "pl", "rs")
 
@@ -143,11 +145,17 @@ class SegmentationDataset:
         return x, y
 
 
+def network_grid(size: tuple[int, int] = (256, 256)) -> ImageGeometry:
+    """The probe-frame grid LUS-Net works on: the simulator's default probe's fan at ``size`` ``(h, w)``.
+    Real frames are resampled onto it (:func:`sipnav.perception.fan.resample_to_grid`) and randomised
+    simulated frames rendered onto it."""
+    return ImageGeometry.for_probe(ConvexProbe(), size[1], size[0])
+
+
 def _to_network_grid(img: np.ndarray, masks: np.ndarray, size: tuple[int, int], sample: Sample):
     from ..perception.fan import FanError, detect_fan, resample_to_grid
-    from ..sim.probe import ConvexProbe, ImageGeometry
 
-    geometry = ImageGeometry.for_probe(ConvexProbe(), size[1], size[0])
+    geometry = network_grid(size)
     try:
         fan = detect_fan(img)
     except FanError as exc:

@@ -12,9 +12,10 @@ import numpy as np
 
 from ..sim import UltrasoundWorld
 from ..sim.bmode import BModeSettings
-from ..sim.probe import ConvexProbe, ImageGeometry
+from ..sim.probe import ConvexProbe
 from ..sim.subject import Subject
 from ..sim.world import WorldConfig
+from .data import network_grid
 
 __all__ = ["PoseSampling", "ScannerSampling", "generate_dataset"]
 
@@ -102,8 +103,7 @@ class ScannerSampling:
         sub = replace(subject, fat_fraction=u(self.fat_fraction), pleura_irregularity_mm=u(self.pleura_irregularity_mm),
                       comet_tails_per_cm=u(self.comet_tails_per_cm), dynamic_range_db=u(self.dynamic_range_db),
                       b_lines_mm=b_lines)
-        grid = ImageGeometry.for_probe(ConvexProbe(), 256, 256)  # the network's grid
-        return sub, WorldConfig(probe=probe, bmode=bmode, geometry=grid)
+        return sub, WorldConfig(probe=probe, bmode=bmode, geometry=network_grid())
 
     def export(self, image: np.ndarray, masks: tuple[np.ndarray, np.ndarray], rng: np.random.Generator):
         """What scanners and exports do to a frame: a crop through the fan (the cut part is black and has

@@ -167,11 +167,10 @@ class Segmenter:
         return Segmentation(pl=prob[0] > self.threshold, rs=prob[1] > self.threshold, prob=prob)
 
     def network_geometry(self):
-        """The probe-frame grid the network was trained on (the simulator's probe at the working size)."""
-        from ..sim.probe import ConvexProbe, ImageGeometry
+        """The probe-frame grid the network was trained on (:func:`~sipnav.lusnet.data.network_grid`)."""
+        from .data import network_grid
 
-        h, w = self.size
-        return ImageGeometry.for_probe(ConvexProbe(), w, h)
+        return network_grid(tuple(self.size))
 
     def predict_physical(self, image: np.ndarray, fan=None, depth_mm: float | None = None,
                          face_radius_mm: float | None = None) -> Segmentation:

@@ -133,12 +133,11 @@ def train(
     samples = read_manifest(data_dir, train_subjects)
     augment = USAugment() if cfg.augment else None
     if cfg.style_clips:
-        from ..sim.probe import ConvexProbe, ImageGeometry
         from .augment import FourierStyle
+        from .data import network_grid
         from .labels import real_grid_frames
 
-        h, w = model.config.input_size
-        real = real_grid_frames(cfg.style_clips, ImageGeometry.for_probe(ConvexProbe(), w, h), every=10,
+        real = real_grid_frames(cfg.style_clips, network_grid(tuple(model.config.input_size)), every=10,
                                 exclude_people=tuple(cfg.style_exclude), progress=progress)
         if not real:
             raise ValueError(f"style_clips={cfg.style_clips!r}: no clip with a detectable fan")

@@ -89,6 +89,12 @@ def fan_region(image: np.ndarray, threshold: int | None = None, hull: bool = Tru
     ``threshold``: grey level that separates the fan from the black margin (default: a
     tenth of the fan's median, at least 4)."""
     img = _grey(image, "image")
+    region = _bright_region(img, threshold)
+    return _hull(region) if hull else region
+
+
+def _bright_region(img: np.ndarray, threshold: int | None) -> np.ndarray:
+    """The largest bright connected region (blurred, thresholded, closed) of a grey uint8 frame."""
     blur = cv2.GaussianBlur(img, (0, 0), 2.0)
     if threshold is None:
         nz = blur[blur > 2]
@@ -100,11 +106,16 @@ def fan_region(image: np.ndarray, threshold: int | None = None, hull: bool = Tru
     if n < 2:
         return np.zeros(img.shape, bool)
     big = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
-    region = (labels == big).astype(np.uint8)
-    if not hull:
-        return region.astype(bool)
+    return labels == big
+
+
+def _hull(region: np.ndarray) -> np.ndarray:
+    """The convex hull of a region, filled (a fan is convex: it fills dark shadows at the fan's edges)."""
+    if not region.any():
+        return region
+    region = region.astype(np.uint8)
     contours, _ = cv2.findContours(region, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    hull = cv2.convexHull(max(contours, key=cv2.contourArea))  # a fan is convex: fills dark shadows at its edges
+    hull = cv2.convexHull(max(contours, key=cv2.contourArea))
     out = np.zeros_like(region)
     cv2.fillPoly(out, [hull], 1)
     return out.astype(bool)
@@ -150,7 +161,8 @@ def detect_fan(image: np.ndarray, min_area_frac: float = 0.1, min_sector_deg: fl
     """
     img = _grey(image, "image")
     h, w = img.shape
-    region = fan_region(img)
+    bright = _bright_region(img, None)
+    region = _hull(bright)
     area = region.mean()
     if area < min_area_frac:
         raise FanError(f"image: no fan found (bright region {area:.0%} of the frame, expected >= {min_area_frac:.0%})")
@@ -181,7 +193,6 @@ def detect_fan(image: np.ndarray, min_area_frac: float = 0.1, min_sector_deg: fl
     # but can start deep where the near field is dark. Take the bright top where it lies no deeper than
     # the arc's sag below the hull's top, else the hull's top (a frame cropped flat through the near field).
     hull_first = np.argmax(region, axis=0).astype(float)
-    bright = fan_region(img, hull=False)
     bright_first = np.where(bright.any(axis=0), np.argmax(bright, axis=0), h).astype(float)
     r_hull = np.hypot(cols - apex_x, hull_first - apex_y)
     sag = r_hull * (1.0 / max(math.cos(max(-theta_l, theta_r)), 0.2) - 1.0) + 3.0

@@ -118,6 +118,14 @@ def relabel_left_to_right(labels: np.ndarray) -> np.ndarray:
     return lut[inverse]
 
 
+def _mix(h: np.ndarray) -> np.ndarray:
+    """Integer hash finaliser (xor-shift-multiply) of int64 cell keys, in place (``h`` is a fresh array)."""
+    h ^= h >> 15
+    h *= 0x2C1B3C6D
+    h ^= h >> 12
+    return h
+
+
 @functools.lru_cache(maxsize=4)
 def _scatter_table(seed: int) -> np.ndarray:
     """2^20 complex Gaussian scatterers (8 MiB) for a seed, indexed by a hash of the tissue cell."""
@@ -199,30 +207,26 @@ class BModeSimulator:
         self._diffuse_gain = g.astype(np.float32)[None, :]
         self._lat_used = [j for j, w in enumerate(self._lat_w) if w.any()]
         self._table = _scatter_table(int(seed))
-        self._coherent_phase = np.complex64(1.0)
 
     # --- beam formation helpers -----------------------------------------------------------
-    def _scatterers(self, u: np.ndarray, v: np.ndarray, d: np.ndarray) -> np.ndarray:
-        """Complex Gaussian scatterers, white, fixed in the tissue (a table indexed by a hash of the cell)."""
+    @staticmethod
+    def _cell_hash(u: np.ndarray, v: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """Hash of the tissue cell (0.3 x 0.5 x 0.2 mm) of each point: scatterers are fixed in the tissue."""
         iu = np.floor(u * (1 / 0.3)).astype(np.int64)
         iv = np.floor(v * (1 / 0.5)).astype(np.int64)
         idd = np.floor(d * (1 / 0.2)).astype(np.int64)
-        h = (iu * 0x9E3779B1) ^ (iv * 0x85EBCA77) ^ (idd * 0xC2B2AE3D)
-        h ^= h >> 15
-        h *= 0x2C1B3C6D
-        h ^= h >> 12
-        self._last_index = h
-        return self._table[h & ((1 << 20) - 1)]
+        return _mix((iu * 0x9E3779B1) ^ (iv * 0x85EBCA77) ^ (idd * 0xC2B2AE3D))
+
+    def _scatterers(self, h: np.ndarray, offset: int = 0) -> np.ndarray:
+        """Complex Gaussian scatterers, white: the table at the cells' hashes (``offset``: another set, same cells)."""
+        return self._table[(h + offset) & ((1 << 20) - 1)]
 
     def _comet_tails(self, u_pl: np.ndarray, per_cm: float) -> np.ndarray:
         """Profile across the lines of comet tails fixed on the lung surface (``per_cm`` of them)."""
         if per_cm <= 0:
             return np.zeros(len(u_pl), np.float32)
         cell = np.floor(u_pl / 2.0).astype(np.int64)
-        h = (cell * 0x9E3779B1) ^ 0x7F4A7C15
-        h ^= h >> 15
-        h *= 0x2C1B3C6D
-        h ^= h >> 12
+        h = _mix((cell * 0x9E3779B1) ^ 0x7F4A7C15)
         chosen = ((h & 0xFFFF) / 65536.0) < per_cm * 0.2
         return np.where(chosen, np.exp(-0.5 * ((u_pl - (cell + 0.5) * 2.0) / 0.45) ** 2), 0.0).astype(np.float32)
 
@@ -367,10 +371,11 @@ class BModeSimulator:
         trans = self._lateral(trans)  # the beam's width softens the shadow's edges
 
         # --- beam formation: complex scatterers fixed in the tissue, convolved with the PSF ---
-        z = self._scatterers(u, v, d)
-        field = z * (diffuse.astype(np.float32) * self._diffuse_gain) + specular.astype(np.float32) * self._coherent_phase
+        cells = self._cell_hash(u, v, d)
+        z = self._scatterers(cells)
+        field = z * (diffuse.astype(np.float32) * self._diffuse_gain) + specular.astype(np.float32)  # specular: coherent
         field = field * trans
-        clutter = self._table[(self._last_index + 524287) & ((1 << 20) - 1)]  # other scatterers, same tissue
+        clutter = self._scatterers(cells, 524287)  # other scatterers, same tissue
         field = field + np.where(d > 0, st.clutter * sub.soft_tissue_echo, 0.0).astype(np.float32) * clutter * \
             self._diffuse_gain
         # (side-lobe / multipath clutter: fills the shadows with a dim haze)
