@@ -214,7 +214,7 @@ def cmd_loso(args: argparse.Namespace) -> int:
     if len(subjects) < 2:
         raise CliError(f"--subjects needs at least two subjects for leave-one-out, got {subjects}")
     _, table = leave_one_subject_out(Path(args.data), subjects, Path(args.out),
-                                     _config(TrainConfig, epochs=args.epochs, seed=args.seed))
+                                     _config(TrainConfig, epochs=args.epochs, seed=args.seed, threads=args.threads))
     print(table)
     return 0
 
@@ -637,6 +637,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--subjects", default="train1,train2,train3,train4")
     p.add_argument("--epochs", type=int, default=16)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=2, help="torch CPU threads (1 on a busy machine)")
     p.add_argument("--out", default="runs/loso")
     p.set_defaults(func=cmd_loso)
 

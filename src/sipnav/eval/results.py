@@ -104,8 +104,10 @@ JOBS: tuple[Job, ...] = (
         {"results/realism/out/realism.md": "docs/results/realism.md",
          "results/realism/out/realism.json": "docs/results/realism.json",
          "results/realism/out/realism.png": "docs/figures/realism.png"}),
-    Job("table1_loso", (("dataset", "generate", "--per-subject", "250", "--seed", "0", "--out", "results/dataset"),
-                        ("loso", "--data", "results/dataset", "--epochs", "16", "--seed", "0", "--out", "runs/loso")),
+    Job("table1_loso", (("dataset", "generate", "--randomise", "--per-subject", "250", "--seed", "0",
+                         "--out", "results/dataset_loso"),
+                        ("loso", "--data", "results/dataset_loso", "--epochs", "16", "--seed", "0", "--threads", "1",
+                         "--out", "runs/loso")),
         {"runs/loso/table1.md": "docs/results/table1_loso.md"}, long=True),
 )
 
