@@ -172,6 +172,32 @@ class Segmenter:
 
         return network_grid(tuple(self.size))
 
+    def predict_on_geometry(self, image: np.ndarray, geometry) -> Segmentation:
+        """Segment a frame whose pixel <-> probe-frame mm mapping is known (``geometry``, an
+        :class:`~sipnav.sim.probe.ImageGeometry`: a calibrated or streamed scanner frame): it is resampled onto
+        the network's grid in mm (anti-aliased when it is finer), segmented, and the probabilities mapped back
+        to the frame's pixels. Parts of the grid outside the frame are black."""
+        image = self._check(image)
+        net = self.network_geometry()
+        if (geometry.height, geometry.width) != image.shape:
+            raise ValueError(f"geometry is {geometry.height}x{geometry.width} px but the image is "
+                             f"{image.shape[0]}x{image.shape[1]}")
+        # network pixel (c, r) -> frame pixel: col = (x - x_min) / dx - 0.5 with x = net.x_min + (c + 0.5) net.dx
+        ax, az = net.dx_mm / geometry.dx_mm, net.dz_mm / geometry.dz_mm
+        bx = (net.x_min_mm - geometry.x_min_mm) / geometry.dx_mm + 0.5 * ax - 0.5
+        bz = (net.z_min_mm - geometry.z_min_mm) / geometry.dz_mm + 0.5 * az - 0.5
+        to_frame = np.array([[ax, 0.0, bx], [0.0, az, bz]])
+        shrink = max(ax, az)
+        src = cv2.GaussianBlur(image, (0, 0), 0.45 * shrink) if shrink > 1.2 else image
+        grid = cv2.warpAffine(src, to_frame, (net.width, net.height), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                              borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        logit = self.logits(grid.astype(np.float32)[None, None] / 255.0)[0]
+        prob_grid = (1.0 / (1.0 + np.exp(-logit))).astype(np.float32)
+        H, W = image.shape
+        prob = np.stack([cv2.warpAffine(prob_grid[c], to_frame, (W, H), flags=cv2.INTER_LINEAR,
+                                        borderMode=cv2.BORDER_CONSTANT, borderValue=0.0) for c in range(len(CLASSES))])
+        return Segmentation(pl=prob[0] > self.threshold, rs=prob[1] > self.threshold, prob=prob)
+
     def predict_physical(self, image: np.ndarray, fan=None, depth_mm: float | None = None,
                          face_radius_mm: float | None = None) -> Segmentation:
         """Segment a scanner frame at the network's physical scale: find the fan (or take ``fan``),

@@ -59,12 +59,20 @@ class LUSNetPerception:
             none = np.zeros((0, 2))
             note = f"blank image: near field {level:.0f} < {self.coupling_threshold:.0f} grey levels (no acoustic coupling)"
             return PerceptionResult({"pl": none, "rs": none}, empty, empty, note)
-        seg = self.segmenter.predict(frame.image, crop_fan=False)
+        seg = self._segment(frame)
         cents = {
             "pl": centroids_mm(instances_from_mask(seg.pl, self.min_area_px), frame.geometry),
             "rs": centroids_mm(instances_from_mask(seg.rs, self.min_area_px), frame.geometry),
         }
         return PerceptionResult(cents, seg.pl, seg.rs)
+
+    def _segment(self, frame: Frame):
+        """Frames on the network's own grid (the simulator's) go straight in; a scanner's frame with another
+        geometry is resampled onto it in mm first (:meth:`~sipnav.lusnet.Segmenter.predict_on_geometry`)."""
+        net = getattr(self.segmenter, "network_geometry", None)
+        if net is None or frame.geometry == net():
+            return self.segmenter.predict(frame.image, crop_fan=False)
+        return self.segmenter.predict_on_geometry(frame.image, frame.geometry)
 
 
 class OraclePerception:
@@ -77,6 +85,9 @@ class OraclePerception:
         self.min_area_px = min_area_px
 
     def __call__(self, frame: Frame) -> PerceptionResult:
+        if not np.all(np.isfinite(frame.T_base_probe)):
+            raise ValueError("oracle perception: this frame carries no ground truth (a scanner's frame); "
+                             "the oracle works on simulated frames only")
         cents = {
             "pl": centroids_mm(instances_from_labels(frame.pl_instances, self.min_area_px), frame.geometry),
             "rs": centroids_mm(instances_from_labels(frame.rs_instances, self.min_area_px), frame.geometry),
