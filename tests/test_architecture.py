@@ -19,9 +19,11 @@ LAYERS = {
     # foundation: no sipnav imports outside this layer
     "sipnav": 0, "defaults": 0, "frames": 0, "end_effector": 0, "viz": 0,
     # runtime parts
-    "sim": 1, "robot": 1, "perception": 1, "lusnet": 1, "servo": 1, "record": 1,
+    "sim": 1, "robot": 1, "perception": 1, "lusnet": 1, "servo": 1, "record": 1, "ros2": 1,
     # composition: the loop, perception in it, the spec and the one builder
     "nav": 2,
+    # the rig: hardware drivers, image streams, the two-process deployment (built on the composition)
+    "rig": 2,
     # evaluation, campaigns, reports, benchmarks
     "eval": 3, "bench": 3,
     # the command line

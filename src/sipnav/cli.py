@@ -275,19 +275,26 @@ def _perception_label(perception: str) -> str:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
+    return _simulated_navigation(_load_subject(args), args.seed, _experiment_config(args), Path(args.out),
+                                 record=not args.no_record, offset_given=args.offset_mm is not None,
+                                 record_profile=args.record_profile)
+
+
+def _simulated_navigation(subject, seed: int, cfg, out: Path, record: bool = True, offset_given: bool = False,
+                          record_profile: str = "foxglove") -> int:
+    """One navigation on the all-simulated rig in simulated time, with its report (``demo``, ``run`` on that rig)."""
     import time
 
     from .eval.experiment import run_trial
     from .eval.report import write_trial_report
 
     t0 = time.perf_counter()
-    subject = _load_subject(args)
-    cfg = _experiment_config(args)
-    out = Path(args.out)
-    trial = run_trial(subject, 0, args.seed, cfg.resources(), cfg, record_path=None if args.no_record else out / "session.mcap")
+    session = out / ("session.mcap" if record_profile == "foxglove" else "session_ros2")
+    trial = run_trial(subject, 0, seed, cfg.resources(), cfg, record_path=session if record else None,
+                      record_profile=record_profile)
     label = _perception_label(cfg.perception)
     offset = cfg.offset_for(subject)
-    how = f"{offset / subject.rib_spacing_mm:.2f} d_rib" if args.offset_mm is None else "--offset-mm"
+    how = "--offset-mm" if offset_given else f"{offset / subject.rib_spacing_mm:.2f} d_rib"
     m = write_trial_report(trial, out, f"SIP navigation on {subject.name} ({label}), {offset:.1f} mm offset")
     print(f"subject {subject.name} (d_rib {subject.rib_spacing_mm} mm), perception: {label}, offset {offset:.1f} mm "
           f"({how}), {cfg.duration_s} s navigation")
@@ -303,8 +310,40 @@ def cmd_demo(args: argparse.Namespace) -> int:
     )
     print(f"supervisor: {trial.summary['ended']}; holds {trial.summary['holds']}, perception errors "
           f"{trial.summary['perception_errors']}")
-    rec_note = "" if args.no_record else ", session.mcap"
+    rec_note = f", {session.name}" if record else ""
     print(f"report: {out}/ (curves.png, image_strip.png, metrics.json{rec_note}); wall time {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from .eval.experiment import ExperimentConfig
+    from .rig.config import RigError, load_rig
+    from .sim import SubjectError, get_subject
+
+    try:
+        rig = load_rig(args.rig)
+        subject = get_subject(rig.sim.subject) if rig.robot.kind == "sim" else None
+    except (RigError, SubjectError) as exc:
+        raise CliError(str(exc)) from exc
+    out = Path(args.out)
+    if rig.transport.kind == "local":  # the all-simulated rig, in simulated time: the demo
+        if args.role != "all":
+            raise CliError(f"--role={args.role!r}: transport.kind='local' runs one process; use --role all")
+        frac = OFFSET_FRAC if rig.sim.offset_frac is None else rig.sim.offset_frac
+        cfg = _config(ExperimentConfig, duration_s=rig.run.duration_s, offset_mm=rig.sim.offset_mm, offset_frac=frac,
+                      perception=rig.perception.kind, limits=rig.limits)
+        return _simulated_navigation(subject, rig.sim.seed, cfg, out, record=not args.no_record,
+                                     offset_given=rig.sim.offset_mm is not None, record_profile=args.record_profile)
+    from .rig.runtime import launch, run_role
+
+    try:
+        if args.role == "all":
+            report = launch(Path(args.rig), rig, out)
+        else:
+            report = run_role(rig, args.role, out, args.epoch)
+    except (ConnectionError, RuntimeError, ImportError) as exc:  # a part not there or not installed: one line
+        raise CliError(str(exc)) from exc
+    print(json.dumps(report))
     return 0
 
 
@@ -394,7 +433,7 @@ def cmd_episode(args: argparse.Namespace) -> int:
     cfg = _config(EpisodeConfig, duration_s=args.duration)
     res = make_resources(PerceptionSpec(args.perception))
     row = run_episode(0, args.seed, res, cfg, schedule=FaultSchedule(tuple(faults)), subject_name=subject.name,
-                      record_path=args.record, offset_mm=args.offset_mm)
+                      record_path=args.record, offset_mm=args.offset_mm, record_profile=args.record_profile)
     print(json.dumps({k: row[k] for k in ("subject", "offset_mm", "fault_kinds", "ended", "holds", "breaches",
                                           "invalid_commands", "max_true_force_n", "final_trans_mm", "final_rot_deg")}))
     if args.record:
@@ -516,6 +555,14 @@ def cmd_bench_control(args: argparse.Namespace) -> int:
     from .bench import bench_control
 
     return _print_bench(bench_control(n_steps=args.steps))
+
+
+def cmd_bench_transport(args: argparse.Namespace) -> int:
+    from .rig.transport import loopback_latency
+
+    if not args.seconds > 0:
+        raise CliError(f"--seconds={args.seconds!r} must be > 0")
+    return _print_bench(loopback_latency(seconds=args.seconds))
 
 
 def cmd_bench_seg(args: argparse.Namespace) -> int:
@@ -666,6 +713,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--weights", default=None)
     p.set_defaults(func=cmd_figure_real)
 
+    def profile_arg(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--record-profile", choices=("foxglove", "ros2"), default="foxglove",
+                       help="foxglove (protobuf, default) or ros2 (CDR: a rosbag2 folder ros2 bag reads)")
+
     def nav_args(p: argparse.ArgumentParser) -> None:
         p.add_argument("--duration", type=float, default=NAVIGATION_S, help=f"navigation time [s] (default: {NAVIGATION_S})")
         p.add_argument("--perception", choices=("lusnet", "oracle"), default="lusnet",
@@ -682,8 +733,19 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"deviation as a fraction of the subject's rib spacing (default: {OFFSET_FRAC}, the paper's d_rib/2)")
     p.add_argument("--out", default="results/demo")
     p.add_argument("--no-record", action="store_true", help="do not record the session to OUT/session.mcap")
+    profile_arg(p)
     nav_args(p)
     p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("run", help="navigate on the rig a TOML file describes (default: the all-simulated rig)")
+    p.add_argument("--rig", default=None, help="rig file (docs/rig/; default: every part simulated)")
+    p.add_argument("--role", choices=("all", "scanner", "perception", "controller"), default="all",
+                   help="run one process of a two-process rig (default: all of them)")
+    p.add_argument("--out", default="results/run")
+    p.add_argument("--no-record", action="store_true", help="all-simulated rig: do not record OUT/session.mcap")
+    profile_arg(p)
+    p.add_argument("--epoch", type=float, default=0.0, help=argparse.SUPPRESS)  # the simulated body's t = 0 [s]
+    p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("replay", help="read a recorded session back, re-run LUS-Net on its images, report")
     p.add_argument("file", type=Path)
@@ -725,6 +787,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=NAVIGATION_S)
     p.add_argument("--perception", choices=("lusnet", "oracle"), default="lusnet")
     p.add_argument("--record", default=None, help="record the episode to this MCAP file")
+    profile_arg(p)
     p.set_defaults(func=cmd_episode)
 
     p = sub.add_parser("results", help="regenerate docs/results and the README's figures, stamped (make results)")
@@ -746,6 +809,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, default=100)
     p.add_argument("--weights", default=None)
     p.set_defaults(func=cmd_bench_seg)
+    p = bench.add_parser("transport", help="Zenoh round trip and loss between two processes: 30 Hz images, 1 kHz state")
+    p.add_argument("--seconds", type=float, default=10.0)
+    p.set_defaults(func=cmd_bench_transport)
     return parser
 
 

@@ -77,6 +77,7 @@ class ExperimentConfig:
     supervised: run under the safety supervisor (:class:`sipnav.servo.Supervisor`, default).
     tie_mm: near-tie width of the instance matching (0: Eq. 5's first optimum).
     targets: what counts as reaching the SIP.
+    limits: the supervisor's limits (when ``supervised``).
     """
 
     duration_s: float = NAVIGATION_S
@@ -90,6 +91,7 @@ class ExperimentConfig:
     supervised: bool = True
     tie_mm: float = TIE_MM
     targets: Targets = TARGETS
+    limits: SupervisorLimits = field(default_factory=SupervisorLimits)
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.duration_s) and self.duration_s > 0):
@@ -100,6 +102,8 @@ class ExperimentConfig:
             raise ValueError(f"ExperimentConfig: offset_mm={self.offset_mm!r} must be finite or None")
         if self.offset_sign not in (-1.0, 1.0):
             raise ValueError(f"ExperimentConfig: offset_sign={self.offset_sign!r} must be +1 or -1")
+        if not isinstance(self.limits, SupervisorLimits):
+            raise ValueError(f"ExperimentConfig: limits={self.limits!r} must be a SupervisorLimits")
         if isinstance(self.mi_bins, bool) or not isinstance(self.mi_bins, int) or self.mi_bins < 2:
             raise ValueError(f"ExperimentConfig: mi_bins={self.mi_bins!r} must be an integer >= 2")
         self.perception_spec()  # checks perception, tie_mm, template_space
@@ -124,7 +128,7 @@ class ExperimentConfig:
             start=StartPose(offset_x_mm=self.offset_for(subject)),
             perception=self.perception_spec(),
             control=ControlSpec(force=ForceGains(target_n=self.force_n)),
-            supervisor=SupervisorLimits() if self.supervised else None,
+            supervisor=self.limits if self.supervised else None,
             timing=TimingSpec(record_every_steps=33),
             keep_frames=True,
         )
@@ -179,11 +183,13 @@ def run_trial(
     keep_frames: bool = True,
     observers: list | None = None,
     record_path: str | Path | None = None,
+    record_profile: str = "foxglove",
 ) -> TrialResult:
     """One navigation: the deviation from the SIP, then ``duration_s`` of servoing, and its metrics.
 
     ``resources``: perception, template and kinematics (:meth:`ExperimentConfig.resources`).
-    ``observers`` see every step and frame; ``record_path`` records the trial to an MCAP file.
+    ``observers`` see every step and frame; ``record_path`` records the trial to an MCAP file
+    (``record_profile``: ``"foxglove"`` or ``"ros2"``, :meth:`sipnav.nav.Navigation.run`).
     ``keep_frames``: keep the frames and masks in the result (the image strip).
     """
     cfg = config or ExperimentConfig()
@@ -198,7 +204,7 @@ def run_trial(
     ref_feats = template.features(perception(ref_frame).centroids)
     meta = {"subject": subject.name, "trial": trial, "seed": seed, "offset_mm": spec.start.offset_x_mm,
             "perception": perception.name, "duration_s": cfg.duration_s}
-    trace = nav.run(cfg.duration_s, record_path, meta)
+    trace = nav.run(cfg.duration_s, record_path, meta, record_profile=record_profile)
 
     fan = world.bmode.converter.fan_mask
     images = [f.image for f in trace.frames]

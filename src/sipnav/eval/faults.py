@@ -84,11 +84,12 @@ class EpisodeConfig:
 def run_episode(
     episode: int, seed: int, resources: Resources, cfg: EpisodeConfig | None = None, schedule: FaultSchedule | None = None,
     subject_name: str | None = None, observers: list | None = None, record_path=None, offset_mm: float | None = None,
+    record_profile: str = "foxglove",
 ) -> dict:
     """One audited, supervised navigation with random (or given) faults; returns its row.
 
     ``resources``: perception, template and kinematics (:func:`sipnav.nav.make_resources`).
-    ``record_path``: record the episode to this MCAP file.
+    ``record_path``: record the episode to this MCAP file (``record_profile``: ``"foxglove"`` or ``"ros2"``).
     """
     cfg = cfg or EpisodeConfig()
     spec = cfg.navigation_spec(episode, seed, schedule, subject_name)
@@ -101,7 +102,7 @@ def run_episode(
     meta = {"episode": episode, "seed": seed, "subject": name, "offset_mm": offset_mm,
             "faults": "; ".join(str(f.as_dict()) for f in schedule.faults)}
     try:
-        nav.run(cfg.duration_s, record_path, meta, stop_on_stop=False)  # the auditor watches the whole episode
+        nav.run(cfg.duration_s, record_path, meta, stop_on_stop=False, record_profile=record_profile)  # the auditor watches the whole episode
     except PoseError as exc:  # the body pressed the probe deeper than tissue goes: the worst breach, the episode ends
         auditor.breach("probe inside the chest wall", nav.loop.t, str(exc))
     loop, sup, world, kin = nav.loop, nav.supervisor, nav.truth, nav.kin

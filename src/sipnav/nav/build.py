@@ -146,14 +146,16 @@ class Navigation:
         return self.controller if isinstance(self.controller, Supervisor) else None
 
     def run(self, duration_s: float = NAVIGATION_S, record_path: str | Path | None = None,
-            metadata: dict | None = None, stop_on_stop: bool = True) -> LoopTrace:
+            metadata: dict | None = None, stop_on_stop: bool = True, record_profile: str = "foxglove") -> LoopTrace:
         """Navigate for ``duration_s`` of simulated time; with ``record_path``, record it to MCAP (closed on exit).
 
         ``stop_on_stop``: end early once the arm is stopped (False: the world, and any auditor, run on).
+        ``record_profile``: ``"foxglove"`` (protobuf) or ``"ros2"`` (CDR; a path without ``.mcap`` is a rosbag2
+        folder that ``ros2 bag`` reads).
         """
         from ..record import recording
 
-        with recording(record_path, metadata) as recorders:
+        with recording(record_path, metadata, profile=record_profile) as recorders:
             self.loop.observers.extend(recorders)
             try:
                 return self.loop.run(duration_s, stop_on_stop)

@@ -1,0 +1,56 @@
+"""The rig's 1 kHz loop on its own: never a command from missing data, the simulated arm in wall time."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sipnav.nav.build import build_controller
+from sipnav.robot import PandaKinematics, SimulatedRobot
+from sipnav.rig.config import parse_rig
+from sipnav.rig.runtime import FeatureInbox, RealTimeSimRobot, RigController, _sim_parts
+from sipnav.servo import SupervisorLimits
+from sipnav.servo.controller import StopCommand
+
+
+@pytest.fixture(scope="module")
+def parts():
+    return _sim_parts(parse_rig({"sim": {"subject": "human1", "offset_frac": 0.25}}))
+
+
+def test_the_simulated_arm_follows_wall_time_and_skips_a_long_stall(parts):
+    _, _, T_start, kin = parts
+    robot = RealTimeSimRobot(SimulatedRobot(kin, kin.inverse_kinematics(T_start)), now=100.0)
+    assert robot.advance(100.0105) == 10 and robot.read_state().t == pytest.approx(100.010)
+    robot.command_joint_velocity(np.full(7, 1e-3))
+    q0 = robot.read_state().q
+    assert robot.advance(105.0) > RealTimeSimRobot.MAX_CATCH_UP_STEPS  # a 5 s stall
+    moved = robot.read_state().q - q0
+    assert np.all(np.abs(moved) <= 1e-3 * RealTimeSimRobot.MAX_CATCH_UP_STEPS * 1e-3 + 1e-12)  # at most 0.1 s of motion
+
+
+def test_without_features_ibvs_never_moves_the_probe_and_the_supervisor_holds(parts):
+    truth, T_ref, T_start, kin = parts
+    robot = RealTimeSimRobot(SimulatedRobot(kin, kin.inverse_kinematics(T_start)), now=0.0)
+    inbox = FeatureInbox()
+    loop = RigController(robot, kin, build_controller(kin, None, SupervisorLimits()), truth, truth, inbox)
+    t, cmds = 0.0, []
+    for _ in range(400):  # 0.4 s with no image at all
+        t += 1e-3
+        cmds.append(loop.step(t))
+    moving = [c for c in cmds if not isinstance(c, StopCommand)]
+    # force and A-SEE act, but IBVS contributes nothing without features
+    assert moving and all(not np.any(c.laws["ibvs"].twist) for c in moving)
+    assert loop.controller.state.value == "hold" and "image watchdog" in loop.controller.reason
+
+
+def test_feature_messages_with_an_error_or_an_older_stamp_are_not_taken():
+    from sipnav.ros2 import messages as m
+
+    inbox = FeatureInbox()
+    f = {"pl": (np.array([0.001, 0, 0.02]), np.array([0, 0, 0.02]))}
+    inbox.on_message(m.encode_features(10.0, f), None)
+    assert inbox.get().t == 10.0
+    inbox.on_message(m.encode_features(9.0, f), None)  # out of order
+    inbox.on_message(m.encode_features(11.0, None, "stream: frozen"), None)  # perception refused the frame
+    assert inbox.get().t == 10.0 and inbox.errors == 1 and inbox.received == 3
