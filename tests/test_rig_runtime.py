@@ -54,3 +54,25 @@ def test_feature_messages_with_an_error_or_an_older_stamp_are_not_taken():
     inbox.on_message(m.encode_features(9.0, f), None)  # out of order
     inbox.on_message(m.encode_features(11.0, None, "stream: frozen"), None)  # perception refused the frame
     assert inbox.get().t == 10.0 and inbox.errors == 1 and inbox.received == 3
+
+
+def test_the_perception_process_refuses_a_frozen_or_broken_stream():
+    from sipnav.nav.build import make_perception, make_template
+    from sipnav.rig.runtime import FrameWorker
+    from sipnav.rig.sources import scanner_frame
+    from sipnav.sim import UltrasoundWorld, get_subject
+
+    per = make_perception("lusnet", threads=1)
+    worker = FrameWorker(per, make_template(per)[0])
+    w = UltrasoundWorld(get_subject("human1"), seed=0)
+    T = w.surface_pose(0.0, 0.0, w.indentation_for_force(3.5, 0.0))
+    a, b = w.render(T, 0.0), w.render(T, 0.033)
+    feats, error = worker(scanner_frame(a.image, 0.0, a.geometry))
+    assert error == "" and set(feats) == {"pl", "rs"}
+    feats, error = worker(scanner_frame(a.image, 0.033, a.geometry))  # the same pixels again: frozen
+    assert feats is None and "frozen" in error
+    feats, error = worker(scanner_frame(b.image, 0.066, b.geometry))  # live again
+    assert error == "" and feats
+    black = scanner_frame(np.zeros_like(b.image), 0.1, b.geometry)  # no coupling: perception finds nothing
+    feats, error = worker(black)
+    assert not feats

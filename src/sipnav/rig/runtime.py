@@ -44,7 +44,7 @@ from ..servo.controller import StopCommand
 from ..servo.types import Stamped
 from .config import RigConfig
 
-__all__ = ["FeatureInbox", "RealTimeSimRobot", "RigController", "TOPICS", "launch", "preflight", "run_role"]
+__all__ = ["FeatureInbox", "FrameWorker", "RealTimeSimRobot", "RigController", "TOPICS", "launch", "preflight", "run_role"]
 
 log = logging.getLogger(__name__)
 
@@ -378,20 +378,46 @@ def _image_source(rig: RigConfig):
     return CaptureSource(im.device, latency_s=im.latency_s, **geo)
 
 
+class FrameWorker:
+    """One frame of the perception process -> ``(features | None, error)``: the stream checks (a frame that
+    repeats the last one's pixels is a frozen stream), perception, the anatomical feature map."""
+
+    def __init__(self, perception, template) -> None:
+        self.perception, self.template = perception, template
+        self._last: np.ndarray | None = None
+        self.infer_s: list[float] = []
+
+    def __call__(self, frame) -> tuple[dict | None, str]:
+        from ..nav.session import check_frame
+
+        error = check_frame(frame, frame.image.shape)
+        if not error and self._last is not None and np.array_equal(self._last, frame.image):
+            error = "stream: frozen (the frame repeats the last one)"
+        self._last = frame.image
+        if error:
+            return None, error
+        t0 = time.perf_counter()
+        try:
+            feats = self.template.features(self.perception(frame).centroids)
+        except (ValueError, RuntimeError) as exc:  # perception refused the frame: no features, the watchdog decides
+            return None, f"perception: {exc}"
+        finally:
+            self.infer_s.append(time.perf_counter() - t0)
+        return feats, ""
+
+
 def run_perception(rig: RigConfig, out: Path, epoch: float, stop: threading.Event) -> dict:
     from ..nav.build import make_perception, make_template
-    from ..nav.session import check_frame
     from ..ros2 import messages as m
 
     perception = make_perception(rig.perception.kind, threads=rig.perception.threads)
     template, _ = make_template(perception)
+    worker = FrameWorker(perception, template)
     source = _image_source(rig)
     node = _zenoh_node(rig, "sipnav_perception", router=False)
     feat_pub = node.publisher("/perception/features", TOPICS["/perception/features"])
     img_pub = node.publisher("/us/image", TOPICS["/us/image"])
-    frames = published = errors = 0
-    last_image = None
-    infer_s: list[float] = []
+    frames = errors = 0
     try:
         while not stop.is_set():
             frame = source.render(None, None)
@@ -399,31 +425,18 @@ def run_perception(rig: RigConfig, out: Path, epoch: float, stop: threading.Even
                 time.sleep(0.002)
                 continue
             frames += 1
-            error = check_frame(frame, frame.image.shape)
-            if not error and last_image is not None and np.array_equal(last_image, frame.image):
-                error = "stream: frozen (the frame repeats the last one)"
-            last_image = frame.image
-            feats = None
-            if not error:
-                t0 = time.perf_counter()
-                try:
-                    result = perception(frame)
-                    feats = template.features(result.centroids)
-                except (ValueError, RuntimeError) as exc:
-                    error = f"perception: {exc}"
-                infer_s.append(time.perf_counter() - t0)
+            feats, error = worker(frame)
             errors += bool(error)
-            feat_pub.put(m.encode_features(frame.t, feats if not error else None, error))
+            feat_pub.put(m.encode_features(frame.t, feats, error))
             img_pub.put(m.encode_image(frame.t, frame.image, "probe"))
-            published += 1
     finally:
         node.close()
         close = getattr(source, "close", None)
         if close is not None:
             close()
-    report = {"frames": frames, "published": published, "errors": errors}
-    if infer_s:
-        report["perception_ms_median"] = round(1e3 * float(np.median(infer_s)), 2)
+    report = {"frames": frames, "errors": errors}
+    if worker.infer_s:
+        report["perception_ms_median"] = round(1e3 * float(np.median(worker.infer_s)), 2)
     return report
 
 
