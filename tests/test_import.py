@@ -95,3 +95,33 @@ def test_import_refuses_two_files_with_one_stem_or_one_id(tmp_path):
     cv2.imwrite(str(src / "images" / "patient0 frame000.png"), np.zeros((800, 1000), np.uint8))  # same id once sanitised
     with pytest.raises(DatasetError, match="one id"):
         import_dataset(src / "images", tmp_path / "out", src / "pl", src / "rs", pl_suffix="-pleural_line")
+
+
+def test_training_mixes_labelled_scanner_frames_into_the_simulated_set(tmp_path):
+    """--mix adds real frames (resampled through their fans) to the simulated set, each drawn --mix-repeat
+    times per epoch, with their own augmentation each time."""
+    import json
+
+    import torch
+
+    from sipnav.lusnet.generate import generate_dataset
+    from sipnav.lusnet.train import _Concat
+    from sipnav.sim import get_subject
+    from test_fan import write_real_set
+
+    write_real_set(tmp_path / "real", n=2)
+    generate_dataset([get_subject("train1")], tmp_path / "sim", per_subject=3, seed=1, progress=False)
+    sim = SegmentationDataset(read_manifest(tmp_path / "sim"), size=(64, 64))
+    real = SegmentationDataset(read_manifest(tmp_path / "real"), size=(64, 64), physical=True,
+                               augment=lambda im, m, rng: (np.clip(im.astype(int) + rng.integers(-9, 9), 0, 255).astype(np.uint8), m))
+    both = _Concat(sim, real, repeat=3)
+    assert len(both) == 3 + 3 * 2
+    assert torch.equal(both[0][0], sim[0][0])
+    first, again = both[3][0], both[5][0]  # the same real frame, two draws in one epoch
+    assert not torch.equal(first, again)
+    out = tmp_path / "mixed"
+    assert main(["train", "--data", str(tmp_path / "sim"), "--out", str(out), "--epochs", "1", "--threads", "1",
+                 "--mix", str(tmp_path / "real"), "--mix-repeat", "2"]) == 0
+    summary = json.loads((out / "history.json").read_text())
+    assert summary["mix"]["repeat"] == 2
+    assert main(["train", "--data", str(tmp_path / "sim"), "--out", str(out), "--mix", str(tmp_path / "nope")]) == 2

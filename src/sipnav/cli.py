@@ -125,9 +125,12 @@ def cmd_train(args: argparse.Namespace) -> int:
         raise CliError(f"--style-clips={args.style_clips!r} is not a folder of clips")
     if args.init is not None and not Path(args.init).is_file():
         raise CliError(f"--init={str(args.init)!r}: no such weights file")
+    if args.mix is not None and not Path(args.mix).is_dir():
+        raise CliError(f"--mix={args.mix!r} is not a data set folder")
     summary = train(Path(args.data), Path(args.out), _names(args.subjects) if args.subjects else None,
                     _names(args.val_subjects) if args.val_subjects else None, cfg, resume=args.resume,
-                    init=args.init, physical=args.physical)
+                    init=args.init, physical=args.physical, mix_dir=Path(args.mix) if args.mix else None,
+                    mix_subjects=_names(args.mix_subjects) if args.mix_subjects else None, mix_repeat=args.mix_repeat)
     print(f"trained {len(summary['history'])} epochs in {summary['train_minutes']:.1f} min; last epoch {summary['history'][-1]}")
     print(f"weights: {Path(args.out) / 'model.safetensors'}")
     return 0
@@ -636,6 +639,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="runs/lusnet")
     p.add_argument("--subjects", default=None, help="training subjects (default: all in the data set)")
     p.add_argument("--val-subjects", default=None, help="subjects to report Dice on after each epoch")
+    p.add_argument("--mix", default=None, help="a labelled set of scanner frames to train on together with --data")
+    p.add_argument("--mix-subjects", default=None, help="subjects of --mix to use (default: all)")
+    p.add_argument("--mix-repeat", type=int, default=1, help="times each --mix frame is drawn per epoch")
     p.add_argument("--epochs", type=int, default=16)
     p.add_argument("--batch-size", type=int, default=4)
     p.add_argument("--lr", type=float, default=2e-4)

@@ -85,6 +85,32 @@ class _StyledAugment:
         return self.augment(image, masks, rng) if self.augment is not None else (image, masks)
 
 
+class _Concat:
+    """Two data sets as one, the second repeated ``repeat`` times (its frames drawn that often per epoch)."""
+
+    def __init__(self, a, b, repeat: int) -> None:
+        self.a, self.b, self.repeat = a, b, repeat
+
+    @property
+    def epoch(self) -> int:
+        return self.a.epoch
+
+    @epoch.setter
+    def epoch(self, value: int) -> None:
+        self.a.epoch = value
+        self.b.epoch = value
+
+    def __len__(self) -> int:
+        return len(self.a) + self.repeat * len(self.b)
+
+    def __getitem__(self, i: int):
+        if i < len(self.a):
+            return self.a[i]
+        j = i - len(self.a)
+        self.b.epoch = self.a.epoch * self.repeat + j // len(self.b)  # each repeat its own augmentation
+        return self.b[j % len(self.b)]
+
+
 def train(
     data_dir: Path,
     out_dir: Path,
@@ -96,13 +122,21 @@ def train(
     progress: bool = True,
     init: Path | None = None,
     physical: bool = False,
+    mix_dir: Path | None = None,
+    mix_subjects: list[str] | None = None,
+    mix_repeat: int = 1,
 ) -> dict:
     """Train LUS-Net; checkpoints ``out_dir/last.pt`` every epoch (resumable), writes
     ``out_dir/model.safetensors`` and ``out_dir/history.json``. Returns the summary.
 
     ``init``: start from these weights (fine-tuning; their architecture, ``model_config`` must
     be None). ``physical``: the data are scanner frames, resampled through their fans to the
-    network's grid in mm (see :class:`~sipnav.lusnet.data.SegmentationDataset`)."""
+    network's grid in mm (see :class:`~sipnav.lusnet.data.SegmentationDataset`).
+
+    ``mix_dir``: a second, labelled set of scanner frames (e.g. ``sipnav label build``'s, its
+    ``mix_subjects`` only) trained on together with ``data_dir``, each frame ``mix_repeat`` times
+    per epoch (resampled through its fan, as ``physical``): the simulator keeps the network's
+    grip on the simulated anatomy while the real frames pull it towards real images."""
     from tqdm import tqdm
 
     cfg = config or TrainConfig()
@@ -145,6 +179,14 @@ def train(
         augment = _StyledAugment(FourierStyle(np.stack([f for _, f in real]), p=cfg.style_p), augment)
     ds = SegmentationDataset(samples, size=model.config.input_size, augment=augment, seed=cfg.seed,
                              physical=physical)
+    if mix_dir is not None:
+        if isinstance(mix_repeat, bool) or not isinstance(mix_repeat, int) or mix_repeat < 1:
+            raise ValueError(f"train: mix_repeat={mix_repeat!r} must be an integer >= 1")
+        mixed = SegmentationDataset(read_manifest(mix_dir, mix_subjects), size=model.config.input_size,
+                                    augment=augment, seed=cfg.seed + 1, physical=True)
+        ds = _Concat(ds, mixed, mix_repeat)
+        log.info("mixing %d labelled scanner frames (x%d per epoch) into %d training frames", len(mixed), mix_repeat,
+                 len(samples))
     t0 = time.perf_counter()
     for epoch in range(start_epoch, cfg.epochs):
         ds.epoch = epoch
@@ -177,6 +219,7 @@ def train(
         )
     summary = {
         "train_subjects": train_subjects,
+        "mix": None if mix_dir is None else {"data": str(mix_dir), "subjects": mix_subjects, "repeat": mix_repeat},
         "val_subjects": val_subjects,
         "train_config": asdict(cfg),
         "init": None if init is None else str(init),
