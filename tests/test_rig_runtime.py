@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from sipnav.nav.build import build_controller
-from sipnav.robot import PandaKinematics, SimulatedRobot
+from sipnav.robot import SimulatedRobot
 from sipnav.rig.config import parse_rig
 from sipnav.rig.runtime import FeatureInbox, RealTimeSimRobot, RigController, _sim_parts
 from sipnav.servo import SupervisorLimits
