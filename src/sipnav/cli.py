@@ -265,11 +265,12 @@ def _experiment_config(args: argparse.Namespace):
     return _config(
         ExperimentConfig,
         duration_s=args.duration,
-        offset_mm=args.offset_mm,
-        offset_frac=args.offset_frac,
+        offset_mm=getattr(args, "offset_mm", None),
+        offset_frac=getattr(args, "offset_frac", OFFSET_FRAC),
         perception=args.perception,
         offset_sign=1.0 if args.offset_sign >= 0 else -1.0,
         tie_mm=args.tie_mm,
+        start=_start(getattr(args, "start", None)),
     )
 
 
@@ -371,6 +372,55 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     print(f"wall time {result.wall_s:.1f} s for {sim_s:.0f} s of navigation ({sim_s / result.wall_s:.2f}x real time, "
           f"{result.workers} workers); results in {out}")
     return 0
+
+
+def _floats(text: str, option: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError as exc:
+        raise CliError(f"{option}={text!r}: expected comma-separated numbers ({exc})") from exc
+
+
+def _start(text: str | None):
+    """``--start "inplane=-10,depth=-5"`` -> a StartPose (x comes from --offset-*)."""
+    from .eval.capture import AXES
+    from .nav import StartPose
+
+    if not text:
+        return StartPose()
+    kw = {}
+    for item in text.split(","):
+        key, _, value = item.partition("=")
+        key = key.strip()
+        name = {"y": "y_mm", "depth": "depth_mm", "inplane": "inplane_deg", "outplane": "outplane_deg",
+                "yaw": "yaw_deg"}.get(key, key)
+        if name not in AXES or name == "x_frac" or not value:
+            raise CliError(f"--start {item!r}: expected KEY=VALUE with KEY one of y, depth, inplane, outplane, yaw")
+        kw[AXES[name][0]] = _floats(value, f"--start {key}")[0]
+    return _config(StartPose, **kw)
+
+
+def cmd_capture_range(args: argparse.Namespace) -> int:
+    from .eval.capture import CaptureGrid, run_capture_range, write_capture_range
+
+    available = _subjects_file(None)
+    names = _names(args.only) if args.only else [n for n in available if n.startswith("human")]
+    subjects = _pick_subjects(names, available, "--only")
+    values = {}
+    for axis, option in (("x_frac", "x_frac"), ("y_mm", "y"), ("depth_mm", "depth"), ("inplane_deg", "inplane"),
+                         ("outplane_deg", "outplane"), ("yaw_deg", "yaw")):
+        text = getattr(args, option)
+        if text:
+            values[axis] = _floats(text, f"--{option.replace('_', '-')}")
+    grid = _config(CaptureGrid, values=values, nominal_x_frac=args.nominal_x_frac, design=args.design)
+    cfg = _experiment_config(args)
+    if args.workers < 1:
+        raise CliError(f"--workers={args.workers} must be >= 1")
+    result = run_capture_range(subjects, grid, cfg, trials=args.trials, seed=args.seed, workers=args.workers)
+    title = f"Capture range ({_perception_label(cfg.perception)})"
+    print(write_capture_range(result, Path(args.out), title))
+    print(f"wall time {result.wall_s:.1f} s; results in {args.out}")
+    return 0 if result.all_reach_the_reference() else 1
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
@@ -723,6 +773,10 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--record-profile", choices=("foxglove", "ros2"), default="foxglove",
                        help="foxglove (protobuf, default) or ros2 (CDR: a rosbag2 folder ros2 bag reads)")
 
+    def start_arg(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--start", default=None,
+                       help="more start perturbation, e.g. 'inplane=-10,outplane=5,depth=-5,y=2,yaw=3' (deg, mm)")
+
     def nav_args(p: argparse.ArgumentParser) -> None:
         p.add_argument("--duration", type=float, default=NAVIGATION_S, help=f"navigation time [s] (default: {NAVIGATION_S})")
         p.add_argument("--perception", choices=("lusnet", "oracle"), default="lusnet",
@@ -740,8 +794,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="results/demo")
     p.add_argument("--no-record", action="store_true", help="do not record the session to OUT/session.mcap")
     profile_arg(p)
+    start_arg(p)
     nav_args(p)
     p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("capture-range", help="success and final error over a grid of start perturbations")
+    p.add_argument("--only", default=None, help="comma-separated subjects (default: the humans)")
+    p.add_argument("--x-frac", dest="x_frac", default="0.2,0.3,0.4,0.45", help="x offsets [rib spacings]")
+    p.add_argument("--inplane", default="-10,-5,5,10", help="in-plane tilts [deg] ('' to leave the axis out)")
+    p.add_argument("--outplane", default="-10,-5,5,10", help="out-of-plane tilts [deg]")
+    p.add_argument("--depth", default="-5,-2.5,3", help="depth errors [mm], + into the body")
+    p.add_argument("--y", default="", help="offsets along probe y [mm]")
+    p.add_argument("--yaw", default="", help="yaw [deg]")
+    p.add_argument("--nominal-x-frac", type=float, default=0.4, help="x of the cells that vary another axis")
+    p.add_argument("--design", choices=("star", "full"), default="star",
+                   help="star: one axis at a time around the nominal start; full: every combination")
+    p.add_argument("--trials", type=int, default=1)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    p.add_argument("--out", default="results/capture")
+    nav_args(p)
+    p.set_defaults(func=cmd_capture_range)
 
     p = sub.add_parser("run", help="navigate on the rig a TOML file describes (default: the all-simulated rig)")
     p.add_argument("--rig", default=None, help="rig file (docs/rig/; default: every part simulated)")
@@ -772,6 +845,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--workers", type=int, default=os.cpu_count() or 1, help="trials run in this many processes (default: one per core)"
     )
     p.add_argument("--record", action="store_true", help="record every trial to OUT/recordings/<subject>_trial<k>.mcap")
+    start_arg(p)
     nav_args(p)
     p.set_defaults(func=cmd_experiment)
 

@@ -21,7 +21,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -78,6 +78,8 @@ class ExperimentConfig:
     tie_mm: near-tie width of the instance matching (0: Eq. 5's first optimum).
     targets: what counts as reaching the SIP.
     limits: the supervisor's limits (when ``supervised``).
+    start: the rest of the start perturbation (y, depth, tilts, yaw); its ``offset_x_mm`` is added to the
+        deviation along x above (0 by default).
     """
 
     duration_s: float = NAVIGATION_S
@@ -92,6 +94,7 @@ class ExperimentConfig:
     tie_mm: float = TIE_MM
     targets: Targets = TARGETS
     limits: SupervisorLimits = field(default_factory=SupervisorLimits)
+    start: StartPose = field(default_factory=StartPose)
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.duration_s) and self.duration_s > 0):
@@ -102,6 +105,8 @@ class ExperimentConfig:
             raise ValueError(f"ExperimentConfig: offset_mm={self.offset_mm!r} must be finite or None")
         if self.offset_sign not in (-1.0, 1.0):
             raise ValueError(f"ExperimentConfig: offset_sign={self.offset_sign!r} must be +1 or -1")
+        if not isinstance(self.start, StartPose):
+            raise ValueError(f"ExperimentConfig: start={self.start!r} must be a StartPose")
         if not isinstance(self.limits, SupervisorLimits):
             raise ValueError(f"ExperimentConfig: limits={self.limits!r} must be a SupervisorLimits")
         if isinstance(self.mi_bins, bool) or not isinstance(self.mi_bins, int) or self.mi_bins < 2:
@@ -125,7 +130,7 @@ class ExperimentConfig:
                           noise_seed=int(rng.integers(2**31)))
         return NavigationSpec(
             world=world,
-            start=StartPose(offset_x_mm=self.offset_for(subject)),
+            start=replace(self.start, offset_x_mm=self.offset_for(subject) + self.start.offset_x_mm),
             perception=self.perception_spec(),
             control=ControlSpec(force=ForceGains(target_n=self.force_n)),
             supervisor=self.limits if self.supervised else None,
@@ -202,7 +207,7 @@ def run_trial(
                                 noise_seed=(world.noise_seed + 0x5EF) % 2**31)
     ref_frame = ref_world.render(nav.T_ref, 0.0)
     ref_feats = template.features(perception(ref_frame).centroids)
-    meta = {"subject": subject.name, "trial": trial, "seed": seed, "offset_mm": spec.start.offset_x_mm,
+    meta = {"subject": subject.name, "trial": trial, "seed": seed, "offset_mm": spec.start.offset_x_mm, "start": spec.start.describe(),
             "perception": perception.name, "duration_s": cfg.duration_s}
     trace = nav.run(cfg.duration_s, record_path, meta, record_profile=record_profile)
 

@@ -25,7 +25,7 @@ from ..defaults import (
     TEMPLATE_SPACE,
     TIE_MM,
 )
-from ..frames import make_T
+from ..frames import make_T, rot_x, rot_y, rot_z
 from ..servo import FusionLimits, IBVSGains, NormalGains, SupervisorLimits
 from ..servo.force import ForceGains
 from ..sim.faults import FaultSchedule
@@ -88,21 +88,49 @@ class WorldSpec:
 class StartPose:
     """Where the probe starts, relative to the subject's SIP, in the probe frame at the SIP.
 
+    The start is the SIP moved by ``(offset_x_mm, offset_y_mm, depth_mm)`` along its own axes, then
+    turned about the probe face's centre: ``yaw_deg`` about z, ``tilt_inplane_deg`` about y (the
+    in-plane rotation IBVS corrects), ``tilt_outplane_deg`` about x (the tilt A-SEE corrects), in that
+    order (``T = Trans(x, y, z) Rz(yaw) Ry(in-plane) Rx(out-of-plane)``).
+
     Attributes
     ----------
-    offset_x_mm: translation along probe x (the paper's deviation: d_rib / 2),
-        keeping the SIP's orientation.
+    offset_x_mm: along probe x, in the imaging plane (the paper's deviation: d_rib / 2).
+    offset_y_mm: along probe y, out of the imaging plane (along the rib).
+    depth_mm: along probe z, into the body (+) or lifted off it (-).
+    tilt_inplane_deg, tilt_outplane_deg, yaw_deg: the start's rotations (see above).
     """
 
     offset_x_mm: float = 0.0
+    offset_y_mm: float = 0.0
+    depth_mm: float = 0.0
+    tilt_inplane_deg: float = 0.0
+    tilt_outplane_deg: float = 0.0
+    yaw_deg: float = 0.0
 
     def __post_init__(self) -> None:
-        if not math.isfinite(self.offset_x_mm):
-            raise ValueError(f"StartPose: offset_x_mm={self.offset_x_mm!r} must be finite")
+        for key in ("offset_x_mm", "offset_y_mm", "depth_mm", "tilt_inplane_deg", "tilt_outplane_deg", "yaw_deg"):
+            value = getattr(self, key)
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)) \
+                    or not math.isfinite(value):
+                raise ValueError(f"StartPose: {key}={value!r} must be a finite number")
+        for key in ("tilt_inplane_deg", "tilt_outplane_deg", "yaw_deg"):
+            if abs(getattr(self, key)) > 45.0:
+                raise ValueError(f"StartPose: {key}={getattr(self, key)!r} must lie within +-45 deg of the SIP")
 
     def T_sip_start(self) -> np.ndarray:
         """Pose ``(4, 4)`` of the start in the SIP's probe frame [m]."""
-        return make_T(p=np.array([self.offset_x_mm / 1000.0, 0.0, 0.0]))
+        R = rot_z(math.radians(self.yaw_deg)) @ rot_y(math.radians(self.tilt_inplane_deg)) \
+            @ rot_x(math.radians(self.tilt_outplane_deg))
+        return make_T(R=R, p=np.array([self.offset_x_mm, self.offset_y_mm, self.depth_mm]) / 1000.0)
+
+    def describe(self) -> str:
+        """The non-zero parts, e.g. ``x 14.0 mm, in-plane -10.0 deg`` (``at the SIP`` if none)."""
+        names = (("offset_x_mm", "x", "mm"), ("offset_y_mm", "y", "mm"), ("depth_mm", "depth", "mm"),
+                 ("tilt_inplane_deg", "in-plane", "deg"), ("tilt_outplane_deg", "out-of-plane", "deg"),
+                 ("yaw_deg", "yaw", "deg"))
+        parts = [f"{label} {getattr(self, key):+.1f} {unit}" for key, label, unit in names if getattr(self, key)]
+        return ", ".join(parts) or "at the SIP"
 
 
 @dataclass(frozen=True)
