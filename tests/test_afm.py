@@ -84,3 +84,20 @@ def test_near_ties_go_to_the_most_rigid_pairing():
     assert match_instances(far, template, tie_mm=3.0) == match_instances(far, template) == [(0, 0), (1, 1)]
     with pytest.raises(ValueError, match="tie_mm=-1"):
         match_instances(query, template, tie_mm=-1)
+
+
+def test_a_target_prior_breaks_a_near_tie_toward_the_planned_space_only():
+    """At d_rib/2 two pairings cost the same: the plan decides. Away from the tie the image decides, whatever
+    the plan says (a wrong plan never overrides clear evidence)."""
+    from sipnav.perception.afm import match_instances
+
+    template = np.array([[-30.0, 16.0], [0.0, 16.0], [30.0, 16.0]])
+    tie = template[:2] + [15.0, 0.0]  # two instances exactly between two pairings: shift +15 or -15
+    left = match_instances(tie, template, prior_shift_mm=np.array([14.0, 0.0]), prior_window_mm=3.0)
+    right = match_instances(tie, template, prior_shift_mm=np.array([-14.0, 0.0]), prior_window_mm=3.0)
+    assert left == [(0, 0), (1, 1)] and right == [(0, 1), (1, 2)]
+    clear = template[:2] + [6.0, 0.0]  # 6 mm off one space, 24 mm off the other: clear evidence
+    for prior in ([-24.0, 0.0], [6.0, 0.0]):
+        assert match_instances(clear, template, prior_shift_mm=np.array(prior), prior_window_mm=3.0) == [(0, 0), (1, 1)]
+    assert match_instances(tie, template, prior_shift_mm=np.array([-14.0, 0.0]), prior_window_mm=0.0) == \
+        match_instances(tie, template)  # no window: Eq. 5 as printed

@@ -55,7 +55,7 @@ def test_capture_range_command_runs_the_grid_and_reports_every_cell(tmp_path, ca
                "--depth", "", "--perception", "oracle", "--duration", "2", "--workers", "1", "--out", str(out)])
     text = capsys.readouterr().out
     assert rc in (0, 1)
-    assert "in-plane -8.0 deg" in text and "x +9.6 mm" in text
+    assert "x 0.40 d_rib, in-plane -8 deg" in text and "x 0.30 d_rib |" in text
     for f in ("capture_range.csv", "capture_range.json", "capture_range.md", "capture_range.png"):
         assert (out / f).is_file()
     import json
@@ -70,3 +70,67 @@ def test_demo_takes_a_start_perturbation(tmp_path, capsys):
     assert main(["demo", "--subject", "human1", "--perception", "oracle", "--duration", "1", "--no-record",
                  "--offset-frac", "0.2", "--start", "inplane=-5,depth=-2", "--out", str(tmp_path / "d")]) == 0
     assert main(["demo", "--start", "roll=3", "--out", str(tmp_path / "d")]) == 2
+
+
+def test_ibvs_waits_for_a_see_after_a_large_in_plane_tilt():
+    """A 10 deg in-plane start tilt on human3 at 0.4 d_rib: the tilted beam shows the neighbouring space's
+    pleura, and the in-plane features used at once sent the probe there (27 mm off). IBVS now waits until the
+    lasers say the probe is back near the normal; with the wait switched off the old failure is back (the test
+    can fail)."""
+    from dataclasses import replace
+
+    from sipnav.eval.experiment import ExperimentConfig, run_trial
+    from sipnav.nav.spec import ControlSpec
+    from sipnav.servo import IBVSGains
+
+    subject = get_subject("human3")
+    cfg = ExperimentConfig(offset_frac=0.4, start=StartPose(tilt_inplane_deg=-10.0), perception="oracle",
+                           duration_s=4.0)
+    res = cfg.resources(threads=1)
+    ok = run_trial(subject, 0, 0, res, cfg, keep_frames=False).summary
+    assert ok["outcome"] == "reference SIP", ok["final_trans_mm_breathing"]
+
+    import sipnav.eval.experiment as ex
+
+    old = ex.ExperimentConfig.navigation_spec
+
+    def no_wait(self, subject, trial, seed):
+        spec = old(self, subject, trial, seed)
+        return replace(spec, control=replace(spec.control, ibvs=IBVSGains(settle_tilt_deg=None)))
+
+    ex.ExperimentConfig.navigation_spec = no_wait
+    try:
+        bad = run_trial(subject, 0, 0, res, cfg, keep_frames=False).summary
+    finally:
+        ex.ExperimentConfig.navigation_spec = old
+    assert bad["outcome"] == "neighbouring SIP"
+    assert isinstance(ControlSpec().ibvs.settle_tilt_deg, float)
+
+
+@pytest.mark.parametrize("frac, expect", [(0.5, "neighbouring SIP"), (0.25, "reference SIP")])
+def test_a_plan_decides_the_tie_and_never_overrides_clear_evidence(frac, expect):
+    """A plan that names the neighbouring space (one rib spacing off, on the start's side): at d_rib/2, where the
+    image cannot tell the two spaces apart, the probe goes where the plan says; at 0.25 d_rib the image is clear
+    and the probe returns to the reference SIP whatever the plan says."""
+    from dataclasses import replace
+
+    from sipnav.eval.experiment import ExperimentConfig, run_trial
+    from sipnav.nav import TargetPrior
+
+    subject = get_subject("human4")
+    cfg = ExperimentConfig(offset_frac=frac, perception="oracle", duration_s=4.0)
+    res = cfg.resources(threads=1)
+
+    import sipnav.eval.experiment as ex
+
+    old = ex.ExperimentConfig.navigation_spec
+
+    def planned(self, subject, trial, seed):
+        return replace(old(self, subject, trial, seed), target_prior=TargetPrior(subject.rib_spacing_mm))
+
+    ex.ExperimentConfig.navigation_spec = planned
+    try:
+        s = run_trial(subject, 0, 0, res, cfg, keep_frames=False).summary
+    finally:
+        ex.ExperimentConfig.navigation_spec = old
+    assert s["outcome"] == expect, (s["final_trans_mm_breathing"], s["final_trans_mm_neighbour"])

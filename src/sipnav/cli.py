@@ -271,6 +271,7 @@ def _experiment_config(args: argparse.Namespace):
         offset_sign=1.0 if args.offset_sign >= 0 else -1.0,
         tie_mm=args.tie_mm,
         start=_start(getattr(args, "start", None)),
+        plan_error_mm=args.target_prior,
     )
 
 
@@ -782,6 +783,9 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--perception", choices=("lusnet", "oracle"), default="lusnet",
                        help="lusnet (default) or oracle: ground-truth masks, an ablation")
         p.add_argument("--offset-sign", type=float, default=1.0, help="direction of the offset along probe x")
+        p.add_argument("--target-prior", type=float, default=None, metavar="SIGMA_MM",
+                       help="a planned target breaks the matching's near-ties toward its space; its x error is drawn "
+                            "from N(0, SIGMA_MM) per trial (default: off, the paper)")
         p.add_argument("--tie-mm", type=float, default=TIE_MM,
                        help="Eq. 5 near-ties within this cost [mm] go to the most rigid pairing (0: Eq. 5 as printed)")
 
@@ -801,7 +805,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("capture-range", help="success and final error over a grid of start perturbations")
     p.add_argument("--only", default=None, help="comma-separated subjects (default: the humans)")
     p.add_argument("--x-frac", dest="x_frac", default="0.2,0.3,0.4,0.45", help="x offsets [rib spacings]")
-    p.add_argument("--inplane", default="-10,-5,5,10", help="in-plane tilts [deg] ('' to leave the axis out)")
+    p.add_argument("--inplane", default="-10,-5,5,10", help="in-plane tilts [deg] (write --inplane=-10,10; '' leaves the axis out)")
     p.add_argument("--outplane", default="-10,-5,5,10", help="out-of-plane tilts [deg]")
     p.add_argument("--depth", default="-5,-2.5,3", help="depth errors [mm], + into the body")
     p.add_argument("--y", default="", help="offsets along probe y [mm]")

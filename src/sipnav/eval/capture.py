@@ -24,7 +24,7 @@ from ..nav import StartPose
 from ..sim.subject import Subject
 from .experiment import ExperimentConfig, TrialResult, run_trial
 
-__all__ = ["AXES", "CaptureGrid", "CaptureResult", "run_capture_range", "write_capture_range"]
+__all__ = ["AXES", "CaptureGrid", "CaptureResult", "cell_label", "run_capture_range", "start_for", "write_capture_range"]
 
 #: grid axis -> (StartPose field, unit); ``x_frac`` is the x offset in rib spacings.
 AXES = {
@@ -80,6 +80,15 @@ class CaptureGrid:
         return out
 
 
+def cell_label(cell: dict[str, float]) -> str:
+    """``x 0.40 d_rib, in-plane -10 deg``: a cell as its axes' values (the same for every subject)."""
+    names = {"x_frac": "x", "y_mm": "y", "depth_mm": "depth", "inplane_deg": "in-plane", "outplane_deg": "out-of-plane",
+             "yaw_deg": "yaw"}
+    parts = [f"x {cell.get('x_frac', 0.0):.2f} d_rib"]
+    parts += [f"{names[a]} {v:+g} {AXES[a][1]}" for a, v in cell.items() if a != "x_frac" and v]
+    return ", ".join(parts)
+
+
 def start_for(cell: dict[str, float], subject: Subject) -> StartPose:
     """The :class:`StartPose` of a grid cell on ``subject`` (x in its rib spacings)."""
     kw = {AXES[a][0]: (v * subject.rib_spacing_mm if a == "x_frac" else v) for a, v in cell.items()}
@@ -105,7 +114,7 @@ def _cell_config(cfg: ExperimentConfig, start: StartPose) -> ExperimentConfig:
 def _row(r: TrialResult, subject: Subject, index: int, cell: dict, start: StartPose) -> dict:
     s = r.summary
     return {"subject": subject.name, "cell": index, "trial": r.trial, **{k: cell.get(k, 0.0) for k in AXES},
-            "start": start.describe(), "outcome": s["outcome"], "success": bool(s["success"]),
+            "label": cell_label(cell), "start": start.describe(), "outcome": s["outcome"], "success": bool(s["success"]),
             "final_trans_mm": round(s["final_trans_mm_static"], 3), "final_rot_deg": round(s["final_rot_deg_static"], 3),
             "final_trans_mm_breathing": round(s["final_trans_mm_breathing"], 3),
             "converge_s": s["converge_s_breathing"], "ended": s["ended"],
@@ -175,12 +184,12 @@ def write_capture_range(result: CaptureResult, out: Path, title: str = "Capture 
                                                         "nominal_x_frac": result.grid.nominal_x_frac,
                                                         "perception": result.config.perception}, indent=1))
     subjects = sorted({r["subject"] for r in rows})
-    starts = list(dict.fromkeys(r["start"] for r in rows))
+    starts = list(dict.fromkeys(r["label"] for r in sorted(rows, key=lambda r: r["cell"])))
     lines = [f"| start | {' | '.join(subjects)} |", "|---|" + "---|" * len(subjects)]
     for st in starts:
         cells = []
         for s in subjects:
-            rs = [r for r in rows if r["start"] == st and r["subject"] == s]
+            rs = [r for r in rows if r["label"] == st and r["subject"] == s]
             ok = sum(r["outcome"] == "reference SIP" for r in rs)
             err = np.mean([r["final_trans_mm_breathing"] for r in rs])
             mark = "ok" if ok == len(rs) else ("neighbour" if all(r["outcome"] == "neighbouring SIP" for r in rs)

@@ -33,6 +33,7 @@ from ..nav import (
     PerceptionSpec,
     Resources,
     StartPose,
+    TargetPrior,
     TimingSpec,
     WorldSpec,
     build_navigation,
@@ -80,6 +81,8 @@ class ExperimentConfig:
     limits: the supervisor's limits (when ``supervised``).
     start: the rest of the start perturbation (y, depth, tilts, yaw); its ``offset_x_mm`` is added to the
         deviation along x above (0 by default).
+    plan_error_mm: switch on the target prior (:class:`~sipnav.nav.TargetPrior`): a plan of the reference SIP
+        whose x error is drawn per trial from N(0, plan_error_mm); None: off (the paper's protocol).
     """
 
     duration_s: float = NAVIGATION_S
@@ -95,6 +98,7 @@ class ExperimentConfig:
     targets: Targets = TARGETS
     limits: SupervisorLimits = field(default_factory=SupervisorLimits)
     start: StartPose = field(default_factory=StartPose)
+    plan_error_mm: float | None = None
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.duration_s) and self.duration_s > 0):
@@ -105,6 +109,8 @@ class ExperimentConfig:
             raise ValueError(f"ExperimentConfig: offset_mm={self.offset_mm!r} must be finite or None")
         if self.offset_sign not in (-1.0, 1.0):
             raise ValueError(f"ExperimentConfig: offset_sign={self.offset_sign!r} must be +1 or -1")
+        if self.plan_error_mm is not None and not (math.isfinite(self.plan_error_mm) and self.plan_error_mm >= 0):
+            raise ValueError(f"ExperimentConfig: plan_error_mm={self.plan_error_mm!r} must be >= 0 or None")
         if not isinstance(self.start, StartPose):
             raise ValueError(f"ExperimentConfig: start={self.start!r} must be a StartPose")
         if not isinstance(self.limits, SupervisorLimits):
@@ -128,6 +134,7 @@ class ExperimentConfig:
         rng = np.random.default_rng([seed, trial, 0x7A1])
         world = WorldSpec(subject, seed=seed, breathing_phase_rad=float(rng.uniform(0, 2 * math.pi)),
                           noise_seed=int(rng.integers(2**31)))
+        prior = None if self.plan_error_mm is None else TargetPrior(float(rng.normal(0.0, self.plan_error_mm)))
         return NavigationSpec(
             world=world,
             start=replace(self.start, offset_x_mm=self.offset_for(subject) + self.start.offset_x_mm),
@@ -136,6 +143,7 @@ class ExperimentConfig:
             supervisor=self.limits if self.supervised else None,
             timing=TimingSpec(record_every_steps=33),
             keep_frames=True,
+            target_prior=prior,
         )
 
     def resources(self, threads: int = 2, perception=None) -> Resources:

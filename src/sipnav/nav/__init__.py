@@ -17,7 +17,7 @@ from .build import (
 )
 from .perception import LUSNetPerception, OraclePerception, PerceptionResult
 from .session import ClosedLoop, FeatureSource, ForceSensor, ImageSource, LaserSensors, LoopTrace
-from .spec import PERCEPTION_KINDS, ControlSpec, NavigationSpec, PerceptionSpec, StartPose, TimingSpec, WorldSpec
+from .spec import PERCEPTION_KINDS, ControlSpec, NavigationSpec, PerceptionSpec, StartPose, TargetPrior, TimingSpec, WorldSpec
 
 __all__ = [
     "PERCEPTION_KINDS",
@@ -36,6 +36,7 @@ __all__ = [
     "PerceptionSpec",
     "Resources",
     "StartPose",
+    "TargetPrior",
     "TimingSpec",
     "WorldSpec",
     "build_controller",

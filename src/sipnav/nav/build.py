@@ -185,5 +185,7 @@ def build_navigation(spec: NavigationSpec, resources: Resources | None = None, o
         image_every=tm.image_every_steps, laser_every=tm.laser_every_steps,
         perception_latency_steps=tm.perception_latency_steps, keep_frames=spec.keep_frames,
         record_every=tm.record_every_steps, observers=list(observers or []),
+        target_pose=None if spec.target_prior is None else T_ref @ spec.target_prior.T_sip_plan(),
+        prior_window_mm=0.0 if spec.target_prior is None else spec.target_prior.window_mm,
     )
     return Navigation(spec, truth, world, res.kin, robot, controller, res, T_ref, T_start, loop)

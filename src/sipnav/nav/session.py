@@ -113,6 +113,8 @@ class ClosedLoop:
     perception_latency_steps: delay from image capture to features.
     keep_frames: keep every frame in the trace (memory!).
     record_every: record per-step series every this many steps.
+    target_pose, prior_window_mm: a planned target ``(4, 4)`` (base frame) that decides the matching's near-ties
+        (:class:`~sipnav.nav.TargetPrior`); None: off.
     """
 
     def __init__(
@@ -132,6 +134,8 @@ class ClosedLoop:
         lasers: LaserSensors | None = None,
         force_sensor: ForceSensor | None = None,
         observers: list | None = None,
+        target_pose: np.ndarray | None = None,
+        prior_window_mm: float = 0.0,
     ) -> None:
         for name, v in (("image_every", image_every), ("laser_every", laser_every), ("record_every", record_every)):
             if not isinstance(v, int) or v < 1:
@@ -151,6 +155,7 @@ class ClosedLoop:
         self.latency = perception_latency_steps
         self.keep_frames, self.record_every = keep_frames, record_every
         self.observers = list(observers or [])
+        self.target_pose, self.prior_window_mm = target_pose, float(prior_window_mm)
         self.image_shape = (world.config.image_height, world.config.image_width)
         converter = getattr(getattr(world, "bmode", None), "converter", None)
         self.fan_mask = getattr(converter, "fan_mask", None)  # pixels inside the sector (None: not known)
@@ -223,7 +228,7 @@ class ClosedLoop:
         if not error:
             try:
                 result = self.features_fn(frame)
-                feats = self.template.features(result.centroids)
+                feats = self.template.features(result.centroids, *self._prior(T))
             except (ValueError, RuntimeError) as exc:  # perception refused the frame: no features, the watchdog decides
                 error = f"perception: {exc}"
         for ob in self.observers:
@@ -239,6 +244,14 @@ class ClosedLoop:
         if self.keep_frames:
             self.trace.frames.append(frame)
             self.trace.perception.append(result)
+
+    def _prior(self, T: np.ndarray) -> tuple[np.ndarray | None, float]:
+        """Where the planned target expects the anatomy relative to the template, ``(x, z)`` [mm] in the image:
+        the target's position in the probe frame at capture (the anatomy is displaced by it)."""
+        if self.target_pose is None:
+            return None, 0.0
+        p = np.linalg.solve(T, self.target_pose)[:3, 3] * 1000.0
+        return np.array([p[0], 0.0]), self.prior_window_mm
 
     def _stream_fault(self, image: np.ndarray) -> str:
         """``""``, or why the stream's frame is not a new image: the same pixels as the last frame (a frozen

@@ -37,6 +37,7 @@ __all__ = [
     "NavigationSpec",
     "PerceptionSpec",
     "StartPose",
+    "TargetPrior",
     "TimingSpec",
     "WorldSpec",
 ]
@@ -134,6 +135,32 @@ class StartPose:
 
 
 @dataclass(frozen=True)
+class TargetPrior:
+    """A planned target (a body-surface plan, an operator's mark) that breaks Eq. 5's near-ties toward its
+    intercostal space, never overriding a pairing the image clearly prefers (off unless given).
+
+    Attributes
+    ----------
+    plan_error_x_mm: where the plan puts the SIP relative to the true one, along the SIP's x axis
+        (a plan is never exact).
+    window_mm: near-tie window per matched pair [mm] (:func:`sipnav.perception.match_instances`).
+    """
+
+    plan_error_x_mm: float = 0.0
+    window_mm: float = 3.0
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.plan_error_x_mm, (int, float)) and math.isfinite(self.plan_error_x_mm)):
+            raise ValueError(f"TargetPrior: plan_error_x_mm={self.plan_error_x_mm!r} must be finite")
+        if not (isinstance(self.window_mm, (int, float)) and math.isfinite(self.window_mm) and self.window_mm > 0):
+            raise ValueError(f"TargetPrior: window_mm={self.window_mm!r} must be > 0")
+
+    def T_sip_plan(self) -> np.ndarray:
+        """The planned target ``(4, 4)`` in the SIP's probe frame [m]."""
+        return make_T(p=np.array([self.plan_error_x_mm / 1000.0, 0.0, 0.0]))
+
+
+@dataclass(frozen=True)
 class PerceptionSpec:
     """Perception and the template it is matched to.
 
@@ -222,6 +249,7 @@ class NavigationSpec:
     supervisor: the safety supervisor's limits; None runs the bare controller (tests and ablations).
     timing: sensor periods.
     keep_frames: keep every frame and its perception in the trace (memory: about 0.2 MB a frame).
+    target_prior: a planned target that breaks the matching's near-ties toward its space (None: off, the paper).
     """
 
     world: WorldSpec
@@ -231,8 +259,11 @@ class NavigationSpec:
     supervisor: SupervisorLimits | None = field(default_factory=SupervisorLimits)
     timing: TimingSpec = field(default_factory=TimingSpec)
     keep_frames: bool = False
+    target_prior: TargetPrior | None = None
 
     def __post_init__(self) -> None:
+        if self.target_prior is not None and not isinstance(self.target_prior, TargetPrior):
+            raise ValueError(f"NavigationSpec: target_prior={self.target_prior!r} must be a TargetPrior or None")
         for key, kind in (("world", WorldSpec), ("start", StartPose), ("perception", PerceptionSpec),
                           ("control", ControlSpec), ("timing", TimingSpec)):
             if not isinstance(getattr(self, key), kind):

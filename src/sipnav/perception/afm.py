@@ -12,7 +12,8 @@ import numpy as np
 __all__ = ["match_instances", "class_feature", "AnatomicalFeatureMap", "to_probe_point"]
 
 
-def match_instances(query: np.ndarray, template: np.ndarray, tie_mm: float = 0.0) -> list[tuple[int, int]]:
+def match_instances(query: np.ndarray, template: np.ndarray, tie_mm: float = 0.0, prior_shift_mm: np.ndarray | None = None,
+                    prior_window_mm: float = 0.0) -> list[tuple[int, int]]:
     """Optimal one-to-one pairing of query and template centroids (Eq. 5).
 
     ``query (n, 2)`` and ``template (N, 2)`` are centroids in one image space.
@@ -29,6 +30,11 @@ def match_instances(query: np.ndarray, template: np.ndarray, tie_mm: float = 0.0
     mean), since under a probe translation all anatomy moves together. This
     breaks the false equilibrium of two query instances straddling the
     template's centre and matched to its two outer instances.
+
+    Target prior: with ``prior_shift_mm`` ``(2,)`` (where a plan expects the anatomy to sit relative to the
+    template, ``query - template`` [mm]) and ``prior_window_mm > 0``, among the pairings whose cost is within
+    ``prior_window_mm`` per matched pair of the optimum the one whose mean displacement is closest to the
+    prior wins. Only near-ties are decided so: a pairing the image clearly prefers is never overridden.
     """
     query = np.asarray(query, dtype=float).reshape(-1, 2)
     template = np.asarray(template, dtype=float).reshape(-1, 2)
@@ -44,6 +50,15 @@ def match_instances(query: np.ndarray, template: np.ndarray, tie_mm: float = 0.0
         candidates = [[(i, j) for j, i in enumerate(perm)] for perm in itertools.permutations(range(n), N)]
     costs = np.array([sum(dist[i, j] for i, j in c) for c in candidates])
     best = int(np.argmin(costs))
+    if prior_shift_mm is not None and prior_window_mm > 0:
+        prior = np.asarray(prior_shift_mm, dtype=float).reshape(2)
+        near = np.nonzero(costs <= costs[best] + prior_window_mm * min(n, N))[0]
+        if len(near) > 1 and np.all(np.isfinite(prior)):
+            def miss(c):
+                d = np.array([query[i] - template[j] for i, j in c]).mean(axis=0)
+                return float(np.linalg.norm(d - prior))
+
+            return sorted(candidates[int(min(near, key=lambda k: (miss(candidates[k]), costs[k])))])
     if tie_mm > 0:
         near = np.nonzero(costs <= costs[best] + tie_mm)[0]
         if len(near) > 1:
@@ -55,14 +70,15 @@ def match_instances(query: np.ndarray, template: np.ndarray, tie_mm: float = 0.0
     return sorted(candidates[best])
 
 
-def class_feature(query: np.ndarray, template: np.ndarray, tie_mm: float = 0.0) -> tuple[np.ndarray, np.ndarray] | None:
+def class_feature(query: np.ndarray, template: np.ndarray, tie_mm: float = 0.0, prior_shift_mm: np.ndarray | None = None,
+                  prior_window_mm: float = 0.0) -> tuple[np.ndarray, np.ndarray] | None:
     """Location descriptor of one class: ``(query point (2,), template point (2,))``.
 
     The matched centroids are linked and their geometric centre used on both
     sides (a single match gives the centroids themselves). ``None`` when the
     class is missing on either side (it then contributes nothing).
     """
-    pairs = match_instances(query, template, tie_mm)
+    pairs = match_instances(query, template, tie_mm, prior_shift_mm, prior_window_mm)
     if not pairs:
         return None
     qi = [i for i, _ in pairs]
@@ -86,11 +102,15 @@ class AnatomicalFeatureMap:
     template: Mapping[str, np.ndarray]
     tie_mm: float = 0.0
 
-    def features(self, query: Mapping[str, np.ndarray]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-        """Per class ``(p (3,), p* (3,))`` [m] for IBVS; missing classes are left out."""
+    def features(self, query: Mapping[str, np.ndarray], prior_shift_mm: np.ndarray | None = None,
+                 prior_window_mm: float = 0.0) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """Per class ``(p (3,), p* (3,))`` [m] for IBVS; missing classes are left out.
+
+        ``prior_shift_mm``, ``prior_window_mm``: a planned target's expected displacement of the anatomy
+        ``(x, z)`` [mm] that decides near-ties of the matching (see :func:`match_instances`)."""
         out = {}
         for name, tmpl in self.template.items():
-            feat = class_feature(query.get(name, np.zeros((0, 2))), tmpl, self.tie_mm)
+            feat = class_feature(query.get(name, np.zeros((0, 2))), tmpl, self.tie_mm, prior_shift_mm, prior_window_mm)
             if feat is not None:
                 out[name] = (to_probe_point(feat[0]), to_probe_point(feat[1]))
         return out

@@ -86,8 +86,10 @@ class ServoController:
         self.limits = limits or FusionLimits()
         self.max_state_age_s = max_state_age_s
         self.limiter = JointMotionLimiter(kinematics.dq_max, kinematics.ddq_max, kinematics.dddq_max)
+        self._waiting, self._tilt_deg = False, 0.0
 
     def reset(self) -> None:
+        self._waiting, self._tilt_deg = False, 0.0
         for law in (self.normal, self.force, self.ibvs):
             if law is not None:
                 law.reset()
@@ -135,11 +137,31 @@ class ServoController:
     ) -> dict[str, LawOutput]:
         """Each law's output at ``now`` (a disabled law gives a valid zero twist)."""
         zero = LawOutput()
-        return {
+        out = {
             "normal": self.normal.update(lasers, now) if self.normal else zero,
             "force": self.force.update(force, now) if self.force else zero,
             "ibvs": self.ibvs.update(features, now) if self.ibvs else zero,
         }
+        if out["ibvs"].valid and self._settling(out["normal"], lasers):
+            out["ibvs"] = LawOutput(np.zeros(6), True, f"waiting for A-SEE: {self._tilt_deg:.1f} deg off the normal",
+                                    waiting=True)
+        return out
+
+    def _settling(self, normal: LawOutput, lasers: Stamped | None) -> bool:
+        """Whether IBVS waits for A-SEE (``IBVSGains.settle_tilt_deg``, with hysteresis); without valid
+        lasers the last decision stands."""
+        gate = self.ibvs.gains.settle_tilt_deg if self.ibvs is not None else None
+        if gate is None or self.normal is None:
+            return False
+        if normal.valid and lasers is not None:
+            tilt = float(np.degrees(np.max(np.abs(NormalPositioning.tilt_rad(np.asarray(lasers.value, float))))))
+            if math.isfinite(tilt):
+                self._tilt_deg = tilt
+                if tilt > gate:
+                    self._waiting = True
+                elif tilt < 0.6 * gate:
+                    self._waiting = False
+        return self._waiting
 
     def command(
         self, state: RobotState, twist_probe: np.ndarray, laws: dict[str, LawOutput] | None = None

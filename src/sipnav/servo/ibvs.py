@@ -50,6 +50,10 @@ class IBVSGains:
     rearm_factor: once terminated, resume when the weighted error exceeds
         ``rearm_factor * stop_threshold_m``; ``None`` latches (the paper's behaviour).
     max_age_s: features older than this are stale (an image period is 33 ms).
+    settle_tilt_deg: IBVS waits while the lasers say the probe is more than this off the surface normal
+        (in or out of plane), and resumes below 0.6 times it: a tilted beam looks elsewhere at pleural
+        depth, so the in-plane features would pick the target space before A-SEE has turned the probe
+        back (found with a 10 deg in-plane start tilt). None: never waits (the paper).
     """
 
     lam: float = 1.6
@@ -59,8 +63,11 @@ class IBVSGains:
     stop_threshold_m: float = 0.0003
     rearm_factor: float | None = 4.0
     max_age_s: float = 0.1
+    settle_tilt_deg: float | None = 4.0
 
     def __post_init__(self) -> None:
+        if self.settle_tilt_deg is not None and not (math.isfinite(self.settle_tilt_deg) and self.settle_tilt_deg > 0):
+            raise ValueError(f"IBVSGains: settle_tilt_deg={self.settle_tilt_deg!r} must be > 0 or None")
         if not (math.isfinite(self.lam) and self.lam > 0):
             raise ValueError(f"IBVSGains: lam={self.lam!r} must be > 0")
         if self.interaction not in ("point", "paper"):

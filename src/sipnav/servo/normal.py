@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..end_effector import ASeeLayout
 from .types import LawOutput, Stamped, check_fresh
 
 __all__ = ["NormalPositioning", "NormalGains"]
@@ -66,6 +67,13 @@ class NormalPositioning:
     def errors(self, d: np.ndarray) -> np.ndarray:
         """``[e13, e24]`` [m] from readings ``d: (4,)``."""
         return np.array([d[2] - d[0], d[3] - d[1]])
+
+    @staticmethod
+    def tilt_rad(d: np.ndarray, ring_radius_m: float = ASeeLayout().ring_radius_m) -> np.ndarray:
+        """``[out-of-plane, in-plane]`` [rad]: the probe's tilt from the local surface normal that the paired
+        laser differences imply (a plane under two sensors ``2 ring_radius_m`` apart); NaN where a reading is."""
+        e = np.array([d[2] - d[0], d[3] - d[1]], dtype=float)
+        return np.arctan2(e, 2.0 * ring_radius_m)
 
     def update(self, lasers: Stamped | None, now: float) -> LawOutput:
         """Angular velocity command from a stamped ``(4,)`` laser reading [m]."""

@@ -646,8 +646,8 @@ class Supervisor:
             used = {"force": force_law}
         else:
             twist = fuse_twists(normal, ibvs if use_ibvs else zero, force_law, self.controller.limits.axial_owner)
-        if self.state in (State.SERVO, State.DONE) and use_ibvs:
-            # converged: the in-plane motion IBVS asks for has died out
+        if self.state in (State.SERVO, State.DONE) and use_ibvs and not ibvs.waiting:
+            # converged: the in-plane motion IBVS asks for has died out (not merely waiting for A-SEE)
             slack = 2.0 if self.state == State.DONE else 1.0  # hysteresis: leave done only at twice the thresholds
             settled = abs(ibvs.twist[0]) < slack * lim.done_speed_m_s and abs(ibvs.twist[4]) < slack * lim.done_rate_rad_s
             if settled:

@@ -37,12 +37,15 @@ class LawOutput:
     reason: why it is invalid, or a status note.
     fault: True when the input was present but bad (non-finite, malformed):
         a sensor fault, as opposed to data that is merely missing or stale.
+    waiting: a valid zero output because the law waits for another one (IBVS while A-SEE settles):
+        no motion from it, and not a sign of convergence.
     """
 
     twist: np.ndarray = field(default_factory=lambda: np.zeros(6))
     valid: bool = True
     reason: str = ""
     fault: bool = False
+    waiting: bool = False
 
     @staticmethod
     def invalid(reason: str, fault: bool = False) -> "LawOutput":
