@@ -62,6 +62,12 @@ JOBS: tuple[Job, ...] = (
          "results/exp_half/human1/image_strip.png": "docs/figures/experiment_human1_strip.png"}),
     Job("table2_drib_half_tie0", (_exp("results/exp_half_tie0", "--tie-mm", "0"),),
         {"results/exp_half_tie0/table2.txt": "docs/results/table2_drib_half_tie0.txt"}),
+    Job("table2_drib_half_prior", (_exp("results/exp_half_prior", "--target-prior", "2"),),
+        {"results/exp_half_prior/table2.txt": "docs/results/table2_drib_half_prior.txt"}),
+    Job("capture_range", (("capture-range", "--seed", "0", "--out", "results/capture"),),
+        {"results/capture/capture_range.md": "docs/results/capture_range.md",
+         "results/capture/capture_range.json": "docs/results/capture_range.json",
+         "results/capture/capture_range.png": "docs/figures/capture_range.png"}),
     Job("table2_0p4drib", (_exp("results/exp_0p4", "--offset-frac", "0.4"),),
         {"results/exp_0p4/table2.txt": "docs/results/table2_0p4drib.txt",
          "results/exp_0p4/run.json": "docs/results/run_0p4drib.json"}),
@@ -172,7 +178,7 @@ def run_results(root: Path, only: list[str] | None = None, skip_long: bool = Fal
         out = ""
         for c in job.commands:
             proc = subprocess.run([sys.executable, "-m", "sipnav.cli", *c], cwd=root, stdout=subprocess.PIPE, text=True)
-            if proc.returncode not in (0, 1) or (proc.returncode == 1 and c[0] != "faults"):
+            if proc.returncode not in (0, 1) or (proc.returncode == 1 and c[0] not in ("faults", "capture-range")):
                 raise RuntimeError(f"results job {job.name}: `sipnav {shlex.join(c)}` exited {proc.returncode}")
             out = proc.stdout
         if provenance(root, command)["commit"] != started["commit"]:
