@@ -25,7 +25,7 @@ LAYERS = {
     # the rig: hardware drivers, image streams, the two-process deployment (built on the composition)
     "rig": 2,
     # evaluation, campaigns, reports, benchmarks
-    "eval": 3, "bench": 3,
+    "eval": 3, "bench": 3, "envs": 3,
     # the command line
     "cli": 4,
 }
