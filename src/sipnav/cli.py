@@ -424,6 +424,46 @@ def cmd_capture_range(args: argparse.Namespace) -> int:
     return 0 if result.all_reach_the_reference() else 1
 
 
+def cmd_baselines(args: argparse.Namespace) -> int:
+    from .eval.baselines import METHODS, grid_cells, run_baselines, write_baselines
+
+    available = _subjects_file(args.subjects)
+    names = _names(args.only) if args.only else [n for n in available if n.startswith("human")]
+    subjects = _pick_subjects(names, available, "--only")
+    methods = _names(args.methods) if args.methods else list(METHODS)
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown:
+        raise CliError(f"--methods: unknown {', '.join(unknown)}; expected names from {', '.join(METHODS)}")
+    for option, value in (("--trials", args.trials), ("--workers", args.workers)):
+        if value < 1:
+            raise CliError(f"{option}={value} must be >= 1")
+    cells = _config(grid_cells, "capture" if args.grid == "capture" else "star-x", _floats(args.x_frac, "--x-frac"))
+    cfg = _experiment_config(args)
+    result = run_baselines(subjects, methods, cells, cfg, trials=args.trials, seed=args.seed, workers=args.workers,
+                           grid=args.grid)
+    print(f"Baselines ({_perception_label(cfg.perception)} unless a method names another perception; errors vs the "
+          f"breathing-moved reference pose)")
+    print(write_baselines(result, Path(args.out)))
+    print(f"wall time {result.wall_s:.1f} s for {len(result.rows)} trials ({result.workers} workers); results in {args.out}")
+    return 0
+
+
+def cmd_env_score(args: argparse.Namespace) -> int:
+    from .envs import SipNavEnv, SipNavPolicy, reference_score
+
+    if args.episodes < 1:
+        raise CliError(f"--episodes={args.episodes} must be >= 1")
+    env = _config(SipNavEnv, perception=args.perception, offset_frac=args.offset_frac,
+                  features=args.perception == "oracle")  # the oracle policy reads the features it observes
+    score = reference_score(env, SipNavPolicy.for_env(env), episodes=args.episodes, seed=args.seed)
+    out = score.summary() | {"offset_frac": args.offset_frac, "perception": args.perception, "seed": args.seed,
+                             "outcomes": score.outcomes, "subjects": score.subjects}
+    print(f"sipnav/SipNav-v0, the sipnav controller as the policy ({args.perception}), {args.episodes} episodes at "
+          f"{args.offset_frac} d_rib: {sum(score.successes)} reached the SIP, mean return {score.mean_return:.2f}")
+    print(json.dumps(out))
+    return 0
+
+
 def cmd_replay(args: argparse.Namespace) -> int:
     from .eval.replay import replay
     from .lusnet.infer import Segmenter
@@ -820,6 +860,20 @@ def build_parser() -> argparse.ArgumentParser:
     nav_args(p)
     p.set_defaults(func=cmd_capture_range)
 
+    p = sub.add_parser("baselines", help="the method and its baselines on the same subjects, starts and metrics")
+    p.add_argument("--subjects", type=Path, default=None, help="TOML file of subjects (default: packaged)")
+    p.add_argument("--only", default=None, help="comma-separated subjects (default: the humans)")
+    p.add_argument("--methods", default=None, help="comma-separated methods (default: all; see sipnav.eval.baselines)")
+    p.add_argument("--grid", choices=("star-x", "capture"), default="star-x",
+                   help="star-x: the --x-frac offsets along probe x; capture: the capture range's star grid")
+    p.add_argument("--x-frac", dest="x_frac", default="0.2,0.3,0.4", help="x offsets of the star-x grid [rib spacings]")
+    p.add_argument("--trials", type=int, default=1, help="trials per subject and start (default: 1)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="trials run in this many processes")
+    p.add_argument("--out", default="results/baselines")
+    nav_args(p)
+    p.set_defaults(func=cmd_baselines)
+
     p = sub.add_parser("run", help="navigate on the rig a TOML file describes (default: the all-simulated rig)")
     p.add_argument("--rig", default=None, help="rig file (docs/rig/; default: every part simulated)")
     p.add_argument("--role", choices=("all", "scanner", "perception", "controller"), default="all",
@@ -829,6 +883,13 @@ def build_parser() -> argparse.ArgumentParser:
     profile_arg(p)
     p.add_argument("--epoch", type=float, default=0.0, help=argparse.SUPPRESS)  # the simulated body's t = 0 [s]
     p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("env-score", help="the reference score of sipnav/SipNav-v0: the sipnav controller as the policy")
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--offset-frac", type=float, default=0.25, help="start offset in rib spacings")
+    p.add_argument("--perception", choices=("lusnet", "oracle"), default="lusnet")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_env_score)
 
     p = sub.add_parser("replay", help="read a recorded session back, re-run LUS-Net on its images, report")
     p.add_argument("file", type=Path)

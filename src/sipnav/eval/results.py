@@ -68,6 +68,8 @@ JOBS: tuple[Job, ...] = (
         {"results/capture/capture_range.md": "docs/results/capture_range.md",
          "results/capture/capture_range.json": "docs/results/capture_range.json",
          "results/capture/capture_range.png": "docs/figures/capture_range.png"}),
+    Job("env_reference", (("env-score", "--episodes", "10", "--offset-frac", "0.25", "--seed", "0"),),
+        stdout_json="docs/results/env_reference.json"),
     Job("table2_0p4drib", (_exp("results/exp_0p4", "--offset-frac", "0.4"),),
         {"results/exp_0p4/table2.txt": "docs/results/table2_0p4drib.txt",
          "results/exp_0p4/run.json": "docs/results/run_0p4drib.json"}),
