@@ -20,7 +20,9 @@ from ..defaults import DESIRED_FORCE_N, NAVIGATION_S, TEMPLATE_SPACE, TIE_MM
 from ..perception.afm import AnatomicalFeatureMap
 from ..robot import PandaKinematics, SimulatedRobot
 from ..servo import IBVS, ForceRegulation, NormalPositioning, ServoController, Supervisor, SupervisorLimits
+from ..servo.baselines import ConfidenceServo, InPlaneLaw, PhotometricVS
 from ..sim import FaultyWorld, UltrasoundWorld, get_subject
+from ..sim.world import Frame
 from .perception import LUSNetPerception, OraclePerception
 from .session import ClosedLoop, FeatureSource, LoopTrace
 from .spec import ControlSpec, NavigationSpec, PerceptionSpec, WorldSpec
@@ -31,9 +33,11 @@ __all__ = [
     "build_controller",
     "build_navigation",
     "build_world",
+    "make_in_plane_law",
     "make_perception",
     "make_resources",
     "make_template",
+    "reference_frame",
 ]
 
 
@@ -103,14 +107,44 @@ def build_world(spec: WorldSpec) -> tuple[UltrasoundWorld, UltrasoundWorld | Fau
 
 
 def build_controller(
-    kin: PandaKinematics, control: ControlSpec | None = None, supervisor: SupervisorLimits | None = None
+    kin: PandaKinematics, control: ControlSpec | None = None, supervisor: SupervisorLimits | None = None,
+    in_plane: InPlaneLaw | None = None,
 ) -> ServoController | Supervisor:
-    """The three laws (Eq. 1, 6-8, 9) fused and mapped to joints (Eq. 10-12), under the supervisor if limits are given."""
+    """The three laws (Eq. 1, 6-8, 9) fused and mapped to joints (Eq. 10-12), under the supervisor if limits are given.
+
+    ``in_plane``: the law in IBVS's slot (:func:`make_in_plane_law`; default: IBVS with ``control.ibvs``).
+    ``control.asee`` False leaves A-SEE out (the no-A-SEE baseline).
+    """
     control = control or ControlSpec()
+    normal = NormalPositioning(control.normal) if control.asee else None
     ctl = ServoController(
-        kin, NormalPositioning(control.normal), ForceRegulation(control.force), IBVS(control.ibvs), control.fusion
+        kin, normal, ForceRegulation(control.force), in_plane if in_plane is not None else IBVS(control.ibvs),
+        control.fusion,
     )
     return ctl if supervisor is None else Supervisor(ctl, supervisor)
+
+
+def reference_frame(spec: WorldSpec, world: UltrasoundWorld, T_ref: np.ndarray) -> Frame:
+    """The SIP identification frame: the reference pose ``T_ref`` ``(4, 4)`` at ``t = 0`` on the same tissue with its
+    own noise (the frame the paper's metrics compare with, :func:`sipnav.eval.experiment.run_trial`)."""
+    ref_world = UltrasoundWorld(spec.subject, seed=spec.seed, breathing_phase=spec.breathing_phase_rad,
+                                noise_seed=(world.noise_seed + 0x5EF) % 2**31)
+    return ref_world.render(T_ref, 0.0)
+
+
+def make_in_plane_law(control: ControlSpec, world: UltrasoundWorld, reference: Frame | None = None) -> InPlaneLaw:
+    """The in-plane law ``control.image_law`` names: IBVS (Eq. 6-8), or an image baseline on ``world``'s frames
+    (:mod:`sipnav.servo.baselines`; ``"photometric"`` needs the ``reference`` frame at the SIP)."""
+    if control.image_law == "ibvs":
+        return IBVS(control.ibvs)
+    fan = world.bmode.converter.fan_mask
+    if control.image_law == "photometric":
+        if reference is None:
+            raise ValueError("make_in_plane_law: image_law='photometric' needs the reference frame at the SIP")
+        return PhotometricVS(reference.image, world.geometry, fan, control.photometric)
+    if control.image_law == "confidence":
+        return ConfidenceServo(world.geometry, world.config.probe, fan, control.confidence)
+    raise ValueError(f"make_in_plane_law: image_law={control.image_law!r}, expected 'ibvs', 'photometric' or 'confidence'")
 
 
 @dataclass
@@ -128,6 +162,7 @@ class Navigation:
     T_ref: the reference (SIP) pose at ``t = 0``, ``(4, 4)`` base frame [m].
     T_start: the start pose, ``(4, 4)`` base frame [m].
     loop: the closed loop.
+    reference: the SIP frame an image baseline servoes to (:func:`reference_frame`; None for the other laws).
     """
 
     spec: NavigationSpec
@@ -140,6 +175,7 @@ class Navigation:
     T_ref: np.ndarray
     T_start: np.ndarray
     loop: ClosedLoop
+    reference: Frame | None = None
 
     @property
     def supervisor(self) -> Supervisor | None:
@@ -178,7 +214,10 @@ def build_navigation(spec: NavigationSpec, resources: Resources | None = None, o
     T_ref = world.sip_pose(spec.force_n, t=0.0)
     T_start = T_ref @ spec.start.T_sip_start()
     robot = SimulatedRobot(res.kin, res.kin.inverse_kinematics(T_start))
-    controller = build_controller(res.kin, spec.control, spec.supervisor)
+    image_law = spec.control.image_law != "ibvs"
+    reference = reference_frame(spec.world, truth, T_ref) if spec.control.image_law == "photometric" else None
+    in_plane = make_in_plane_law(spec.control, truth, reference)
+    controller = build_controller(res.kin, spec.control, spec.supervisor, in_plane)
     tm = spec.timing
     loop = ClosedLoop(
         world, res.kin, robot, controller, features=res.perception, template=res.template,
@@ -187,5 +226,6 @@ def build_navigation(spec: NavigationSpec, resources: Resources | None = None, o
         record_every=tm.record_every_steps, observers=list(observers or []),
         target_pose=None if spec.target_prior is None else T_ref @ spec.target_prior.T_sip_plan(),
         prior_window_mm=0.0 if spec.target_prior is None else spec.target_prior.window_mm,
+        image_features=image_law,
     )
-    return Navigation(spec, truth, world, res.kin, robot, controller, res, T_ref, T_start, loop)
+    return Navigation(spec, truth, world, res.kin, robot, controller, res, T_ref, T_start, loop, reference)

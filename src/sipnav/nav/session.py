@@ -20,6 +20,7 @@ from ..perception.afm import AnatomicalFeatureMap
 from ..perception.quality import GARBAGE_FRACTION, lit_outside_fan
 from ..robot.panda import PandaKinematics
 from ..robot.sim_robot import SimulatedRobot
+from ..servo.baselines import ImageFeatures
 from ..servo.controller import JointVelocityCommand, ServoController, StopCommand
 from ..servo.types import Stamped
 from ..sim.world import Frame, UltrasoundWorld
@@ -115,6 +116,9 @@ class ClosedLoop:
     record_every: record per-step series every this many steps.
     target_pose, prior_window_mm: a planned target ``(4, 4)`` (base frame) that decides the matching's near-ties
         (:class:`~sipnav.nav.TargetPrior`); None: off.
+    image_features: deliver each frame's features as :class:`~sipnav.servo.baselines.ImageFeatures` (the
+        anatomical features with the frame's image) for an image law in IBVS's slot; the trace and the
+        observers keep the plain features.
     """
 
     def __init__(
@@ -136,6 +140,7 @@ class ClosedLoop:
         observers: list | None = None,
         target_pose: np.ndarray | None = None,
         prior_window_mm: float = 0.0,
+        image_features: bool = False,
     ) -> None:
         for name, v in (("image_every", image_every), ("laser_every", laser_every), ("record_every", record_every)):
             if not isinstance(v, int) or v < 1:
@@ -156,6 +161,7 @@ class ClosedLoop:
         self.keep_frames, self.record_every = keep_frames, record_every
         self.observers = list(observers or [])
         self.target_pose, self.prior_window_mm = target_pose, float(prior_window_mm)
+        self.image_features = bool(image_features)
         self.image_shape = (world.config.image_height, world.config.image_width)
         converter = getattr(getattr(world, "bmode", None), "converter", None)
         self.fan_mask = getattr(converter, "fan_mask", None)  # pixels inside the sector (None: not known)
@@ -238,7 +244,8 @@ class ClosedLoop:
             self.trace.perception_errors.append((t, error))
             return
         # stamped with the acquisition time, so a delayed frame is seen as old
-        self._pending = (k + self.latency, Stamped(frame.t, feats))
+        value = ImageFeatures(feats, frame.image, getattr(result, "note", "")) if self.image_features else feats
+        self._pending = (k + self.latency, Stamped(frame.t, value))
         self.trace.features.append(feats)
         self.trace.frame_t.append(t)
         if self.keep_frames:

@@ -27,6 +27,7 @@ from ..defaults import (
 )
 from ..frames import make_T, rot_x, rot_y, rot_z
 from ..servo import FusionLimits, IBVSGains, NormalGains, SupervisorLimits
+from ..servo.baselines import IMAGE_LAWS, ConfidenceGains, PhotometricGains
 from ..servo.force import ForceGains
 from ..sim.faults import FaultSchedule
 from ..sim.subject import Subject
@@ -195,17 +196,34 @@ class ControlSpec:
     """Gains of the three laws and the joint-space mapping (each validated by its own dataclass).
 
     The force loop's set-point ``force.target_n`` is also the force of the reference (SIP) pose.
+
+    Attributes
+    ----------
+    normal, force, ibvs, fusion: A-SEE (Eq. 1), force (Eq. 9), IBVS (Eq. 6-8), fusion and mapping (Eq. 10-12).
+    image_law: the in-plane law, one of :data:`~sipnav.servo.baselines.IMAGE_LAWS`: ``"ibvs"`` (the method) or
+        an image baseline in its place, ``"photometric"`` (luminance servoing to the reference SIP image, gains
+        ``photometric``) or ``"confidence"`` (confidence-map barycentre rotation, gains ``confidence``).
+    asee: A-SEE normal positioning on (False: the law is off, the no-A-SEE baseline).
     """
 
     normal: NormalGains = field(default_factory=NormalGains)
     force: ForceGains = field(default_factory=ForceGains)
     ibvs: IBVSGains = field(default_factory=IBVSGains)
     fusion: FusionLimits = field(default_factory=FusionLimits)
+    image_law: str = "ibvs"
+    photometric: PhotometricGains = field(default_factory=PhotometricGains)
+    confidence: ConfidenceGains = field(default_factory=ConfidenceGains)
+    asee: bool = True
 
     def __post_init__(self) -> None:
-        for key, kind in (("normal", NormalGains), ("force", ForceGains), ("ibvs", IBVSGains), ("fusion", FusionLimits)):
+        for key, kind in (("normal", NormalGains), ("force", ForceGains), ("ibvs", IBVSGains), ("fusion", FusionLimits),
+                          ("photometric", PhotometricGains), ("confidence", ConfidenceGains)):
             if not isinstance(getattr(self, key), kind):
                 raise ValueError(f"ControlSpec: {key}={getattr(self, key)!r} must be a {kind.__name__}")
+        if self.image_law not in IMAGE_LAWS:
+            raise ValueError(f"ControlSpec: image_law={self.image_law!r}, expected one of {IMAGE_LAWS}")
+        if not isinstance(self.asee, bool):
+            raise ValueError(f"ControlSpec: asee={self.asee!r} must be True or False")
 
 
 @dataclass(frozen=True)

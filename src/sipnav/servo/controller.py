@@ -65,7 +65,8 @@ class ServoController:
     Parameters
     ----------
     kinematics: robot model (probe pose and Jacobian).
-    normal, force, ibvs: the laws (``None`` disables one).
+    normal, force, ibvs: the laws (``None`` disables one). ``ibvs`` is the in-plane law: IBVS (Eq. 6-8) or an
+        image baseline of :mod:`sipnav.servo.baselines` with the same ``update`` / ``reset`` / ``gains`` face.
     limits: speed limits, damping and the owner of the axial velocity.
     max_state_age_s: joint states older than this are stale.
     """
