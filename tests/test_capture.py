@@ -81,7 +81,6 @@ def test_ibvs_waits_for_a_see_after_a_large_in_plane_tilt():
 
     from sipnav.eval.experiment import ExperimentConfig, run_trial
     from sipnav.nav.spec import ControlSpec
-    from sipnav.servo import IBVSGains
 
     subject = get_subject("human3")
     cfg = ExperimentConfig(offset_frac=0.4, start=StartPose(tilt_inplane_deg=-10.0), perception="oracle",
@@ -90,19 +89,7 @@ def test_ibvs_waits_for_a_see_after_a_large_in_plane_tilt():
     ok = run_trial(subject, 0, 0, res, cfg, keep_frames=False).summary
     assert ok["outcome"] == "reference SIP", ok["final_trans_mm_breathing"]
 
-    import sipnav.eval.experiment as ex
-
-    old = ex.ExperimentConfig.navigation_spec
-
-    def no_wait(self, subject, trial, seed):
-        spec = old(self, subject, trial, seed)
-        return replace(spec, control=replace(spec.control, ibvs=IBVSGains(settle_tilt_deg=None)))
-
-    ex.ExperimentConfig.navigation_spec = no_wait
-    try:
-        bad = run_trial(subject, 0, 0, res, cfg, keep_frames=False).summary
-    finally:
-        ex.ExperimentConfig.navigation_spec = old
+    bad = run_trial(subject, 0, 0, res, replace(cfg, settle_tilt_deg=None), keep_frames=False).summary
     assert bad["outcome"] == "neighbouring SIP"
     assert isinstance(ControlSpec().ibvs.settle_tilt_deg, float)
 

@@ -272,6 +272,7 @@ def _experiment_config(args: argparse.Namespace):
         tie_mm=args.tie_mm,
         start=_start(getattr(args, "start", None)),
         plan_error_mm=args.target_prior,
+        **({"settle_tilt_deg": None} if getattr(args, "no_tilt_wait", False) else {}),
     )
 
 
@@ -857,6 +858,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     p.add_argument("--out", default="results/capture")
+    p.add_argument("--no-tilt-wait", action="store_true",
+                   help="IBVS does not wait for A-SEE after a large tilt (the behaviour before the fix, to compare)")
     nav_args(p)
     p.set_defaults(func=cmd_capture_range)
 

@@ -39,7 +39,7 @@ from ..nav import (
     build_navigation,
     make_resources,
 )
-from ..servo import ForceGains, SupervisorLimits
+from ..servo import ForceGains, IBVSGains, SupervisorLimits
 from ..sim import Subject, UltrasoundWorld
 from .metrics import (
     mutual_information,
@@ -81,6 +81,8 @@ class ExperimentConfig:
     limits: the supervisor's limits (when ``supervised``).
     start: the rest of the start perturbation (y, depth, tilts, yaw); its ``offset_x_mm`` is added to the
         deviation along x above (0 by default).
+    settle_tilt_deg: IBVS waits while the probe is more than this off the surface normal
+        (:class:`~sipnav.servo.IBVSGains`; None: never, as before the tilt fix).
     plan_error_mm: switch on the target prior (:class:`~sipnav.nav.TargetPrior`): a plan of the reference SIP
         whose x error is drawn per trial from N(0, plan_error_mm); None: off (the paper's protocol).
     """
@@ -99,6 +101,7 @@ class ExperimentConfig:
     limits: SupervisorLimits = field(default_factory=SupervisorLimits)
     start: StartPose = field(default_factory=StartPose)
     plan_error_mm: float | None = None
+    settle_tilt_deg: float | None = IBVSGains().settle_tilt_deg
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.duration_s) and self.duration_s > 0):
@@ -139,7 +142,8 @@ class ExperimentConfig:
             world=world,
             start=replace(self.start, offset_x_mm=self.offset_for(subject) + self.start.offset_x_mm),
             perception=self.perception_spec(),
-            control=ControlSpec(force=ForceGains(target_n=self.force_n)),
+            control=ControlSpec(force=ForceGains(target_n=self.force_n),
+                                ibvs=IBVSGains(settle_tilt_deg=self.settle_tilt_deg)),
             supervisor=self.limits if self.supervised else None,
             timing=TimingSpec(record_every_steps=33),
             keep_frames=True,
