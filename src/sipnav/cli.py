@@ -383,6 +383,11 @@ def _floats(text: str, option: str) -> tuple[float, ...]:
         raise CliError(f"{option}={text!r}: expected comma-separated numbers ({exc})") from exc
 
 
+#: command-line name -> start axis (:data:`sipnav.eval.capture.AXES`), for --start and capture-range's options
+_AXIS_OPTIONS = {"x_frac": "x_frac", "y": "y_mm", "depth": "depth_mm", "inplane": "inplane_deg",
+                 "outplane": "outplane_deg", "yaw": "yaw_deg"}
+
+
 def _start(text: str | None):
     """``--start "inplane=-10,depth=-5"`` -> a StartPose (x comes from --offset-*)."""
     from .eval.capture import AXES
@@ -394,8 +399,7 @@ def _start(text: str | None):
     for item in text.split(","):
         key, _, value = item.partition("=")
         key = key.strip()
-        name = {"y": "y_mm", "depth": "depth_mm", "inplane": "inplane_deg", "outplane": "outplane_deg",
-                "yaw": "yaw_deg"}.get(key, key)
+        name = _AXIS_OPTIONS.get(key, key)
         if name not in AXES or name == "x_frac" or not value:
             raise CliError(f"--start {item!r}: expected KEY=VALUE with KEY one of y, depth, inplane, outplane, yaw")
         kw[AXES[name][0]] = _floats(value, f"--start {key}")[0]
@@ -409,8 +413,7 @@ def cmd_capture_range(args: argparse.Namespace) -> int:
     names = _names(args.only) if args.only else [n for n in available if n.startswith("human")]
     subjects = _pick_subjects(names, available, "--only")
     values = {}
-    for axis, option in (("x_frac", "x_frac"), ("y_mm", "y"), ("depth_mm", "depth"), ("inplane_deg", "inplane"),
-                         ("outplane_deg", "outplane"), ("yaw_deg", "yaw")):
+    for option, axis in _AXIS_OPTIONS.items():
         text = getattr(args, option)
         if text:
             values[axis] = _floats(text, f"--{option.replace('_', '-')}")

@@ -38,7 +38,7 @@ import numpy as np
 
 from ..nav import ControlSpec, NavigationSpec, Resources, make_perception, make_template
 from ..sim.subject import Subject
-from .capture import CaptureGrid, cell_label, start_for
+from .capture import CaptureGrid, cell_config, cell_label
 from .experiment import ExperimentConfig, TrialResult, run_trial
 
 __all__ = [
@@ -143,11 +143,6 @@ def _template_key(cfg: ExperimentConfig) -> tuple:
     return cfg.perception, float(cfg.tie_mm), cfg.template_space
 
 
-def _cell_config(cfg: BaselineConfig, subject: Subject, cell: dict) -> BaselineConfig:
-    # x is given absolutely by the start; the experiment's own deviation is switched off
-    return replace(cfg, offset_mm=0.0, offset_frac=0.0, start=start_for(cell, subject))
-
-
 def _row(r: TrialResult, cfg: BaselineConfig, subject: Subject, index: int, cell: dict) -> dict:
     s = r.summary
     return {
@@ -175,9 +170,13 @@ def _worker_trial(subject: Subject, trial: int, seed: int, cfg: BaselineConfig, 
         if cfg.perception not in _PERCEPTIONS:
             _PERCEPTIONS[cfg.perception] = make_perception(cfg.perception, threads=1)
         perception = _PERCEPTIONS[cfg.perception]
-    resources = Resources(perception, template, template_image, res.kin)
-    cell_cfg = _cell_config(cfg, subject, cell)
-    return _row(run_trial(subject, trial, seed, resources, cell_cfg, keep_frames=False), cfg, subject, index, cell)
+    return _trial_row(Resources(perception, template, template_image, res.kin), subject, trial, seed, cfg, index, cell)
+
+
+def _trial_row(resources: Resources, subject: Subject, trial: int, seed: int, cfg: BaselineConfig, index: int,
+               cell: dict) -> dict:
+    r = run_trial(subject, trial, seed, resources, cell_config(cfg, subject, cell), keep_frames=False)
+    return _row(r, cfg, subject, index, cell)
 
 
 @dataclass
@@ -243,9 +242,7 @@ def run_baselines(
 
             kin = PandaKinematics()
             for s, k, sd, cfg, i, cell, template, image in jobs:
-                resources = Resources(parent[cfg.perception], template, image, kin)
-                r = run_trial(s, k, sd, resources, _cell_config(cfg, s, cell), keep_frames=False)
-                rows.append(_row(r, cfg, s, i, cell))
+                rows.append(_trial_row(Resources(parent[cfg.perception], template, image, kin), s, k, sd, cfg, i, cell))
                 bar.set_postfix(method=cfg.method, outcome=rows[-1]["outcome"])
                 bar.update()
         else:

@@ -24,7 +24,7 @@ from ..nav import StartPose
 from ..sim.subject import Subject
 from .experiment import ExperimentConfig, TrialResult, run_trial
 
-__all__ = ["AXES", "CaptureGrid", "CaptureResult", "cell_label", "run_capture_range", "start_for", "write_capture_range"]
+__all__ = ["AXES", "CaptureGrid", "CaptureResult", "cell_config", "cell_label", "run_capture_range", "start_for", "write_capture_range"]
 
 #: grid axis -> (StartPose field, unit); ``x_frac`` is the x offset in rib spacings.
 AXES = {
@@ -106,9 +106,10 @@ class CaptureResult:
         return all(r["outcome"] == "reference SIP" for r in self.rows)
 
 
-def _cell_config(cfg: ExperimentConfig, start: StartPose) -> ExperimentConfig:
-    # x is given absolutely by the start; the experiment's own deviation is switched off
-    return replace(cfg, offset_mm=0.0, offset_frac=0.0, start=start)
+def cell_config(cfg: ExperimentConfig, subject: Subject, cell: dict[str, float]) -> ExperimentConfig:
+    """``cfg`` (or a subclass) starting at a grid cell on ``subject``: the cell's start, absolute (the
+    experiment's own deviation along x is switched off)."""
+    return replace(cfg, offset_mm=0.0, offset_frac=0.0, start=start_for(cell, subject))
 
 
 def _row(r: TrialResult, subject: Subject, index: int, cell: dict, start: StartPose) -> dict:
@@ -121,12 +122,15 @@ def _row(r: TrialResult, subject: Subject, index: int, cell: dict, start: StartP
             "rms_true_force_error_n": round(s["rms_true_force_error_n"], 3)}
 
 
+def _run_cell(resources, subject: Subject, trial: int, seed: int, cfg: ExperimentConfig, index: int, cell: dict) -> dict:
+    c = cell_config(cfg, subject, cell)
+    return _row(run_trial(subject, trial, seed, resources, c, keep_frames=False), subject, index, cell, c.start)
+
+
 def _worker_cell(subject: Subject, trial: int, seed: int, cfg: ExperimentConfig, index: int, cell: dict) -> dict:
     from .parallel import worker
 
-    start = start_for(cell, subject)
-    r = run_trial(subject, trial, seed, worker(), _cell_config(cfg, start), keep_frames=False)
-    return _row(r, subject, index, cell, start)
+    return _run_cell(worker(), subject, trial, seed, cfg, index, cell)
 
 
 def run_capture_range(subjects: list[Subject], grid: CaptureGrid | None = None, config: ExperimentConfig | None = None,
@@ -146,10 +150,8 @@ def run_capture_range(subjects: list[Subject], grid: CaptureGrid | None = None, 
     rows = []
     with tqdm(total=len(jobs), desc="capture range", unit="trial", disable=not progress) as bar:
         if workers <= 1:
-            for s, k, sd, c, i, cell in jobs:
-                start = start_for(cell, s)
-                rows.append(_row(run_trial(s, k, sd, resources, _cell_config(c, start), keep_frames=False), s, i, cell,
-                                 start))
+            for job in jobs:
+                rows.append(_run_cell(resources, *job))
                 bar.update()
         else:
             from .parallel import run_parallel
@@ -161,7 +163,7 @@ def run_capture_range(subjects: list[Subject], grid: CaptureGrid | None = None, 
     return CaptureResult(rows, grid, cfg, time.perf_counter() - t0)
 
 
-def _axis_of(row: dict, grid: CaptureGrid) -> tuple[str, float]:
+def _axis_of(row: dict) -> tuple[str, float]:
     """The axis a star-design row varies (``x_frac`` when only x differs from nominal)."""
     for a in AXES:
         if a != "x_frac" and row[a]:
@@ -220,8 +222,8 @@ def _figure(result: CaptureResult, path: Path, title: str) -> None:
     for ax, axis in zip(axs[0], axes_used):
         for i, s in enumerate(subjects):
             pts = [r for r in rows if r["subject"] == s and (
-                grid.design == "full" or _axis_of(r, grid)[0] == axis
-                or (_axis_of(r, grid) == ("x_frac", grid.nominal_x_frac)))]  # the nominal start sits at 0
+                grid.design == "full" or _axis_of(r)[0] == axis
+                or (_axis_of(r) == ("x_frac", grid.nominal_x_frac)))]  # the nominal start sits at 0
             pts.sort(key=lambda r: r[axis])
             xs = [r[axis] for r in pts]
             ys = [r["final_trans_mm_breathing"] for r in pts]

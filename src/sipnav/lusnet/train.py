@@ -97,8 +97,7 @@ class _Concat:
 
     @epoch.setter
     def epoch(self, value: int) -> None:
-        self.a.epoch = value
-        self.b.epoch = value
+        self.a.epoch = value  # the second set's epoch is set per draw (each repeat its own augmentation)
 
     def __len__(self) -> int:
         return len(self.a) + self.repeat * len(self.b)

@@ -28,7 +28,7 @@ from ..sim.world import Frame, UltrasoundWorld
 if TYPE_CHECKING:
     from .perception import PerceptionResult
 
-__all__ = ["ClosedLoop", "LoopTrace", "LoopObserver", "FeatureSource", "ImageSource", "LaserSensors", "ForceSensor", "check_frame"]
+__all__ = ["ClosedLoop", "LoopTrace", "apply_command", "LoopObserver", "FeatureSource", "ImageSource", "LaserSensors", "ForceSensor", "check_frame"]
 
 #: Perception: a frame -> :class:`~sipnav.nav.perception.PerceptionResult` (centroids per class, masks).
 FeatureSource = Callable[[Frame], "PerceptionResult"]
@@ -97,6 +97,22 @@ def check_frame(frame: Frame, shape: tuple[int, int]) -> str:
     if not isinstance(frame.t, (int, float)) or not math.isfinite(frame.t):
         return f"image: time stamp {frame.t!r} is not finite"
     return ""
+
+
+def apply_command(robot, cmd: JointVelocityCommand | StopCommand, stops: list[tuple[float, str]], t: float) -> np.ndarray:
+    """Carry out one controller output on the arm at ``t`` [s]: a latched stop stops it (a fault), any other
+    stop holds it (missing or stale data), a motion command is sent; a stop whose reason differs from the
+    last one in ``stops`` is appended there. Returns the probe twist commanded ``(6,)`` (zero for a stop)."""
+    if isinstance(cmd, StopCommand):
+        if cmd.latched:
+            robot.stop(cmd.reason)
+        else:
+            robot.hold()
+        if not stops or stops[-1][1] != cmd.reason:
+            stops.append((t, cmd.reason))
+        return np.zeros(6)
+    robot.command_joint_velocity(cmd.dq)
+    return cmd.twist_probe
 
 
 class ClosedLoop:
@@ -190,17 +206,8 @@ class ClosedLoop:
             self._features = self._pending[1]
             self._pending = None
         cmd = self.controller.step(t, state, self._lasers, force, self._features)
-        if isinstance(cmd, StopCommand):
-            if cmd.latched:
-                self.robot.stop(cmd.reason)
-            else:
-                self.robot.hold()
-            if not self.trace.stops or self.trace.stops[-1][1] != cmd.reason:
-                self.trace.stops.append((t, cmd.reason))
-            twist = np.zeros(6)
-        else:
-            self.robot.command_joint_velocity(cmd.dq)
-            twist = cmd.twist_probe
+        twist = apply_command(self.robot, cmd, self.trace.stops, t)
+        if not isinstance(cmd, StopCommand):
             reason = getattr(self.robot, "stop_reason", "")
             if getattr(self.robot, "stopped", False) and (not self.trace.stops or self.trace.stops[-1][1] != reason):
                 self.trace.stops.append((t, reason))  # the arm refused the command (a reflex)

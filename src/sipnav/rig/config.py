@@ -96,10 +96,9 @@ def _take(table: dict, section: str, key: str, kinds, default=None, required: bo
             raise RigError(f"{section}.{key}: required here and missing")
         return default
     value = table[key]
-    ok = isinstance(value, kinds) and not (isinstance(value, bool) and bool not in (kinds if isinstance(kinds, tuple) else (kinds,)))
-    if not ok:
-        names = "/".join(k.__name__ for k in (kinds if isinstance(kinds, tuple) else (kinds,)))
-        raise RigError(f"{section}.{key}={value!r}: expected {names}")
+    kinds = kinds if isinstance(kinds, tuple) else (kinds,)
+    if not isinstance(value, kinds) or (isinstance(value, bool) and bool not in kinds):  # TOML true is no number
+        raise RigError(f"{section}.{key}={value!r}: expected {'/'.join(k.__name__ for k in kinds)}")
     if isinstance(value, float) and not math.isfinite(value):
         raise RigError(f"{section}.{key}={value!r}: expected a finite number")
     return value
@@ -298,13 +297,13 @@ def _transport(t: dict) -> TransportConfig:
 
 
 def _limits(t: dict) -> SupervisorLimits:
-    names = {f.name: f for f in fields(SupervisorLimits)}
-    _only(t, "limits", set(names))
+    defaults = SupervisorLimits()
+    _only(t, "limits", {f.name for f in fields(SupervisorLimits)})
     for k, v in t.items():
         if isinstance(v, bool) or not isinstance(v, (int, float)):
             raise RigError(f"limits.{k}={v!r}: expected a number")
     try:
-        return SupervisorLimits(**{k: (type(getattr(SupervisorLimits(), k))(v)) for k, v in t.items()})
+        return SupervisorLimits(**{k: type(getattr(defaults, k))(v) for k, v in t.items()})
     except ValueError as exc:
         raise RigError(f"limits: {exc}") from exc
 

@@ -38,6 +38,11 @@ log = logging.getLogger(__name__)
 DEVICE = "Image_Probe"
 
 
+def _check_port(owner: str, port) -> None:
+    if isinstance(port, bool) or not isinstance(port, int) or not 0 < port < 65536:
+        raise ValueError(f"{owner}: port={port!r} must be an integer in [1, 65535]")
+
+
 def geometry_matrix(geometry: ImageGeometry) -> np.ndarray:
     """IJK-to-probe matrix ``(4, 4)`` [mm] of an image with this geometry (see the module docstring)."""
     g = geometry
@@ -82,8 +87,7 @@ class IGTLImageSource:
                  face_radius_mm: float | None = None, calibration=None) -> None:
         import pyigtl
 
-        if isinstance(port, bool) or not isinstance(port, int) or not 0 < port < 65536:
-            raise ValueError(f"IGTLImageSource: port={port!r} must be an integer in [1, 65535]")
+        _check_port("IGTLImageSource", port)
         self.host, self.port, self.device = host, port, device
         self.client = pyigtl.OpenIGTLinkClient(host=host, port=port, start_now=True)
         self._geo = _GeometrySource(geometry, depth_mm, face_radius_mm, calibration)
@@ -139,8 +143,7 @@ class IGTLImageServer:
     def __init__(self, port: int = 18944, device: str = DEVICE) -> None:
         import pyigtl
 
-        if isinstance(port, bool) or not isinstance(port, int) or not 0 < port < 65536:
-            raise ValueError(f"IGTLImageServer: port={port!r} must be an integer in [1, 65535]")
+        _check_port("IGTLImageServer", port)
         self.port, self.device = port, device
         try:
             self.server = pyigtl.OpenIGTLinkServer(port=port, local_server=True)

@@ -36,10 +36,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import ros2
+from ..defaults import DESIRED_FORCE_N
 from ..frames import pose_distance
+from ..nav.session import apply_command
+from ..record.ros2_mcap import ROS2_TOPICS
 from ..robot.interface import Robot, RobotState
 from ..robot.sim_robot import SimulatedRobot
+from ..ros2 import messages as m
 from ..servo.controller import StopCommand
 from ..servo.types import Stamped
 from .config import RigConfig
@@ -48,18 +51,12 @@ __all__ = ["FeatureInbox", "FrameWorker", "RealTimeSimRobot", "RigController", "
 
 log = logging.getLogger(__name__)
 
-#: Topic -> message kind (:data:`sipnav.ros2.TYPES`) of everything the rig publishes; the recorder's names.
-TOPIC_KINDS = {
-    "/perception/features": "features",
-    "/us/image": "image",
-    "/joint_states": "joint_state",
-    "/probe/twist": "twist",
-    "/probe/wrench": "wrench",
-    "/sensors/lasers": "lasers",
-    "/joint_commands": "joint_state",
-}
+#: Topic -> message kind (:data:`sipnav.ros2.TYPES`) of everything the rig publishes: the recorder's topics
+#: (:data:`sipnav.record.ros2_mcap.ROS2_TOPICS`) and the commanded joint velocities.
+TOPIC_KINDS = {t: ROS2_TOPICS[t] for t in ("/perception/features", "/us/image", "/joint_states", "/probe/twist",
+                                          "/probe/wrench", "/sensors/lasers")} | {"/joint_commands": "joint_state"}
 #: Topic -> ROS 2 type.
-TOPICS = {topic: ros2.TYPES[kind] for topic, kind in TOPIC_KINDS.items()}
+TOPICS = {topic: m.TYPES[kind] for topic, kind in TOPIC_KINDS.items()}
 JOINT_NAMES = tuple(f"panda_joint{i}" for i in range(1, 8))
 ROLES = ("all", "scanner", "perception", "controller")
 
@@ -113,17 +110,13 @@ class FeatureInbox:
         self.latest: Stamped | None = None
         self.received = 0
         self.errors = 0
-        self.last_arrival: float | None = None
         self.latencies_s: list[float] = []
 
     def on_message(self, payload: bytes, attachment) -> None:
-        from ..ros2.messages import decode_features
-
-        t, feats, error = decode_features(payload)
+        t, feats, error = m.decode_features(payload)
         now = time.time()
         with self._lock:
             self.received += 1
-            self.last_arrival = now
             self.latencies_s.append(now - t)
             if error:
                 self.errors += 1
@@ -177,14 +170,8 @@ class RigController:
             read = getattr(self.lasers, "read", None)
             self._lasers = read() if read is not None else Stamped(now, self.lasers.laser_distances(T, tw))
         cmd = self.controller.step(now, state, self._lasers, force, self.inbox.get())
-        if isinstance(cmd, StopCommand):
-            self.robot.stop(cmd.reason) if cmd.latched else self.robot.hold()
-            twist, dq = np.zeros(6), np.zeros(7)
-            if not self.stops or self.stops[-1][1] != cmd.reason:
-                self.stops.append((now, cmd.reason))
-        else:
-            self.robot.command_joint_velocity(cmd.dq)
-            twist, dq = cmd.twist_probe, cmd.dq
+        twist = apply_command(self.robot, cmd, self.stops, now)
+        dq = np.zeros(7) if isinstance(cmd, StopCommand) else cmd.dq
         st = getattr(getattr(self.controller, "state", None), "value", "")
         if st != self._state:
             self._state = st
@@ -203,8 +190,6 @@ class RigController:
                 "true_force_n": round(float(self.truth.true_force(T, tw)), 3)}
 
     def _publish(self, now, state, T, force, twist, dq) -> None:
-        from ..ros2 import messages as m
-
         p = self.publish
         if "/joint_states" in p:
             p["/joint_states"].put(m.encode_joint_state(now, JOINT_NAMES, state.q, state.dq))
@@ -270,7 +255,7 @@ def _sim_parts(rig: RigConfig):
     truth, _ = build_world(WorldSpec(subject, seed=rig.sim.seed))
     frac = 0.25 if rig.sim.offset_frac is None else rig.sim.offset_frac
     offset = rig.sim.offset_mm if rig.sim.offset_mm is not None else frac * subject.rib_spacing_mm
-    T_ref = truth.sip_pose(3.5, t=0.0)
+    T_ref = truth.sip_pose(DESIRED_FORCE_N, t=0.0)
     return truth, T_ref, T_ref @ StartPose(offset).T_sip_start(), PandaKinematics()
 
 
@@ -331,14 +316,13 @@ def run_controller(rig: RigConfig, out: Path, epoch: float, stop: threading.Even
 
 def run_scanner(rig: RigConfig, out: Path, epoch: float, stop: threading.Event) -> dict:
     """The simulated scanner: renders at the pose ``/joint_states`` reports and streams it over OpenIGTLink."""
-    from ..ros2.messages import decode_joint_state
     from .igtl import IGTLImageServer
 
     truth, _, _, kin = _sim_parts(rig)
     latest: dict = {}
 
     def on_joints(payload: bytes, attachment) -> None:
-        latest["q"] = decode_joint_state(payload)[2]
+        latest["q"] = m.decode_joint_state(payload)[2]
 
     server = IGTLImageServer(rig.image.port)
     node = _zenoh_node(rig, "sipnav_sim_scanner", router=False)
@@ -408,7 +392,6 @@ class FrameWorker:
 
 def run_perception(rig: RigConfig, out: Path, epoch: float, stop: threading.Event) -> dict:
     from ..nav.build import make_perception, make_template
-    from ..ros2 import messages as m
 
     perception = make_perception(rig.perception.kind, threads=rig.perception.threads)
     template, _ = make_template(perception)

@@ -31,7 +31,7 @@ import logging
 import math
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable
 
 __all__ = [
@@ -171,12 +171,11 @@ class ZenohConfig:
 
 @dataclass
 class TopicStats:
-    """What one publisher sent or one subscription received."""
+    """What one subscription received: messages, and messages lost (gaps in the publisher's sequence numbers)."""
 
     messages: int = 0
-    lost: int = 0  # sequence gaps seen by a subscription
+    lost: int = 0
     last_seq: int | None = None
-    latencies_s: list[float] = field(default_factory=list)
 
 
 class ZenohNode:
@@ -214,15 +213,20 @@ class ZenohNode:
         _check_name("ZenohNode", "topic", topic)
         return (self.config.namespace + topic) if self.config.namespace else topic
 
-    def publisher(self, topic: str, ros_type: str) -> "Publisher":
-        """A publisher of ``ros_type`` messages (CDR bytes) on ``topic``."""
+    def _endpoint(self, topic: str, ros_type: str, kind: str) -> tuple[str, str]:
+        """``(fully qualified topic, data key expression)`` of a new publisher (``MP``) or subscription (``MS``),
+        announced to the graph with its liveliness token."""
         from ..ros2.messages import type_hash
 
         fq, h = self._topic(topic), type_hash(ros_type)
-        eid = next(self._eids)
-        key = topic_keyexpr(self.config.domain_id, fq, ros_type, h)
         self._tokens.append(self.session.liveliness().declare_token(liveliness_keyexpr(
-            self.config.domain_id, self.zid, 0, eid, "MP", self.config.namespace, self.name, fq, ros_type, h)))
+            self.config.domain_id, self.zid, 0, next(self._eids), kind, self.config.namespace, self.name, fq,
+            ros_type, h)))
+        return fq, topic_keyexpr(self.config.domain_id, fq, ros_type, h)
+
+    def publisher(self, topic: str, ros_type: str) -> "Publisher":
+        """A publisher of ``ros_type`` messages (CDR bytes) on ``topic``."""
+        fq, key = self._endpoint(topic, ros_type, "MP")
         pub = Publisher(self, self.session.declare_publisher(key), key, fq, ros_type)
         self._publishers.append(pub)
         return pub
@@ -232,11 +236,7 @@ class ZenohNode:
 
         A callback that raises is logged and the subscription goes on. Returns the
         subscription's live statistics (messages, sequence gaps)."""
-        from ..ros2.messages import type_hash
-
-        fq, h = self._topic(topic), type_hash(ros_type)
-        eid = next(self._eids)
-        key = topic_keyexpr(self.config.domain_id, fq, ros_type, h)
+        fq, key = self._endpoint(topic, ros_type, "MS")
         stats = TopicStats()
 
         def handler(sample) -> None:
@@ -253,8 +253,6 @@ class ZenohNode:
             except Exception:  # a bad message must not kill the subscription
                 log.exception("subscription %s: callback failed", fq)
 
-        self._tokens.append(self.session.liveliness().declare_token(liveliness_keyexpr(
-            self.config.domain_id, self.zid, 0, eid, "MS", self.config.namespace, self.name, fq, ros_type, h)))
         self._subscribers.append(self.session.declare_subscriber(key, handler))
         return stats
 
