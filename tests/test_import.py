@@ -114,7 +114,7 @@ def test_training_mixes_labelled_scanner_frames_into_the_simulated_set(tmp_path)
     sim = SegmentationDataset(read_manifest(tmp_path / "sim"), size=(64, 64))
     real = SegmentationDataset(read_manifest(tmp_path / "real"), size=(64, 64), physical=True,
                                augment=lambda im, m, rng: (np.clip(im.astype(int) + rng.integers(-9, 9), 0, 255).astype(np.uint8), m))
-    both = _Concat(sim, real, repeat=3)
+    both = _Concat(sim, [(real, 3)])
     assert len(both) == 3 + 3 * 2
     assert torch.equal(both[0][0], sim[0][0])
     first, again = both[3][0], both[5][0]  # the same real frame, two draws in one epoch

@@ -97,9 +97,10 @@ def cmd_dataset_generate(args: argparse.Namespace) -> int:
     from .lusnet.generate import generate_dataset
 
     subjects = _pick_subjects(_names(args.subjects), _subjects_file(args.subjects_file), "--subjects")
-    from .lusnet.generate import ScannerSampling
+    from .lusnet.generate import PoseSampling, ScannerSampling
 
     manifest = generate_dataset(subjects, Path(args.out), args.per_subject, seed=args.seed,
+                                sampling=PoseSampling.randomised() if args.randomise else None,
                                 scanner=ScannerSampling() if args.randomise else None)
     print(f"wrote {args.per_subject * len(subjects)} samples; manifest {manifest}")
     return 0
@@ -125,12 +126,14 @@ def cmd_train(args: argparse.Namespace) -> int:
         raise CliError(f"--style-clips={args.style_clips!r} is not a folder of clips")
     if args.init is not None and not Path(args.init).is_file():
         raise CliError(f"--init={str(args.init)!r}: no such weights file")
-    if args.mix is not None and not Path(args.mix).is_dir():
-        raise CliError(f"--mix={args.mix!r} is not a data set folder")
+    for flag, value in (("--mix", args.mix), ("--pseudo", args.pseudo)):
+        if value is not None and not Path(value).is_dir():
+            raise CliError(f"{flag}={value!r} is not a data set folder")
     summary = train(Path(args.data), Path(args.out), _names(args.subjects) if args.subjects else None,
                     _names(args.val_subjects) if args.val_subjects else None, cfg, resume=args.resume,
                     init=args.init, physical=args.physical, mix_dir=Path(args.mix) if args.mix else None,
-                    mix_subjects=_names(args.mix_subjects) if args.mix_subjects else None, mix_repeat=args.mix_repeat)
+                    mix_subjects=_names(args.mix_subjects) if args.mix_subjects else None, mix_repeat=args.mix_repeat,
+                    pseudo_dir=Path(args.pseudo) if args.pseudo else None, pseudo_repeat=args.pseudo_repeat)
     print(f"trained {len(summary['history'])} epochs in {summary['train_minutes']:.1f} min; last epoch {summary['history'][-1]}")
     print(f"weights: {Path(args.out) / 'model.safetensors'}")
     return 0
@@ -144,6 +147,23 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     result = evaluate(model, Path(args.data), _names(args.subjects) if args.subjects else None)
     print(f"Dice PL {result['dice_pl']:.3f}  RS {result['dice_rs']:.3f}  on {result['images']} images")
     print(json.dumps(result))
+    return 0
+
+
+def cmd_pseudo_label(args: argparse.Namespace) -> int:
+    from .lusnet.infer import Segmenter
+    from .lusnet.pseudo import pseudo_label
+
+    if args.weights is not None and not Path(args.weights).is_file():
+        raise CliError(f"--weights={str(args.weights)!r}: no such weights file")
+    seg = Segmenter(args.weights, backend="torch", threads=args.threads) if args.weights else Segmenter(threads=args.threads)
+    try:
+        info = pseudo_label(seg, Path(args.clips), Path(args.out), every=args.every,
+                            exclude_people=tuple(_names(args.exclude_people)) if args.exclude_people else (),
+                            keep=args.keep)
+    except (ValueError, FileNotFoundError, FileExistsError) as exc:
+        raise CliError(str(exc)) from exc
+    print(json.dumps(info))
     return 0
 
 
@@ -698,7 +718,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="results/dataset")
     p.add_argument("--randomise", action="store_true",
-                   help="domain randomisation: probes, scanner settings, tissue looks and export effects vary")
+                   help="domain randomisation: probes, scanner settings, tissue looks and export effects vary, "
+                        "views turn about the beam and 15%% are transverse intercostal views")
     p.set_defaults(func=cmd_dataset_generate)
     p = ds.add_parser("import", help="import an image folder and one mask folder per class into sipnav's layout")
     p.add_argument("--images", required=True, type=Path)
@@ -737,6 +758,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mix", default=None, help="a labelled set of scanner frames to train on together with --data")
     p.add_argument("--mix-subjects", default=None, help="subjects of --mix to use (default: all)")
     p.add_argument("--mix-repeat", type=int, default=1, help="times each --mix frame is drawn per epoch")
+    p.add_argument("--pseudo", default=None,
+                   help="pseudo-labelled scanner frames (sipnav pseudo-label) to train on as well: self-training")
+    p.add_argument("--pseudo-repeat", type=int, default=1, help="times each --pseudo frame is drawn per epoch")
     p.add_argument("--epochs", type=int, default=16)
     p.add_argument("--batch-size", type=int, default=4)
     p.add_argument("--lr", type=float, default=2e-4)
@@ -801,6 +825,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--depth-mm", type=float, default=None, help="imaging depth of the frames, if known")
     p.add_argument("--radius-mm", type=float, default=None, help="probe face radius (default 50 mm) when the depth is not known")
     p.set_defaults(func=cmd_segment)
+
+    p = sub.add_parser("pseudo-label", help="a teacher's surest masks on unlabelled clips, for train --pseudo")
+    p.add_argument("--clips", default="../shared/data/lus-real-cc-by/clips", help="folder of unlabelled clips")
+    p.add_argument("--weights", default=None, help="teacher weights (default: the shipped model)")
+    p.add_argument("--every", type=int, default=10, help="every N-th frame of each clip")
+    p.add_argument("--exclude-people", default=None,
+                   help="comma-separated people whose clips are never read (the held-out test people, ...)")
+    p.add_argument("--keep", type=float, default=0.5, help="share of frames kept, the teacher's surest first")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=cmd_pseudo_label)
 
     p = sub.add_parser("export-onnx", help="export LUS-Net weights to ONNX")
     p.add_argument("--weights", required=True)

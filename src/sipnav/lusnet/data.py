@@ -153,11 +153,11 @@ def network_grid(size: tuple[int, int] = (256, 256)) -> ImageGeometry:
 
 
 def _to_network_grid(img: np.ndarray, masks: np.ndarray, size: tuple[int, int], sample: Sample):
-    from ..perception.fan import FanError, detect_fan, resample_to_grid
+    from ..perception.fan import Fan, FanError, detect_fan, resample_to_grid
 
     geometry = network_grid(size)
-    try:
-        fan = detect_fan(img)
+    try:  # the fan the manifest names (the clip's, which labels were drawn in), else the frame's own
+        fan = Fan.from_row(sample.meta, img.shape) or detect_fan(img)
     except FanError as exc:
         raise DatasetError(f"{str(sample.image)!r}: {exc}") from exc
     grid, _ = resample_to_grid(img, fan, geometry)

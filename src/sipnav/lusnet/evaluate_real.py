@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..perception.fan import FanError, detect_fan, resample_to_grid
+from ..perception.fan import Fan, FanError, detect_fan, resample_to_grid
 from .data import DatasetError, load_sample, read_manifest
 from .metrics import dice, line_distance_mm
 
@@ -38,7 +38,14 @@ def _split(samples, split: str | None, root) -> list:
 
 
 def _fan_of(sample, img, clips_dir):
-    """The fan a labelled frame's masks were drawn in: its clip's (``clip_fan``) when known, else its own."""
+    """The fan a labelled frame's masks were drawn in: the manifest's, else its clip's (``clip_fan``) when
+    known, else its own."""
+    try:
+        fan = Fan.from_row(sample.meta, img.shape)
+    except FanError as exc:
+        raise DatasetError(f"{sample.id}: {exc}") from exc
+    if fan is not None:
+        return fan
     clip = sample.meta.get("clip")
     if clip and clips_dir is not None and (Path(clips_dir) / clip).is_file():
         from .labels import clip_fan

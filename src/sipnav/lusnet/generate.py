@@ -10,6 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..frames import make_T, rot_z
 from ..sim import UltrasoundWorld
 from ..sim.bmode import BModeSettings
 from ..sim.probe import ConvexProbe
@@ -31,6 +32,11 @@ class PoseSampling:
     tilt_deg: uniform range of tilt about the probe's x and y axes.
     force_n: uniform range of the contact force.
     spaces: intercostal spaces drawn from (0 = the SIP's).
+    yaw_deg: uniform range of the probe's turn about its beam axis (0: the paper's longitudinal views).
+    p_transverse: share of transverse intercostal views: the probe turned 90 deg (+- ``yaw_deg``) to lie
+        along an intercostal space, within ``transverse_offset`` rib spacings of its centre, so the pleural
+        line crosses the whole sector and no rib shadows it (the other standard LUS view; without such
+        frames a network learns that every frame has shadows).
     """
 
     offset_mm: float = 20.0
@@ -38,6 +44,33 @@ class PoseSampling:
     tilt_deg: float = 10.0
     force_n: tuple[float, float] = (2.0, 5.0)
     spaces: tuple[int, ...] = (-1, 0, 1)
+    yaw_deg: float = 0.0
+    p_transverse: float = 0.0
+    transverse_offset: float = 0.2
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.p_transverse <= 1.0:
+            raise ValueError(f"PoseSampling: p_transverse={self.p_transverse!r} must be in [0, 1]")
+        if not 0.0 <= self.yaw_deg <= 45.0:
+            raise ValueError(f"PoseSampling: yaw_deg={self.yaw_deg!r} must be in [0, 45] deg")
+
+    @classmethod
+    def randomised(cls) -> "PoseSampling":
+        """The views of ``sipnav dataset generate --randomise``: the paper's, turned by up to 10 deg about
+        the beam, and 15 % transverse intercostal views."""
+        return cls(yaw_deg=10.0, p_transverse=0.15)
+
+    def draw(self, subject: Subject, rng: np.random.Generator) -> tuple[float, float, float]:
+        """``(u_mm, v_mm, yaw_rad)`` of one view."""
+        space = int(rng.choice(self.spaces))
+        yaw = rng.uniform(-self.yaw_deg, self.yaw_deg) if self.yaw_deg > 0 else 0.0
+        if self.p_transverse > 0 and rng.uniform() < self.p_transverse:
+            du = rng.uniform(-self.transverse_offset, self.transverse_offset) * subject.rib_spacing_mm
+            u, yaw = space * subject.rib_spacing_mm + du, yaw + 90.0 * float(rng.choice((-1, 1)))
+        else:
+            u = space * subject.rib_spacing_mm + rng.uniform(-self.offset_mm, self.offset_mm)
+        v = rng.uniform(-self.lateral_mm, self.lateral_mm)
+        return float(u), float(v), math.radians(yaw)
 
 
 @dataclass(frozen=True)
@@ -170,14 +203,15 @@ def generate_dataset(
             if scanner is not None and i % scanner.chunk == 0:
                 look, cfg = scanner.draw(subject, rng)
                 world = UltrasoundWorld(look, config=cfg, seed=seed * 1000 + si, breathing_phase=phase)
-            space = int(rng.choice(sampling.spaces))
-            u = space * subject.rib_spacing_mm + rng.uniform(-sampling.offset_mm, sampling.offset_mm)
-            v = rng.uniform(-sampling.lateral_mm, sampling.lateral_mm)
+            u, v, yaw = sampling.draw(subject, rng)
             tx, ty = np.radians(rng.uniform(-sampling.tilt_deg, sampling.tilt_deg, 2))
             force = rng.uniform(*sampling.force_n)
             t = rng.uniform(0, 1.0 / subject.breathing_rate_hz)
             delta = world.indentation_for_force(force, u, v, t)
-            frame = world.render(world.surface_pose(u, v, delta, t, tilt_x_rad=tx, tilt_y_rad=ty), t)
+            pose = world.surface_pose(u, v, delta, t, tilt_x_rad=tx, tilt_y_rad=ty)
+            if yaw:
+                pose = pose @ make_T(rot_z(yaw))
+            frame = world.render(pose, t)
             image, pl, rs = frame.image, frame.pl_mask, frame.rs_mask
             if scanner is not None:
                 image, pl, rs = scanner.export(image, (pl, rs), rng)
@@ -196,6 +230,7 @@ def generate_dataset(
                     "v_mm": round(v, 3),
                     "tilt_x_deg": round(math.degrees(tx), 3),
                     "tilt_y_deg": round(math.degrees(ty), 3),
+                    "yaw_deg": round(math.degrees(yaw), 3),
                     "force_n": round(force, 3),
                     "t_s": round(t, 4),
                     "seed": world.seed,

@@ -44,7 +44,8 @@ def fan_bbox(image: np.ndarray, threshold: int = 12) -> tuple[int, int, int, int
 
 
 def export_onnx(model, path: str | Path, size: tuple[int, int] = (256, 256)) -> Path:
-    """Export ``model`` to ONNX with a dynamic batch axis at input ``(B, 1, H, W)``."""
+    """Export ``model`` to ONNX at input ``(B, 1, H, W)``, batch, height and width dynamic (the network is
+    fully convolutional: any H, W that are multiples of :func:`size_multiple` run as traced)."""
     import torch
 
     path = Path(path)
@@ -56,7 +57,7 @@ def export_onnx(model, path: str | Path, size: tuple[int, int] = (256, 256)) -> 
         str(path),
         input_names=["image"],
         output_names=["logits"],
-        dynamic_axes={"image": {0: "batch"}, "logits": {0: "batch"}},
+        dynamic_axes={"image": {0: "batch", 2: "height", 3: "width"}, "logits": {0: "batch", 2: "height", 3: "width"}},
         opset_version=17,
         dynamo=False,
     )
@@ -166,6 +167,11 @@ class Segmenter:
             prob[c, y0:y1, x0:x1] = cv2.resize(prob_small[c], (x1 - x0, y1 - y0), interpolation=cv2.INTER_LINEAR)
         return Segmentation(pl=prob[0] > self.threshold, rs=prob[1] > self.threshold, prob=prob)
 
+    def size_multiple(self) -> int:
+        """Input height and width must be multiples of this (stem stride x the U-Nets' poolings)."""
+        c = self.model.config
+        return c.stem_stride * 2 ** (len(c.features) - 1)
+
     def network_geometry(self):
         """The probe-frame grid the network was trained on (:func:`~sipnav.lusnet.data.network_grid`)."""
         from .data import network_grid
@@ -199,17 +205,27 @@ class Segmenter:
         return Segmentation(pl=prob[0] > self.threshold, rs=prob[1] > self.threshold, prob=prob)
 
     def predict_physical(self, image: np.ndarray, fan=None, depth_mm: float | None = None,
-                         face_radius_mm: float | None = None) -> Segmentation:
+                         face_radius_mm: float | None = None, cover: bool = True, flip: bool = False) -> Segmentation:
         """Segment a scanner frame at the network's physical scale: find the fan (or take ``fan``),
-        resample it to the training grid in mm (:func:`sipnav.perception.fan.resample_to_grid`), run the
-        network, and map the probabilities back to the frame's pixels. A frame without a detectable fan
-        raises :class:`~sipnav.perception.fan.FanError`."""
-        from ..perception.fan import detect_fan, resample_to_grid
+        resample it to the training grid's mm per pixel (:func:`sipnav.perception.fan.resample_to_grid`), run
+        the network, and map the probabilities back to the frame's pixels. A frame without a detectable fan
+        raises :class:`~sipnav.perception.fan.FanError`.
+
+        ``cover``: the grid grows to hold the whole fan (:func:`~sipnav.perception.fan.covering_grid`; the
+        network is fully convolutional), so a wide or deep scan is segmented to its edges and its bottom;
+        False crops it to the training grid's extent. ``flip``: average with the mirrored frame's prediction
+        (test-time augmentation: twice the compute, used for pseudo-labels)."""
+        from ..perception.fan import covering_grid, detect_fan, resample_to_grid
 
         image = self._check(image)
         fan = fan if fan is not None else detect_fan(image)
-        grid, mapping = resample_to_grid(image, fan, self.network_geometry(), depth_mm, face_radius_mm)
-        logit = self.logits(grid.astype(np.float32)[None, None] / 255.0)[0]
-        prob_grid = 1.0 / (1.0 + np.exp(-logit))
+        geometry = self.network_geometry()
+        if cover:
+            geometry = covering_grid(fan, geometry, depth_mm, face_radius_mm, multiple=self.size_multiple())
+        grid, mapping = resample_to_grid(image, fan, geometry, depth_mm, face_radius_mm)
+        x = grid.astype(np.float32)[None, None] / 255.0
+        prob_grid = 1.0 / (1.0 + np.exp(-self.logits(x)[0]))
+        if flip:  # the grid is symmetric about the beam axis (x = 0)
+            prob_grid = 0.5 * (prob_grid + (1.0 / (1.0 + np.exp(-self.logits(x[..., ::-1].copy())[0])))[..., ::-1])
         prob = np.stack([mapping.to_source(prob_grid[c]) for c in range(len(CLASSES))])
         return Segmentation(pl=prob[0] > self.threshold, rs=prob[1] > self.threshold, prob=prob)

@@ -220,7 +220,8 @@ def build_real_set(annotations: str | Path, clips: str | Path, out: str | Path, 
     for f in files:
         ann = load_annotation(f)
         frame = decode_frame(clips / ann.clip, ann.frame)
-        pl, rs, s = rasterise(ann, frame, clip_fan(clips / ann.clip))
+        fan = clip_fan(clips / ann.clip)
+        pl, rs, s = rasterise(ann, frame, fan)
         subject = subject_of_clip(ann.clip)
         if subject not in splits:
             raise LabelError(f"annotation {str(f)!r}: subject {subject!r} has no split (known: {sorted(splits)})")
@@ -229,7 +230,7 @@ def build_real_set(annotations: str | Path, clips: str | Path, out: str | Path, 
         cv2.imwrite(str(out / "masks" / f"{ann.id}_rs.png"), rs * 255)
         rows.append({"id": ann.id, "subject": subject, "image": f"images/{ann.id}.png", "pl": f"masks/{ann.id}_pl.png",
                      "rs": f"masks/{ann.id}_rs.png", "clip": ann.clip, "frame": ann.frame,
-                     "mm_per_px": round(s, 4), "split": splits[subject]})
+                     "mm_per_px": round(s, 4), "split": splits[subject]} | fan.to_row())
     with (out / "manifest.csv").open("w", newline="") as fh:
         wr = csv.DictWriter(fh, fieldnames=list(rows[0]))
         wr.writeheader()

@@ -86,10 +86,10 @@ class _StyledAugment:
 
 
 class _Concat:
-    """Two data sets as one, the second repeated ``repeat`` times (its frames drawn that often per epoch)."""
+    """Data sets as one: the first once, each further ``(set, repeat)`` drawn ``repeat`` times per epoch."""
 
-    def __init__(self, a, b, repeat: int) -> None:
-        self.a, self.b, self.repeat = a, b, repeat
+    def __init__(self, a, extra: list[tuple[object, int]]) -> None:
+        self.a, self.extra = a, list(extra)
 
     @property
     def epoch(self) -> int:
@@ -97,17 +97,21 @@ class _Concat:
 
     @epoch.setter
     def epoch(self, value: int) -> None:
-        self.a.epoch = value  # the second set's epoch is set per draw (each repeat its own augmentation)
+        self.a.epoch = value  # the other sets' epochs are set per draw (each repeat its own augmentation)
 
     def __len__(self) -> int:
-        return len(self.a) + self.repeat * len(self.b)
+        return len(self.a) + sum(r * len(b) for b, r in self.extra)
 
     def __getitem__(self, i: int):
         if i < len(self.a):
             return self.a[i]
         j = i - len(self.a)
-        self.b.epoch = self.a.epoch * self.repeat + j // len(self.b)  # each repeat its own augmentation
-        return self.b[j % len(self.b)]
+        for b, r in self.extra:
+            if j < r * len(b):
+                b.epoch = self.a.epoch * r + j // len(b)  # each repeat its own augmentation
+                return b[j % len(b)]
+            j -= r * len(b)
+        raise IndexError(i)
 
 
 def train(
@@ -124,6 +128,8 @@ def train(
     mix_dir: Path | None = None,
     mix_subjects: list[str] | None = None,
     mix_repeat: int = 1,
+    pseudo_dir: Path | None = None,
+    pseudo_repeat: int = 1,
 ) -> dict:
     """Train LUS-Net; checkpoints ``out_dir/last.pt`` every epoch (resumable), writes
     ``out_dir/model.safetensors`` and ``out_dir/history.json``. Returns the summary.
@@ -135,7 +141,11 @@ def train(
     ``mix_dir``: a second, labelled set of scanner frames (e.g. ``sipnav label build``'s, its
     ``mix_subjects`` only) trained on together with ``data_dir``, each frame ``mix_repeat`` times
     per epoch (resampled through its fan, as ``physical``): the simulator keeps the network's
-    grip on the simulated anatomy while the real frames pull it towards real images."""
+    grip on the simulated anatomy while the real frames pull it towards real images.
+
+    ``pseudo_dir``: scanner frames labelled by a teacher network (``sipnav pseudo-label``,
+    :func:`~sipnav.lusnet.pseudo.pseudo_label`), mixed in the same way, each ``pseudo_repeat`` times:
+    self-training on unlabelled real frames."""
     from tqdm import tqdm
 
     cfg = config or TrainConfig()
@@ -178,14 +188,20 @@ def train(
         augment = _StyledAugment(FourierStyle(np.stack([f for _, f in real]), p=cfg.style_p), augment)
     ds = SegmentationDataset(samples, size=model.config.input_size, augment=augment, seed=cfg.seed,
                              physical=physical)
-    if mix_dir is not None:
-        if isinstance(mix_repeat, bool) or not isinstance(mix_repeat, int) or mix_repeat < 1:
-            raise ValueError(f"train: mix_repeat={mix_repeat!r} must be an integer >= 1")
-        mixed = SegmentationDataset(read_manifest(mix_dir, mix_subjects), size=model.config.input_size,
-                                    augment=augment, seed=cfg.seed + 1, physical=True)
-        ds = _Concat(ds, mixed, mix_repeat)
-        log.info("mixing %d labelled scanner frames (x%d per epoch) into %d training frames", len(mixed), mix_repeat,
-                 len(samples))
+    extra = []
+    for k, (name, where, subjects, repeat) in enumerate((("mix", mix_dir, mix_subjects, mix_repeat),
+                                                         ("pseudo", pseudo_dir, None, pseudo_repeat))):
+        if where is None:
+            continue
+        if isinstance(repeat, bool) or not isinstance(repeat, int) or repeat < 1:
+            raise ValueError(f"train: {name}_repeat={repeat!r} must be an integer >= 1")
+        part = SegmentationDataset(read_manifest(where, subjects), size=model.config.input_size,
+                                   augment=augment, seed=cfg.seed + 1 + k, physical=True)
+        extra.append((part, repeat))
+        log.info("mixing %d %s scanner frames (x%d per epoch) into %d training frames", len(part),
+                 "labelled" if name == "mix" else "pseudo-labelled", repeat, len(samples))
+    if extra:
+        ds = _Concat(ds, extra)
     t0 = time.perf_counter()
     for epoch in range(start_epoch, cfg.epochs):
         ds.epoch = epoch
@@ -219,6 +235,7 @@ def train(
     summary = {
         "train_subjects": train_subjects,
         "mix": None if mix_dir is None else {"data": str(mix_dir), "subjects": mix_subjects, "repeat": mix_repeat},
+        "pseudo": None if pseudo_dir is None else {"data": str(pseudo_dir), "repeat": pseudo_repeat},
         "val_subjects": val_subjects,
         "train_config": asdict(cfg),
         "init": None if init is None else str(init),

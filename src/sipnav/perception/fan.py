@@ -61,6 +61,24 @@ class Fan:
         if not 0 <= self.r_inner < self.r_outer:
             raise FanError(f"Fan: expected 0 <= r_inner < r_outer, got {self.r_inner:.1f}, {self.r_outer:.1f} px")
 
+    #: Manifest columns that carry a frame's fan (:meth:`to_row`, :meth:`from_row`).
+    COLUMNS = ("fan_apex_x", "fan_apex_y", "fan_theta_left", "fan_theta_right", "fan_r_inner", "fan_r_outer")
+
+    def to_row(self) -> dict[str, float]:
+        """The fan as data-set manifest columns (pixels and radians)."""
+        return {c: round(float(getattr(self, c[4:])), 6) for c in self.COLUMNS}
+
+    @classmethod
+    def from_row(cls, row: dict, shape: tuple[int, int]) -> "Fan | None":
+        """The fan a manifest row names for an image of ``shape``, None when the row has no fan columns."""
+        if not all(row.get(c) not in (None, "") for c in cls.COLUMNS):
+            return None
+        try:
+            vals = [float(row[c]) for c in cls.COLUMNS]
+        except ValueError as exc:
+            raise FanError(f"fan columns {[row[c] for c in cls.COLUMNS]}: not numbers") from exc
+        return cls(*vals, shape=tuple(shape))
+
     @property
     def sector_deg(self) -> float:
         return math.degrees(self.theta_right - self.theta_left)
@@ -259,6 +277,26 @@ def mm_per_px(fan: Fan, depth_mm: float | None = None, face_radius_mm: float | N
     if fan.r_inner < 1.0:
         raise FanError("fan: its apex is on the face (no inner radius), so the face radius gives no scale; give depth_mm")
     return float(face_radius_mm or DEFAULT_FACE_RADIUS_MM) / fan.r_inner
+
+
+def covering_grid(fan: Fan, base: ImageGeometry, depth_mm: float | None = None, face_radius_mm: float | None = None,
+                  multiple: int = 16) -> ImageGeometry:
+    """A probe-frame grid at ``base``'s pixel size [mm] that holds both ``base``'s extent and the whole of
+    ``fan`` at its physical scale (:func:`mm_per_px`), centred on the beam axis, ``multiple`` pixels a side.
+
+    A fully convolutional network trained on ``base`` then sees a wider or deeper scan whole, at the scale it
+    learnt, instead of losing the parts outside ``base`` (a 90 deg sector's sides, a 160 mm scan's depth)."""
+    if isinstance(multiple, bool) or not isinstance(multiple, int) or multiple < 1:
+        raise ValueError(f"multiple={multiple!r}: expected an integer >= 1")
+    s = mm_per_px(fan, depth_mm, face_radius_mm)
+    r0, r1 = fan.r_inner * s, fan.r_outer * s
+    half = max(abs(r1 * math.sin(fan.theta_left)), abs(r1 * math.sin(fan.theta_right)), -base.x_min_mm, base.x_max_mm)
+    z_max = max(r1 - r0, base.z_max_mm)
+    dx, dz = base.dx_mm, base.dz_mm
+    w = max(base.width, int(math.ceil(2 * half / dx / multiple)) * multiple)
+    h = max(base.height, int(math.ceil((z_max - base.z_min_mm) / dz / multiple)) * multiple)
+    cx = 0.5 * (base.x_min_mm + base.x_max_mm) if w == base.width else 0.0
+    return ImageGeometry(w, h, cx - 0.5 * w * dx, cx + 0.5 * w * dx, base.z_min_mm, base.z_min_mm + h * dz)
 
 
 def resample_to_grid(image: np.ndarray, fan: Fan, geometry: ImageGeometry, depth_mm: float | None = None,
