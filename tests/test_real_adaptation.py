@@ -206,3 +206,38 @@ def test_a_manifest_fan_is_used_where_the_frame_alone_shows_none(tmp_path):
         else:
             x, y = SegmentationDataset(read_manifest(tmp_path), size=(256, 256), physical=True)[0]
             assert y[0].sum() > 0 and y[1].sum() == 0  # the band, laid onto the grid through the given fan
+
+
+def test_capacity_study_trains_each_variant_per_fold_and_reports_accuracy_against_cost(tmp_path, monkeypatch):
+    from sipnav.lusnet import capacity
+    from sipnav.lusnet.generate import generate_dataset
+    from sipnav.lusnet.train import TrainConfig
+    from sipnav.sim import get_subject
+    from test_fan import write_real_set
+
+    tiny = {"narrow": LUSNetConfig(features=(4, 8), dilations=(1, 2), input_size=(64, 64)),
+            "full-res": LUSNetConfig(features=(4, 8), dilations=(1, 2), stem_stride=1, input_size=(64, 64))}
+    monkeypatch.setattr(capacity, "VARIANTS", tiny)
+    write_real_set(tmp_path / "real", n=4)  # people s0 and s1
+    generate_dataset([get_subject("train1")], tmp_path / "sim", per_subject=2, seed=1, progress=False)
+    cfg = TrainConfig(epochs=1, threads=1)
+    res = capacity.capacity_study(tmp_path / "sim", tmp_path / "real", [["s0"], ["s1"]], tmp_path / "cap",
+                                  config=cfg, mix_repeat=2, progress=False)
+    rows = {r["variant"]: r for r in res["rows"]}
+    assert set(rows) == {"narrow", "full-res"}
+    for r in rows.values():
+        assert [f["held_out"] for f in r["folds"]] == [["s0"], ["s1"]] and all(f["frames"] == 2 for f in r["folds"])
+        assert 0.0 <= r["dice_pl"] <= 1.0 and r["onnx_ms_1_thread"] > 0
+    assert rows["narrow"]["params"] == rows["full-res"]["params"]  # same weights, another internal resolution
+    table = (tmp_path / "cap" / "capacity.md").read_text()
+    assert "| narrow |" in table and "| full-res |" in table
+    model = tmp_path / "cap" / "narrow" / "fold1" / "model.safetensors"
+    before = model.stat().st_mtime_ns
+    capacity.capacity_study(tmp_path / "sim", tmp_path / "real", [["s0"], ["s1"]], tmp_path / "cap",
+                            variants=["narrow"], config=cfg, mix_repeat=2, progress=False)
+    assert model.stat().st_mtime_ns == before  # a finished fold is not trained again
+    with pytest.raises(ValueError, match="unknown"):
+        capacity.capacity_study(tmp_path / "sim", tmp_path / "real", [["s0"], ["s1"]], tmp_path / "x", variants=["huge"])
+    with pytest.raises(ValueError, match="two folds"):
+        capacity.capacity_study(tmp_path / "sim", tmp_path / "real", [["s0"], ["s0"]], tmp_path / "x")
+    assert main(["capacity", "--data", str(tmp_path / "nope"), "--folds", "s0;s1"]) == 2

@@ -150,6 +150,27 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_capacity(args: argparse.Namespace) -> int:
+    from .lusnet.capacity import capacity_study
+    from .lusnet.data import DatasetError
+    from .lusnet.train import TrainConfig
+
+    folds = [_names(f) for f in args.folds.split(";") if f.strip()]
+    for flag, value in (("--data", args.data), ("--real", args.real)):
+        if not Path(value).is_dir():
+            raise CliError(f"{flag}={value!r} is not a data set folder")
+    cfg = _config(TrainConfig, epochs=args.epochs, seed=args.seed, threads=args.threads)
+    try:
+        res = capacity_study(Path(args.data), Path(args.real), folds, Path(args.out),
+                             _names(args.variants) if args.variants else None, cfg, mix_repeat=args.mix_repeat)
+    except (ValueError, DatasetError) as exc:
+        raise CliError(str(exc)) from exc
+    print((Path(args.out) / "capacity.md").read_text())
+    print(json.dumps({r["variant"]: {k: r[k] for k in ("dice_pl", "dice_rs", "pl_line_mm", "onnx_ms_1_thread")}
+                      for r in res["rows"]}))
+    return 0
+
+
 def cmd_pseudo_label(args: argparse.Namespace) -> int:
     from .lusnet.infer import Segmenter
     from .lusnet.pseudo import pseudo_label
@@ -825,6 +846,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--depth-mm", type=float, default=None, help="imaging depth of the frames, if known")
     p.add_argument("--radius-mm", type=float, default=None, help="probe face radius (default 50 mm) when the depth is not known")
     p.set_defaults(func=cmd_segment)
+
+    p = sub.add_parser("capacity", help="width, depth and internal resolution against Dice on real frames "
+                                        "(leave-one-group-out over the labelled real people)")
+    p.add_argument("--data", required=True, help="simulated training set (sipnav dataset generate)")
+    p.add_argument("--real", default="results/real_labels", help="labelled real set (sipnav label build)")
+    p.add_argument("--folds", required=True, help="groups of people separated by ';', people by ','")
+    p.add_argument("--variants", default=None, help="comma-separated (default: all of sipnav.lusnet.capacity.VARIANTS)")
+    p.add_argument("--epochs", type=int, default=8)
+    p.add_argument("--mix-repeat", type=int, default=8)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--out", default="results/capacity")
+    p.set_defaults(func=cmd_capacity)
 
     p = sub.add_parser("pseudo-label", help="a teacher's surest masks on unlabelled clips, for train --pseudo")
     p.add_argument("--clips", default="../shared/data/lus-real-cc-by/clips", help="folder of unlabelled clips")

@@ -92,16 +92,21 @@ def _summary(rows: list[dict], key: str) -> dict:
 
 
 def evaluate_real(segmenter, data: str | Path, split: str | None = "test", prior_split: str | None = "validation",
-                  geometry: str = "physical", clips_dir: str | Path | None = "../shared/data/lus-real-cc-by/clips") -> dict:
+                  geometry: str = "physical", clips_dir: str | Path | None = "../shared/data/lus-real-cc-by/clips",
+                  subjects: list[str] | None = None) -> dict:
     """Scores of ``segmenter`` (a :class:`~sipnav.lusnet.infer.Segmenter`) and of the location prior on
-    the ``split`` frames of a labelled real data set: per frame and mean (Dice per class at the frames'
-    resolution; the PL line distance in mm over frames where both lines exist, and how many frames with
-    a labelled PL got none)."""
+    the ``split`` frames (None: all; ``subjects``: only these people's) of a labelled real data set: per
+    frame and mean (Dice per class at the frames' resolution; the PL line distance in mm over frames where
+    both lines exist, and how many frames with a labelled PL got none)."""
     if geometry not in ("physical", "bbox"):
         raise ValueError(f"geometry={geometry!r}: expected 'physical' or 'bbox'")
     root = Path(data)
     samples = read_manifest(root)
     test = _split(samples, split, root)
+    if subjects is not None:
+        test = [s for s in test if s.subject in subjects]
+        if not test:
+            raise DatasetError(f"data set {str(root)!r}: no frames of {subjects} in split {split!r}")
     grid = segmenter.network_geometry()
     prior = location_prior(_split(samples, prior_split, root), grid, clips_dir) if prior_split else None
     rows = []
