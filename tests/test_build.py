@@ -107,7 +107,8 @@ def test_the_experiment_and_the_campaign_describe_their_navigations_as_specs():
         (lambda: PerceptionSpec(threads=0), "threads"),
         (lambda: ControlSpec(force=3.5), "force"),
         (lambda: TimingSpec(image_every_steps=0), "image_every_steps"),
-        (lambda: TimingSpec(perception_latency_steps=33), "perception_latency_steps"),
+        (lambda: TimingSpec(perception_latency_steps="fast"), "perception_latency_steps"),
+        (lambda: TimingSpec(perception_latency_steps=-1), "perception_latency_steps"),
         (lambda: NavigationSpec(world=None), "world"),
         (lambda: NavigationSpec(WorldSpec(get_subject("human1")), supervisor={"force_soft_n": 8}), "supervisor"),
         (lambda: ExperimentConfig(force_n=-1.0), "target_n"),
@@ -143,3 +144,49 @@ def test_demo_starts_at_the_chosen_subjects_own_half_rib_spacing(tmp_path, capsy
     metrics = json.loads((out / "metrics.json").read_text())
     # the probe starts d_rib/2 from the SIP, along probe x (metrics record the first pose error)
     assert metrics["final_trans_mm_static"] == pytest.approx(half, abs=1.5)
+
+
+class _SlowPerception:
+    """The oracle, taking ``seconds`` of wall time per frame (a heavier network)."""
+
+    def __init__(self, inner, seconds):
+        self.inner, self.seconds = inner, seconds
+
+    def __call__(self, frame):
+        import time
+
+        t0 = time.perf_counter()
+        out = self.inner(frame)
+        while time.perf_counter() - t0 < self.seconds:
+            pass
+        return out
+
+
+def _arrivals(loop, steps):
+    """``(capture step, arrival step)`` of each frame's features over ``steps`` steps."""
+    out, last = [], None
+    for k in range(steps):
+        loop.step()
+        f = loop._features
+        if f is not None and f is not last:
+            out.append((round(f.t / loop.robot.dt), k))
+            last = f
+    return out
+
+
+def test_perception_latency_is_configured_or_the_measured_compute_charged_to_simulated_time(oracle):
+    from dataclasses import replace
+
+    fixed = build_navigation(spec(timing=TimingSpec(perception_latency_steps=10)), oracle).loop
+    for capture, arrival in _arrivals(fixed, 200):
+        assert arrival - capture == 10
+    assert fixed.trace.busy_frames == 0
+    slow = replace(oracle, perception=_SlowPerception(oracle.perception, 0.045))  # 45 ms: longer than a 33 ms frame
+    loop = build_navigation(spec(timing=TimingSpec(perception_latency_steps="measured")), slow).loop
+    got = _arrivals(loop, 400)
+    assert got and all(arrival - capture >= 45 for capture, arrival in got)
+    assert loop.trace.busy_frames > 0  # the frames captured while it worked were skipped
+    assert all(s >= 0.045 for s in loop.trace.perception_s)
+    quick = build_navigation(spec(timing=TimingSpec(perception_latency_steps="measured")), oracle).loop
+    got = _arrivals(quick, 200)
+    assert got and all(1 <= arrival - capture < 33 for capture, arrival in got) and quick.trace.busy_frames == 0

@@ -49,6 +49,9 @@ def test_bad_values_exit_2_and_bugs_are_not_called_bad_input(tmp_path, capsys, m
     assert main(["demo", "--offset-frac", "2", "--out", str(tmp_path)]) == 2
     assert "offset_frac=2.0" in capsys.readouterr().err
     assert main(["faults", "--duration", "-1", "--out", str(tmp_path)]) == 2
+    for bad in ("fast", "-3", "2.5"):
+        assert main(["demo", "--perception-latency", bad, "--out", str(tmp_path)]) == 2
+        assert f"--perception-latency={bad!r}" in capsys.readouterr().err
     import sipnav.eval.experiment as experiment
 
     def broken(*args, **kwargs):

@@ -14,7 +14,7 @@ import os
 import sys
 from pathlib import Path
 
-from .defaults import DESIRED_FORCE_N, NAVIGATION_S, OFFSET_FRAC, TIE_MM, TRIALS_PER_SUBJECT
+from .defaults import DESIRED_FORCE_N, NAVIGATION_S, OFFSET_FRAC, PERCEPTION_LATENCY_STEPS, TIE_MM, TRIALS_PER_SUBJECT
 
 log = logging.getLogger("sipnav")
 
@@ -313,8 +313,24 @@ def _experiment_config(args: argparse.Namespace):
         tie_mm=args.tie_mm,
         start=_start(getattr(args, "start", None)),
         plan_error_mm=args.target_prior,
+        perception_latency_steps=_latency(getattr(args, "perception_latency", None)),
         **({"settle_tilt_deg": None} if getattr(args, "no_tilt_wait", False) else {}),
     )
+
+
+def _latency(value: str | None):
+    """``--perception-latency``: whole milliseconds (base steps) or 'measured'."""
+    if value is None:
+        return PERCEPTION_LATENCY_STEPS
+    if value == "measured":
+        return value
+    try:
+        ms = int(value)
+    except ValueError:
+        ms = -1
+    if ms < 0:
+        raise CliError(f"--perception-latency={value!r}: expected whole milliseconds >= 0 or 'measured'")
+    return ms
 
 
 def _perception_label(perception: str) -> str:
@@ -901,6 +917,9 @@ def build_parser() -> argparse.ArgumentParser:
                             "from N(0, SIGMA_MM) per trial (default: off, the paper)")
         p.add_argument("--tie-mm", type=float, default=TIE_MM,
                        help="Eq. 5 near-ties within this cost [mm] go to the most rigid pairing (0: Eq. 5 as printed)")
+        p.add_argument("--perception-latency", default=None, metavar="MS|measured",
+                       help=f"capture-to-features delay in ms (default {PERCEPTION_LATENCY_STEPS}), or 'measured': "
+                            "each frame's perception wall time, charged to simulated time (machine-dependent)")
 
     p = sub.add_parser("demo", help="one simulated SIP navigation with a report (the main job)")
     _add_subject_args(p)

@@ -26,7 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..defaults import DESIRED_FORCE_N, NAVIGATION_S, OFFSET_FRAC, TARGETS, TEMPLATE_SPACE, TIE_MM, Targets
+from ..defaults import (DESIRED_FORCE_N, NAVIGATION_S, OFFSET_FRAC, PERCEPTION_LATENCY_STEPS, TARGETS, TEMPLATE_SPACE,
+                        TIE_MM, Targets)
 from ..nav import (
     ControlSpec,
     NavigationSpec,
@@ -85,6 +86,8 @@ class ExperimentConfig:
         (:class:`~sipnav.servo.IBVSGains`; None: never, as before the tilt fix).
     plan_error_mm: switch on the target prior (:class:`~sipnav.nav.TargetPrior`): a plan of the reference SIP
         whose x error is drawn per trial from N(0, plan_error_mm); None: off (the paper's protocol).
+    perception_latency_steps: capture-to-features delay [ms = base steps], or ``"measured"`` (each frame's
+        perception wall time; the results then depend on the machine and its load).
     """
 
     duration_s: float = NAVIGATION_S
@@ -102,6 +105,7 @@ class ExperimentConfig:
     start: StartPose = field(default_factory=StartPose)
     plan_error_mm: float | None = None
     settle_tilt_deg: float | None = IBVSGains().settle_tilt_deg
+    perception_latency_steps: int | str = PERCEPTION_LATENCY_STEPS
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.duration_s) and self.duration_s > 0):
@@ -121,6 +125,7 @@ class ExperimentConfig:
         if isinstance(self.mi_bins, bool) or not isinstance(self.mi_bins, int) or self.mi_bins < 2:
             raise ValueError(f"ExperimentConfig: mi_bins={self.mi_bins!r} must be an integer >= 2")
         self.perception_spec()  # checks perception, tie_mm, template_space
+        TimingSpec(perception_latency_steps=self.perception_latency_steps)  # checks the latency
         ForceGains(target_n=self.force_n)  # checks force_n
 
     def perception_spec(self, threads: int = 2) -> PerceptionSpec:
@@ -145,7 +150,7 @@ class ExperimentConfig:
             control=ControlSpec(force=ForceGains(target_n=self.force_n),
                                 ibvs=IBVSGains(settle_tilt_deg=self.settle_tilt_deg)),
             supervisor=self.limits if self.supervised else None,
-            timing=TimingSpec(record_every_steps=33),
+            timing=TimingSpec(record_every_steps=33, perception_latency_steps=self.perception_latency_steps),
             keep_frames=True,
             target_prior=prior,
         )

@@ -11,6 +11,7 @@ lasers every ``laser_every`` steps, images every ``image_every`` steps
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Callable, Protocol
 
@@ -83,6 +84,8 @@ class LoopTrace:
     states: list[str] = field(default_factory=list)
     perception_errors: list[tuple[float, str]] = field(default_factory=list)
     dropped_frames: int = 0
+    busy_frames: int = 0
+    perception_s: list[float] = field(default_factory=list)
 
 
 def check_frame(frame: Frame, shape: tuple[int, int]) -> str:
@@ -127,7 +130,11 @@ class ClosedLoop:
         disabled in the controller).
     template: the anatomical feature map's template (needed with ``features``).
     image_every, laser_every: sensor periods in base steps.
-    perception_latency_steps: delay from image capture to features.
+    perception_latency_steps: delay from image capture to features, in base steps; ``"measured"``: the
+        wall time perception took on this frame, rounded up to whole steps (the network's real cost charged
+        to simulated time: a slower network acts on older images). A frame that arrives while the last
+        one's features are still pending is skipped (counted in ``trace.busy_frames``), as a pipeline that
+        processes one frame at a time would.
     keep_frames: keep every frame in the trace (memory!).
     record_every: record per-step series every this many steps.
     target_pose, prior_window_mm: a planned target ``(4, 4)`` (base frame) that decides the matching's near-ties
@@ -161,9 +168,10 @@ class ClosedLoop:
         for name, v in (("image_every", image_every), ("laser_every", laser_every), ("record_every", record_every)):
             if not isinstance(v, int) or v < 1:
                 raise ValueError(f"ClosedLoop: {name}={v!r} must be a whole number of base steps >= 1")
-        if not isinstance(perception_latency_steps, int) or not 0 <= perception_latency_steps < image_every:
+        if perception_latency_steps != "measured" and (isinstance(perception_latency_steps, bool) or not isinstance(
+                perception_latency_steps, int) or perception_latency_steps < 0):
             raise ValueError(
-                f"ClosedLoop: perception_latency_steps={perception_latency_steps!r} must be an integer in [0, image_every)"
+                f"ClosedLoop: perception_latency_steps={perception_latency_steps!r} must be an integer >= 0 or 'measured'"
             )
         if features is not None and template is None:
             raise ValueError("ClosedLoop: a feature source needs a template feature map")
@@ -201,7 +209,10 @@ class ClosedLoop:
         if k % self.laser_every == 0:
             self._lasers = Stamped(t, self.laser_sensors.laser_distances(T, t))
         if self.features_fn is not None and k % self.image_every == 0:
-            self._image(T, t, k)
+            if self._pending is not None:
+                self.trace.busy_frames += 1  # perception is still on the last frame
+            else:
+                self._image(T, t, k)
         if self._pending is not None and k >= self._pending[0]:
             self._features = self._pending[1]
             self._pending = None
@@ -239,11 +250,13 @@ class ClosedLoop:
         if not error:
             error = self._stream_fault(frame.image)
         if not error:
+            t0 = time.perf_counter()
             try:
                 result = self.features_fn(frame)
                 feats = self.template.features(result.centroids, *self._prior(T))
             except (ValueError, RuntimeError) as exc:  # perception refused the frame: no features, the watchdog decides
                 error = f"perception: {exc}"
+            self.trace.perception_s.append(time.perf_counter() - t0)
         for ob in self.observers:
             if hasattr(ob, "on_frame"):
                 ob.on_frame(t, frame, result, feats, error or getattr(result, "note", ""))
@@ -252,7 +265,11 @@ class ClosedLoop:
             return
         # stamped with the acquisition time, so a delayed frame is seen as old
         value = ImageFeatures(feats, frame.image, getattr(result, "note", "")) if self.image_features else feats
-        self._pending = (k + self.latency, Stamped(frame.t, value))
+        if self.latency == "measured":
+            delay = max(1, math.ceil(self.trace.perception_s[-1] / self.robot.dt))
+        else:
+            delay = self.latency
+        self._pending = (k + delay, Stamped(frame.t, value))
         self.trace.features.append(feats)
         self.trace.frame_t.append(t)
         if self.keep_frames:

@@ -234,24 +234,22 @@ class TimingSpec:
     ----------
     image_every_steps: image period (33: 30.3 Hz).
     laser_every_steps: laser period.
-    perception_latency_steps: delay from capture to features; less than the image period.
+    perception_latency_steps: delay from capture to features [base steps], or ``"measured"``: the wall
+        time perception took on each frame (see :class:`~sipnav.nav.session.ClosedLoop`; results then
+        depend on the machine). Frames that arrive while features are pending are skipped.
     record_every_steps: per-step series of the trace are kept every this many steps.
     """
 
     image_every_steps: int = IMAGE_EVERY_STEPS
     laser_every_steps: int = LASER_EVERY_STEPS
-    perception_latency_steps: int = PERCEPTION_LATENCY_STEPS
+    perception_latency_steps: int | str = PERCEPTION_LATENCY_STEPS
     record_every_steps: int = 10
 
     def __post_init__(self) -> None:
         for key in ("image_every_steps", "laser_every_steps", "record_every_steps"):
             _int_at_least("TimingSpec", key, getattr(self, key), 1)
-        _int_at_least("TimingSpec", "perception_latency_steps", self.perception_latency_steps, 0)
-        if self.perception_latency_steps >= self.image_every_steps:
-            raise ValueError(
-                f"TimingSpec: perception_latency_steps={self.perception_latency_steps!r} must be less than "
-                f"image_every_steps={self.image_every_steps!r}"
-            )
+        if self.perception_latency_steps != "measured":
+            _int_at_least("TimingSpec", "perception_latency_steps", self.perception_latency_steps, 0)
 
 
 @dataclass(frozen=True)
