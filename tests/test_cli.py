@@ -2,6 +2,8 @@
 
 import json
 
+import pytest
+
 from sipnav.cli import main
 
 
@@ -26,6 +28,19 @@ def test_bench_control_prints_json_last(capsys):
     last = capsys.readouterr().out.strip().splitlines()[-1]
     result = json.loads(last)
     assert result["step_us"] > 0 and result["supervised_step_us"] > 0 and result["steps"] == 300
+
+
+def test_bench_trial_splits_a_navigation_s_wall_time_by_component(capsys):
+    assert main(["bench", "trial", "--duration", "0.3"]) == 0
+    r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert r["simulated_s"] == 0.3 and r["steps"] == 300 and r["frames"] == 10 and r["perception"] == "lusnet"
+    parts = r["component_s"]
+    assert {"image", "network", "perception_other", "control", "kinematics", "arm", "sensors", "loop_other"} <= set(parts)
+    assert all(v > 0 for k, v in parts.items() if k != "loop_other")
+    assert abs(sum(parts.values()) - r["wall_s"]) < 0.01  # exclusive times: the parts add up to the whole
+    assert parts["loop_other"] > -0.005
+    assert r["realtime_factor"] == pytest.approx(r["simulated_s"] / r["wall_s"], rel=0.02)
+    assert main(["bench", "trial", "--duration", "-1"]) == 2
 
 
 def test_demo_writes_its_report_and_recording(tmp_path, capsys):

@@ -10,7 +10,7 @@ import numpy as np
 
 from .defaults import DESIRED_FORCE_N
 
-__all__ = ["bench_control", "bench_seg", "bench_sim", "single_core"]
+__all__ = ["bench_control", "bench_seg", "bench_sim", "bench_trial", "single_core"]
 
 
 def single_core() -> None:
@@ -142,3 +142,90 @@ def bench_seg(n_frames: int = 100, weights: str | None = None) -> dict[str, floa
     out["backend"] = min(("torch", "onnx"), key=lambda b: out[f"{b}_ms"])
     out["ms_per_frame"] = out[f"{out['backend']}_ms"]
     return out
+
+
+class _Clock:
+    """Wall time spent in wrapped callables, per component, exclusive: a wrapped call inside another (the
+    controller asking the kinematics) counts for itself, not twice."""
+
+    def __init__(self) -> None:
+        self.s: dict[str, float] = {}
+        self.calls: dict[str, int] = {}
+        self._inner: list[float] = []  # per open call: time of the wrapped calls inside it
+
+    def wrap(self, name: str, fn):
+        self.s.setdefault(name, 0.0)
+        self.calls.setdefault(name, 0)
+
+        def timed(*args, **kwargs):
+            self._inner.append(0.0)
+            t0 = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                dt = time.perf_counter() - t0
+                inner = self._inner.pop()
+                self.s[name] += dt - inner
+                self.calls[name] += 1
+                if self._inner:
+                    self._inner[-1] += dt
+
+        return timed
+
+
+def bench_trial(subject="human1", duration_s: float | None = None, perception: str = "lusnet",
+                seed: int = 0, threads: int = 1) -> dict:
+    """Wall time of one navigation (the experiment's first trial on ``subject``, a name or a
+    :class:`~sipnav.sim.Subject`, at d_rib/2, LUS-Net,
+    the supervisor on, ``threads`` threads), split by component: image formation, the network, the rest of
+    perception (instances, Eq. 5), the controller step with the supervisor, kinematics, the simulated arm,
+    the force and laser sensors, and the loop's own bookkeeping (recording the trace, observers)."""
+    from .defaults import NAVIGATION_S
+    from .eval.experiment import ExperimentConfig
+    from .nav import build_navigation
+    from .sim import get_subject
+
+    duration_s = NAVIGATION_S if duration_s is None else duration_s
+    if not duration_s > 0:
+        raise ValueError(f"duration_s={duration_s!r} must be > 0")
+    if threads == 1:
+        single_core()
+    cfg = ExperimentConfig(perception=perception, duration_s=duration_s)
+    res = cfg.resources(threads=threads)
+    subject = get_subject(subject) if isinstance(subject, str) else subject
+    nav = build_navigation(cfg.navigation_spec(subject, 0, seed), res)
+    loop, clock = nav.loop, _Clock()
+    seg = getattr(loop.features_fn, "segmenter", None)
+    if seg is not None:
+        seg.logits = clock.wrap("network", seg.logits)
+    loop.features_fn = clock.wrap("perception", loop.features_fn)
+    loop.image_source.render = clock.wrap("image", loop.image_source.render)
+    loop.controller.step = clock.wrap("control", loop.controller.step)
+    loop.kin.pose_and_jacobian = clock.wrap("kinematics", loop.kin.pose_and_jacobian)
+    loop.robot.step = clock.wrap("arm", loop.robot.step)
+    loop.force_sensor.contact_force = clock.wrap("sensors", loop.force_sensor.contact_force)
+    loop.laser_sensors.laser_distances = clock.wrap("sensors", loop.laser_sensors.laser_distances)
+    loop.world.true_force = clock.wrap("sensors", loop.world.true_force)
+    try:
+        t0 = time.perf_counter()
+        loop.run(duration_s, stop_on_stop=False)
+        wall = time.perf_counter() - t0
+    finally:
+        for obj, name in ((seg, "logits"), (loop.image_source, "render"), (loop.controller, "step"),
+                          (loop.kin, "pose_and_jacobian"), (loop.robot, "step"), (loop.force_sensor, "contact_force"),
+                          (loop.laser_sensors, "laser_distances"), (loop.world, "true_force")):
+            if obj is not None:
+                obj.__dict__.pop(name, None)  # the shared resources get their own methods back
+    s = dict(clock.s)
+    s["perception_other"] = s.pop("perception")  # instances, Eq. 5 (the network is its own entry)
+    s["loop_other"] = wall - sum(s.values())
+    steps = clock.calls["arm"]
+    return {
+        "subject": subject.name, "perception": perception, "threads": threads,
+        "simulated_s": round(loop.t, 3), "wall_s": round(wall, 3), "realtime_factor": round(loop.t / wall, 2),
+        "frames": clock.calls["image"], "steps": steps,
+        "component_s": {k: round(v, 3) for k, v in sorted(s.items(), key=lambda kv: -kv[1])},
+        "per_call_ms": {"image": round(1e3 * clock.s["image"] / max(clock.calls["image"], 1), 2),
+                        "network": round(1e3 * clock.s.get("network", 0.0) / max(clock.calls.get("network", 0), 1), 2),
+                        "control_us": round(1e6 * clock.s["control"] / max(steps, 1), 1)},
+    }

@@ -720,6 +720,18 @@ def cmd_bench_transport(args: argparse.Namespace) -> int:
     return _print_bench(loopback_latency(seconds=args.seconds))
 
 
+def cmd_bench_trial(args: argparse.Namespace) -> int:
+    from .bench import bench_trial
+
+    if not args.threads >= 1:
+        raise CliError(f"--threads={args.threads!r} must be >= 1")
+    try:
+        out = bench_trial(_load_subject(args), args.duration, args.perception, args.seed, args.threads)
+    except ValueError as exc:
+        raise CliError(str(exc)) from exc
+    return _print_bench(out)
+
+
 def cmd_bench_seg(args: argparse.Namespace) -> int:
     from .bench import bench_seg
 
@@ -1048,6 +1060,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, default=100)
     p.add_argument("--weights", default=None)
     p.set_defaults(func=cmd_bench_seg)
+    p = bench.add_parser("trial", help="one navigation's wall time by component (image, network, control, ...)")
+    _add_subject_args(p)
+    p.add_argument("--duration", type=float, default=NAVIGATION_S)
+    p.add_argument("--perception", choices=("lusnet", "oracle"), default="lusnet")
+    p.add_argument("--threads", type=int, default=1, help="1 (default): every part on one core")
+    p.set_defaults(func=cmd_bench_trial)
     p = bench.add_parser("transport", help="Zenoh round trip and loss between two processes: 30 Hz images, 1 kHz state")
     p.add_argument("--seconds", type=float, default=10.0)
     p.set_defaults(func=cmd_bench_transport)
