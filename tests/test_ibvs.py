@@ -83,6 +83,27 @@ def test_ibvs_weights_and_termination():
     assert again.reason == "converged"
 
 
+def test_ibvs_answers_repeated_features_from_memory_and_fresh_ones_anew():
+    """Images come at 30 Hz, the law runs at 1 kHz: the same features give the same twist without the
+    algebra again, a stale copy is still refused, new features and a reset recompute."""
+    law = IBVS(IBVSGains(stop_threshold_m=0.001, rearm_factor=None))
+    p_star = np.array([0.0, 0.0, 0.03])
+    f1 = Stamped(0.0, {"pl": (p_star + [0.01, 0, 0], p_star)})
+    first = law.update(f1, 0.0)
+    calls = []
+    law._law = lambda f: calls.append(f) or IBVS._law(law, f)
+    assert law.update(f1, 0.02) is first and not calls  # from memory
+    with pytest.raises(ValueError):
+        first.twist[0] = 1.0  # shared between steps, so read-only
+    assert not law.update(f1, 1.0).valid  # the age is checked every step
+    f2 = Stamped(0.03, {"pl": (p_star + [0.02, 0, 0], p_star)})
+    second = law.update(f2, 0.03)
+    assert calls == [f2] and second.twist[0] == pytest.approx(2 * first.twist[0])
+    law.reset()
+    law.update(f2, 0.03)
+    assert calls == [f2, f2]  # a reset forgets
+
+
 def test_ibvs_rejects_bad_features():
     law = IBVS()
     p = np.array([0.0, 0.0, 0.03])

@@ -72,9 +72,11 @@ def bench_control(n_steps: int = 20000, seed: int = 0) -> dict[str, float]:
     """Time of one 1 kHz servo step: kinematics, the three laws, fusion, DLS pseudo-inverse;
     and of the same step under the safety supervisor (its checks and envelope added).
 
-    Inputs are fresh, finite and change every step (lasers, force, features at
-    a d_rib/2 offset), so no law short-cuts; the median over ``n_steps`` is reported.
+    Two input schedules: ``*_step_us``, every input new every step (lasers, force, features at a d_rib/2
+    offset; no law can reuse anything: the worst case), and ``loop_*_us``, the loop's own rates (a new
+    image's features every 33 steps, lasers every 20, force every step). Medians over ``n_steps``.
     """
+    from .defaults import IMAGE_EVERY_STEPS, LASER_EVERY_STEPS
     from .nav import ControlSpec, build_controller
     from .robot import PandaKinematics, SimulatedRobot
     from .servo import IBVSGains, Stamped, SupervisorLimits
@@ -91,20 +93,25 @@ def bench_control(n_steps: int = 20000, seed: int = 0) -> dict[str, float]:
     supervised = build_controller(kin, control, SupervisorLimits())
 
     out: dict[str, float] = {"steps": n_steps}
-    for key, c in (("step_us", ctl), ("supervised_step_us", supervised)):
+    for key, c, every in (("step_us", ctl, (1, 1)), ("supervised_step_us", supervised, (1, 1)),
+                          ("loop_step_us", ctl, (IMAGE_EVERY_STEPS, LASER_EVERY_STEPS)),
+                          ("loop_supervised_step_us", supervised, (IMAGE_EVERY_STEPS, LASER_EVERY_STEPS))):
         c.reset()
         step = c.step
         rng = np.random.default_rng(seed)
         state = robot.read_state()
         p_star = np.array([0.0, 0.0, 0.03])
         times = np.empty(n_steps)
+        lasers = feats = None
         for k in range(n_steps):
             t = k * 1e-3
             state = type(state)(t=t, q=state.q, dq=state.dq)
-            lasers = Stamped(t, 0.03 + 0.001 * rng.standard_normal(4))
+            if k % every[1] == 0:
+                lasers = Stamped(t, 0.03 + 0.001 * rng.standard_normal(4))
             force = Stamped(t, DESIRED_FORCE_N + 0.1 * rng.standard_normal())
-            feats = Stamped(t, {"pl": (p_star + [0.016, 0, 0.001 * rng.standard_normal()], p_star),
-                                "rs": (p_star + [0.015, 0, 0.02], p_star + [0, 0, 0.02])})
+            if k % every[0] == 0:
+                feats = Stamped(t, {"pl": (p_star + [0.016, 0, 0.001 * rng.standard_normal()], p_star),
+                                    "rs": (p_star + [0.015, 0, 0.02], p_star + [0, 0, 0.02])})
             t0 = time.perf_counter()
             step(t, state, lasers, force, feats)
             times[k] = time.perf_counter() - t0

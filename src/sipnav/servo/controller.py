@@ -155,7 +155,7 @@ class ServoController:
         if gate is None or self.normal is None:
             return False
         if normal.valid and lasers is not None:
-            tilt = float(np.degrees(np.max(np.abs(NormalPositioning.tilt_rad(np.asarray(lasers.value, float))))))
+            tilt = math.degrees(float(np.abs(NormalPositioning.tilt_rad(np.asarray(lasers.value, float))).max()))
             if math.isfinite(tilt):
                 self._tilt_deg = tilt
                 if tilt > gate:

@@ -85,9 +85,10 @@ def paper_eq11(T_base_probe: np.ndarray, twist_p: np.ndarray) -> np.ndarray:
     return M @ twist_p
 
 
-def _damping(J: np.ndarray, epsilon: float, lambda_max: float) -> float:
-    """``lambda^2 = lambda_max^2 (1 - (s_min / epsilon)^2)`` when ``s_min < epsilon``, else 0."""
-    s_min2 = max(float(np.linalg.eigvalsh(J @ J.T)[0]), 0.0)
+def _damping(J: np.ndarray, epsilon: float, lambda_max: float, JJt: np.ndarray | None = None) -> float:
+    """``lambda^2 = lambda_max^2 (1 - (s_min / epsilon)^2)`` when ``s_min < epsilon``, else 0 (``JJt``: ``J J^T``
+    if the caller has it)."""
+    s_min2 = max(float(np.linalg.eigvalsh(J @ J.T if JJt is None else JJt)[0]), 0.0)
     return lambda_max**2 * (1.0 - s_min2 / epsilon**2) if s_min2 < epsilon**2 else 0.0
 
 
@@ -110,11 +111,11 @@ def joint_velocity(J: np.ndarray, twist_b: np.ndarray, dq_max: np.ndarray, limit
     plain Moore-Penrose pseudo-inverse.
     """
     JJt = J @ J.T
-    lam2 = _damping(J, limits.dls_epsilon, limits.dls_lambda_max)
+    lam2 = _damping(J, limits.dls_epsilon, limits.dls_lambda_max, JJt)
     if lam2 > 0:
         JJt = JJt + lam2 * np.eye(JJt.shape[0])
     dq = J.T @ np.linalg.solve(JJt, twist_b)
-    ratio = float(np.max(np.abs(dq) / dq_max))
+    ratio = float((np.abs(dq) / dq_max).max())
     if ratio > 1.0:
         dq = dq / ratio
     return dq

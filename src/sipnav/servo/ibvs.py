@@ -105,9 +105,11 @@ class IBVS:
         self._rows = np.array(self.ROWS)
         self._rows_ix = self._rows[:, None]
         self.terminated = False
+        self._memo: tuple[object, LawOutput] | None = None
 
     def reset(self) -> None:
         self.terminated = False
+        self._memo = None
 
     def class_twist(self, p: np.ndarray, p_star: np.ndarray) -> np.ndarray:
         """Eq. (7) for one class: ``(6,)`` probe-frame twist."""
@@ -144,6 +146,17 @@ class IBVS:
         bad = check_fresh("features", Stamped(features.t, 0.0), now, g.max_age_s)
         if bad is not None:
             return bad
+        if self._memo is not None and self._memo[0] is features:
+            return self._memo[1]  # the same features as the last step (images come at 30 Hz): the same answer
+        out = self._law(features)
+        out.twist.setflags(write=False)  # shared by the steps until the next image
+        self._memo = (features, out)
+        return out
+
+    def _law(self, features: Stamped) -> LawOutput:
+        """Eq. (6)-(8) on fresh features (the same features always give the same output: ``terminated`` is
+        decided by them)."""
+        g = self.gains
         feats = {}
         for name, pair in features.value.items():
             p, p_star = (np.asarray(x, dtype=float) for x in pair)

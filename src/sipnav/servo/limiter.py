@@ -68,20 +68,20 @@ class JointMotionLimiter:
     def step(self, target_dq: np.ndarray) -> np.ndarray:
         """The next command ``(n,)`` [rad/s] on the way to ``target_dq``."""
         target = np.asarray(target_dq, dtype=float)
-        if target.shape != (self.n,) or not np.all(np.isfinite(target)):
+        if target.shape != (self.n,) or not np.isfinite(target).all():
             raise ValueError(f"JointMotionLimiter.step: target_dq must be a finite ({self.n},) vector, got {target_dq!r}")
-        over = np.max(np.abs(target) / self.dq_max)
+        over = float((np.abs(target) / self.dq_max).max())
         if over > 1.0:
             target = target / over  # same direction, within the velocity limits
         dt = self.dt
         # the acceleration that would close the gap in tau_s, scaled as one vector into the acceleration limits
         a_des = (target - self.dq) / self.tau_s
-        a_des = a_des / max(1.0, float(np.max(np.abs(a_des) / self.ddq_max)))
+        a_des = a_des / max(1.0, float((np.abs(a_des) / self.ddq_max).max()))
         # reached from the current acceleration within the jerk limits, again by one scale for the whole vector
         # (both ends lie within the acceleration box, so every point between them does)
         step = a_des - self.ddq
-        self.ddq = self.ddq + step / max(1.0, float(np.max(np.abs(step) / (self.dddq_max * dt))))
+        self.ddq = self.ddq + step / max(1.0, float((np.abs(step) / (self.dddq_max * dt)).max()))
         self.dq = self.dq + self.ddq * dt
-        if np.max(np.abs(self.dq - target)) < self.SNAP_RAD_S and np.max(np.abs(self.ddq) / self.ddq_max) < 1e-3:
+        if float(np.abs(self.dq - target).max()) < self.SNAP_RAD_S and float((np.abs(self.ddq) / self.ddq_max).max()) < 1e-3:
             self.dq, self.ddq = target.copy(), np.zeros(self.n)  # arrived (exactly at rest, for a zero target)
         return self.dq.copy()

@@ -380,7 +380,7 @@ class Supervisor:
             runs = np.where(d == last, runs + 1, 0) if last is not None else runs
             self._laser_repeat = [d.copy(), runs]
             last = self._laser_last
-            jump = last is not None and float(np.max(np.abs(d - last[1]))) > self.limits.laser_jump_m
+            jump = last is not None and float(np.abs(d - last[1]).max()) > self.limits.laser_jump_m
             if jump and lasers.t - last[0] <= self.limits.laser_jump_s:
                 self._laser_jump = True
             else:
@@ -483,14 +483,15 @@ class Supervisor:
         lim, kin = self.limits, self.kin
         dq = np.asarray(cmd.dq, dtype=float)
         # joint velocity
-        ratio = np.max(np.abs(dq) / (lim.joint_velocity_fraction * kin.dq_max))
+        ratio = float((np.abs(dq) / (lim.joint_velocity_fraction * kin.dq_max)).max())
         if ratio > 1.0:
             dq = dq / ratio
         # probe speed, from the twist the joints actually produce
         T, J = kin.pose_and_jacobian_unchecked(state.q)
         v = J @ dq
         max_linear = lim.max_retreat_m_s if away else lim.max_linear_m_s
-        scale = max(np.linalg.norm(v[:3]) / max_linear, np.linalg.norm(v[3:]) / lim.max_angular_rad_s, 1.0)
+        scale = max(math.sqrt(float(v[:3] @ v[:3])) / max_linear, math.sqrt(float(v[3:] @ v[3:])) / lim.max_angular_rad_s,
+                    1.0)
         dq = dq / scale
         # joint positions, looking ahead
         q_next = state.q + dq * lim.horizon_s
@@ -503,8 +504,9 @@ class Supervisor:
         if workspace and self._T_start is not None:
             v = J @ dq
             now_t, now_r, axis = _offset(self._T_start, T)
-            next_t = float(np.linalg.norm(T[:3, 3] - self._T_start[:3, 3] + v[:3] * lim.horizon_s))
-            rate = float(axis @ v[3:]) if now_r > 1e-9 else float(np.linalg.norm(v[3:]))
+            d = T[:3, 3] - self._T_start[:3, 3] + v[:3] * lim.horizon_s
+            next_t = math.sqrt(float(d @ d))
+            rate = float(axis @ v[3:]) if now_r > 1e-9 else math.sqrt(float(v[3:] @ v[3:]))
             next_r = now_r + rate * lim.horizon_s
             out_t = next_t > lim.workspace_m and next_t > now_t
             out_r = next_r > lim.workspace_rad and next_r > now_r
@@ -680,5 +682,6 @@ def _median3(a: float, b: float, c: float) -> float:
 def _offset(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float, np.ndarray]:
     """Translation [m], rotation angle [rad] and rotation axis (base frame) of ``T_b`` from ``T_a``."""
     w = pin.log3(T_b[:3, :3] @ T_a[:3, :3].T)
-    angle = float(np.linalg.norm(w))
-    return float(np.linalg.norm(T_b[:3, 3] - T_a[:3, 3])), angle, (w / angle if angle > 1e-12 else np.zeros(3))
+    angle = math.sqrt(float(w @ w))
+    d = T_b[:3, 3] - T_a[:3, 3]
+    return math.sqrt(float(d @ d)), angle, (w / angle if angle > 1e-12 else np.zeros(3))
