@@ -122,7 +122,9 @@ def test_pseudo_labels_keep_the_surest_frames_and_train_a_student(tmp_path, weig
     with pytest.raises(FileNotFoundError, match="no video clips left"):
         pseudo_label(seg, clips, tmp_path / "none", exclude_people=("neuruppin_pat1", "neuruppin_pat2"), progress=False)
     with pytest.raises(FileExistsError, match="already holds"):
-        pseudo_label(seg, clips, tmp_path / "ps", progress=False)
+        pseudo_label(seg, clips, tmp_path / "one", progress=False)
+    again = pseudo_label(seg, clips, tmp_path / "one", every=4, keep=1.0, progress=False, replace=True)
+    assert again["frames_kept"] == 4 and len(list((tmp_path / "one" / "images").iterdir())) == 4  # nothing left over
     with pytest.raises(ValueError, match="keep"):
         pseudo_label(seg, clips, tmp_path / "bad", keep=0.0, progress=False)
     # the student trains on simulated and pseudo-labelled frames
@@ -241,3 +243,16 @@ def test_capacity_study_trains_each_variant_per_fold_and_reports_accuracy_agains
     with pytest.raises(ValueError, match="two folds"):
         capacity.capacity_study(tmp_path / "sim", tmp_path / "real", [["s0"], ["s0"]], tmp_path / "x")
     assert main(["capacity", "--data", str(tmp_path / "nope"), "--folds", "s0;s1"]) == 2
+
+
+def test_evaluate_real_on_some_people_of_a_split(tmp_path, weights, capsys):
+    from test_fan import write_real_set
+
+    write_real_set(tmp_path / "real", n=4)  # s0: validation, s1: test
+    out = tmp_path / "t.md"
+    assert main(["evaluate-real", "--data", str(tmp_path / "real"), "--split", "test", "--prior-split", "",
+                 "--subjects", "s1", "--compare", f"m={weights}", "--out", str(out)]) == 0
+    assert "2 frames of" in out.read_text() and "people s1" in out.read_text()
+    assert main(["evaluate-real", "--data", str(tmp_path / "real"), "--split", "test", "--prior-split", "",
+                 "--subjects", "s0", "--compare", f"m={weights}"]) == 2
+    assert "no frames of ['s0']" in capsys.readouterr().err

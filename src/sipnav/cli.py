@@ -181,7 +181,7 @@ def cmd_pseudo_label(args: argparse.Namespace) -> int:
     try:
         info = pseudo_label(seg, Path(args.clips), Path(args.out), every=args.every,
                             exclude_people=tuple(_names(args.exclude_people)) if args.exclude_people else (),
-                            keep=args.keep)
+                            keep=args.keep, replace=args.force)
     except (ValueError, FileNotFoundError, FileExistsError) as exc:
         raise CliError(str(exc)) from exc
     print(json.dumps(info))
@@ -189,10 +189,12 @@ def cmd_pseudo_label(args: argparse.Namespace) -> int:
 
 
 def cmd_evaluate_real(args: argparse.Namespace) -> int:
+    from .lusnet.data import DatasetError
     from .lusnet.evaluate_real import evaluate_real
     from .lusnet.infer import Segmenter
     from .perception.fan import FanError
 
+    people = _names(args.subjects) if args.subjects else None
     if args.compare:
         rows = []
         for item in args.compare:
@@ -201,8 +203,8 @@ def cmd_evaluate_real(args: argparse.Namespace) -> int:
                 raise CliError(f"--compare {item!r}: expected NAME=WEIGHTS with an existing weights file")
             try:
                 r = evaluate_real(Segmenter(path, backend="torch", threads=args.threads), Path(args.data), args.split,
-                                  args.prior_split or None, args.geometry)
-            except FanError as exc:
+                                  args.prior_split or None, args.geometry, subjects=people)
+            except (FanError, DatasetError) as exc:
                 raise CliError(str(exc)) from exc
             rows.append((name, r["net"]))
         if "prior" in r:
@@ -210,7 +212,8 @@ def cmd_evaluate_real(args: argparse.Namespace) -> int:
         table = ["| model | Dice PL | Dice RS | PL line [mm] | PL missed |", "|---|---|---|---|---|"]
         table += [f"| {n} | {v['dice_pl']:.3f} | {v['dice_rs']:.3f} | {v['pl_line_mm']:.2f} | {v['pl_missed']} |"
                   for n, v in rows]
-        text = "\n".join(table) + f"\n\n{r['frames']} frames of {r['clips']} clips, split {args.split!r}\n"
+        who = f", people {', '.join(people)}" if people else ""
+        text = "\n".join(table) + f"\n\n{r['frames']} frames of {r['clips']} clips, split {args.split!r}{who}\n"
         print(text)
         if args.out:
             Path(args.out).parent.mkdir(parents=True, exist_ok=True)
@@ -218,8 +221,8 @@ def cmd_evaluate_real(args: argparse.Namespace) -> int:
         return 0
     seg = Segmenter(args.weights, backend="torch" if args.weights else "onnx", threads=args.threads)
     try:
-        result = evaluate_real(seg, Path(args.data), args.split, args.prior_split or None, args.geometry)
-    except FanError as exc:
+        result = evaluate_real(seg, Path(args.data), args.split, args.prior_split or None, args.geometry, subjects=people)
+    except (FanError, DatasetError) as exc:
         raise CliError(str(exc)) from exc
     for key in ("net", "prior"):
         if key in result:
@@ -842,6 +845,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="write every frame's scores to this JSON file (--compare: the table)")
     p.add_argument("--compare", action="append", default=None,
                    help="NAME=WEIGHTS (repeatable): a markdown table of these models and the prior")
+    p.add_argument("--subjects", default=None, help="only these people's frames of the split (comma-separated)")
     p.set_defaults(func=cmd_evaluate_real)
 
     p = sub.add_parser("realism", help="statistics of simulated vs real frames and a sim-vs-real classifier")
@@ -895,6 +899,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--exclude-people", default=None,
                    help="comma-separated people whose clips are never read (the held-out test people, ...)")
     p.add_argument("--keep", type=float, default=0.5, help="share of frames kept, the teacher's surest first")
+    p.add_argument("--force", action="store_true", help="replace a pseudo-labelled set already in --out")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_pseudo_label)

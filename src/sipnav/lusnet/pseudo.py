@@ -31,7 +31,8 @@ __all__ = ["pseudo_label"]
 
 
 def pseudo_label(segmenter, clips_dir: str | Path, out: str | Path, every: int = 10,
-                 exclude_people: tuple[str, ...] = (), keep: float = 0.5, progress: bool = True) -> dict:
+                 exclude_people: tuple[str, ...] = (), keep: float = 0.5, progress: bool = True,
+                 replace: bool = False) -> dict:
     """Write the teacher's (``segmenter``'s) surest masks of unlabelled clips to ``out``; returns counts.
 
     The manifest has the real sets' columns (``clip``, ``frame``, ``mm_per_px``, ``split`` = ``pseudo``,
@@ -54,7 +55,13 @@ def pseudo_label(segmenter, clips_dir: str | Path, out: str | Path, every: int =
         raise FileNotFoundError(f"clips_dir={str(clips_dir)!r}: no video clips left after excluding {list(exclude_people)}")
     out = Path(out)
     if (out / "manifest.csv").exists():
-        raise FileExistsError(f"out={str(out)!r} already holds a data set (manifest.csv); give another folder")
+        if not replace:
+            raise FileExistsError(f"out={str(out)!r} already holds a data set (manifest.csv); give another folder")
+        import shutil
+
+        (out / "manifest.csv").unlink()
+        for sub in ("images", "masks"):
+            shutil.rmtree(out / sub, ignore_errors=True)
     (out / "images").mkdir(parents=True, exist_ok=True)
     (out / "masks").mkdir(parents=True, exist_ok=True)
     rows, no_fan = [], []
