@@ -30,6 +30,13 @@ HUMANS = "human1,human2,human3,human4,human5"
 REAL_SPLITS = ("neuruppin_pat1=validation,neuruppin_pat2=validation,neuruppin_pat4=validation,volpicelli_v1=validation,"
                "Cov_recommendations_lightbeam_mov6=validation,neuruppin_pat3=test,volpicelli_v5=test")
 REAL_VALIDATION = ",".join(s for s, split in (item.split("=") for item in REAL_SPLITS.split(",")) if split == "validation")
+REAL_TEST = ",".join(s for s, split in (item.split("=") for item in REAL_SPLITS.split(",")) if split == "test")
+REAL_PEOPLE = REAL_VALIDATION + "," + REAL_TEST
+#: Self-training judged without the test people: labelled group A teaches, group B (validation) judges.
+SELFTRAIN_A = "neuruppin_pat1,neuruppin_pat2,volpicelli_v1"
+SELFTRAIN_B = "neuruppin_pat4,Cov_recommendations_lightbeam_mov6"
+#: Leave-one-group-out folds of the validation people for the capacity study (the test people never enter).
+CAPACITY_FOLDS = "neuruppin_pat1,volpicelli_v1;neuruppin_pat2,neuruppin_pat4,Cov_recommendations_lightbeam_mov6"
 
 
 @dataclass(frozen=True)
@@ -102,14 +109,58 @@ JOBS: tuple[Job, ...] = (
         stdout_json="docs/results/lusnet_real_test_bbox.json"),
     Job("lusnet_real_compare", (
         ("label", "build", "--splits", REAL_SPLITS, "--out", "results/real_labels"),
+        ("dataset", "generate", "--randomise", "--per-subject", "300", "--seed", "11", "--out", "results/dataset_dr2"),
+        ("train", "--data", "results/dataset_dr2", "--out", "runs/lusnet_dr2", "--epochs", "16", "--seed", "0",
+         "--threads", "1", "--resume"),
         ("train", "--data", "results/real_labels", "--subjects", REAL_VALIDATION, "--init", "src/sipnav/data/lusnet.safetensors",
          "--physical", "--epochs", "40", "--lr", "1e-4", "--seed", "0", "--threads", "1", "--out", "runs/ft_val"),
         ("evaluate-real", "--data", "results/real_labels", "--split", "test", "--threads", "1",
          "--compare", "simulator + randomisation=src/sipnav/data/lusnet_sim.safetensors",
+         "--compare", "+ views turned about the beam, transverse views=runs/lusnet_dr2/model.safetensors",
          "--compare", "+ validation frames mixed into training (shipped)=src/sipnav/data/lusnet.safetensors",
          "--compare", "+ fine-tuning on the validation frames alone=runs/ft_val/model.safetensors",
          "--out", "results/real_eval/compare_test.md")),
         {"results/real_eval/compare_test.md": "docs/results/lusnet_real_compare.md"}, long=True),
+    Job("lusnet_selftrain", (
+        ("label", "build", "--splits", REAL_SPLITS, "--out", "results/real_labels"),
+        # a teacher that never saw a real label: the simulator-only model, on the people outside both splits
+        ("pseudo-label", "--weights", "src/sipnav/data/lusnet_sim.safetensors", "--every", "3",
+         "--exclude-people", REAL_PEOPLE, "--out", "results/pseudo_e1", "--force"),
+        ("train", "--data", "results/dataset_dr", "--init", "src/sipnav/data/lusnet_sim.safetensors", "--pseudo",
+         "results/pseudo_e1", "--pseudo-repeat", "2", "--epochs", "4", "--lr", "1e-4", "--seed", "0", "--threads", "1",
+         "--out", "runs/e1_pseudo", "--resume"),
+        ("train", "--data", "results/dataset_dr", "--init", "src/sipnav/data/lusnet_sim.safetensors", "--epochs", "4",
+         "--lr", "1e-4", "--seed", "0", "--threads", "1", "--out", "runs/e1_ctrl", "--resume"),
+        ("evaluate-real", "--data", "results/real_labels", "--split", "validation", "--threads", "1", "--prior-split", "",
+         "--compare", "simulator + randomisation=src/sipnav/data/lusnet_sim.safetensors",
+         "--compare", "+ 4 epochs more (control)=runs/e1_ctrl/model.safetensors",
+         "--compare", "+ 4 epochs with its own pseudo-labels=runs/e1_pseudo/model.safetensors",
+         "--out", "results/real_eval/selftrain_sim_teacher.md"),
+        # a teacher trained with real labels of validation group A, judged on group B (never trained on)
+        ("train", "--data", "results/dataset_dr", "--init", "src/sipnav/data/lusnet_sim.safetensors", "--mix",
+         "results/real_labels", "--mix-subjects", SELFTRAIN_A, "--mix-repeat", "8", "--epochs", "6", "--lr", "1e-4",
+         "--seed", "0", "--threads", "1", "--out", "runs/e2_teacher", "--resume"),
+        ("pseudo-label", "--weights", "runs/e2_teacher/model.safetensors", "--every", "5",
+         "--exclude-people", REAL_TEST + "," + SELFTRAIN_B, "--out", "results/pseudo_e2", "--force"),
+        ("train", "--data", "results/dataset_dr", "--init", "src/sipnav/data/lusnet_sim.safetensors", "--mix",
+         "results/real_labels", "--mix-subjects", SELFTRAIN_A, "--mix-repeat", "8", "--pseudo", "results/pseudo_e2",
+         "--epochs", "6", "--lr", "1e-4", "--seed", "0", "--threads", "1", "--out", "runs/e2_student", "--resume"),
+        ("evaluate-real", "--data", "results/real_labels", "--split", "validation", "--subjects", SELFTRAIN_B,
+         "--threads", "1", "--prior-split", "",
+         "--compare", "simulator + randomisation=src/sipnav/data/lusnet_sim.safetensors",
+         "--compare", "teacher: + group A's labelled frames mixed in=runs/e2_teacher/model.safetensors",
+         "--compare", "student: + the teacher's pseudo-labels=runs/e2_student/model.safetensors",
+         "--out", "results/real_eval/selftrain_real_teacher.md")),
+        {"results/real_eval/selftrain_sim_teacher.md": "docs/results/lusnet_selftrain_sim_teacher.md",
+         "results/real_eval/selftrain_real_teacher.md": "docs/results/lusnet_selftrain_real_teacher.md"}, long=True),
+    Job("lusnet_capacity", (
+        ("label", "build", "--splits", REAL_SPLITS, "--out", "results/real_labels"),
+        ("dataset", "generate", "--randomise", "--per-subject", "80", "--seed", "13", "--out", "results/dataset_cap"),
+        ("capacity", "--data", "results/dataset_cap", "--real", "results/real_labels", "--folds", CAPACITY_FOLDS,
+         "--variants", "narrow,shipped,wide,full-res", "--epochs", "6", "--mix-repeat", "8", "--seed", "0",
+         "--threads", "1", "--out", "results/capacity")),
+        {"results/capacity/capacity.md": "docs/results/lusnet_capacity.md",
+         "results/capacity/capacity.json": "docs/results/lusnet_capacity.json"}, long=True),
     Job("realism", (("dataset", "generate", "--subjects", HUMANS, "--per-subject", "60", "--seed", "7",
                      "--out", "results/realism/sim"),
                     ("dataset", "generate", "--subjects", HUMANS, "--per-subject", "60", "--seed", "7", "--randomise",
