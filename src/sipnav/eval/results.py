@@ -157,7 +157,7 @@ JOBS: tuple[Job, ...] = (
         ("label", "build", "--splits", REAL_SPLITS, "--out", "results/real_labels"),
         ("dataset", "generate", "--randomise", "--per-subject", "80", "--seed", "13", "--out", "results/dataset_cap"),
         ("capacity", "--data", "results/dataset_cap", "--real", "results/real_labels", "--folds", CAPACITY_FOLDS,
-         "--variants", "narrow,shipped,wide,full-res", "--epochs", "6", "--mix-repeat", "8", "--seed", "0",
+         "--variants", "narrow,shipped,full-res", "--epochs", "6", "--mix-repeat", "8", "--seed", "0",
          "--threads", "1", "--out", "results/capacity")),
         {"results/capacity/capacity.md": "docs/results/lusnet_capacity.md",
          "results/capacity/capacity.json": "docs/results/lusnet_capacity.json"}, long=True),
