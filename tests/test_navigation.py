@@ -92,6 +92,21 @@ def test_parallel_trials_match_serial_ones():
         next(run_trials(jobs, 3, res, cfg, workers=0))
 
 
+def test_parallel_trials_match_serial_ones_with_lusnet():
+    """The network in the loop too: each worker's one-thread ONNX session gives the serial run's features."""
+    cfg = ExperimentConfig(duration_s=0.5)
+    res = cfg.resources(threads=1)
+    jobs = [(get_subject("human3"), 0), (get_subject("human5"), 1)]
+    serial = {(r.subject, r.trial): r for r in run_trials(jobs, 2, res, cfg, workers=1, keep_frames_of_first=False)}
+    parallel = {(r.subject, r.trial): r for r in run_trials(jobs, 2, res, cfg, workers=2, keep_frames_of_first=False)}
+    assert serial.keys() == parallel.keys()
+    for key, r in serial.items():
+        assert r.perception == parallel[key].perception == "lusnet"
+        assert parallel[key].summary == r.summary
+        np.testing.assert_array_equal(parallel[key].ncc, r.ncc)
+        np.testing.assert_array_equal(parallel[key].force_n, r.force_n)
+
+
 def test_headline_protocol_reaches_a_sip(lusnet_resources):
     """The paper's protocol, shortened: LUS-Net, d_rib/2 deviation, phantom template; it must end at a SIP."""
     r = run_trial(get_subject("human4"), 0, 0, lusnet_resources, ExperimentConfig(duration_s=2.5))
