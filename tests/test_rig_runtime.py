@@ -76,3 +76,16 @@ def test_the_perception_process_refuses_a_frozen_or_broken_stream():
     black = scanner_frame(np.zeros_like(b.image), 0.1, b.geometry)  # no coupling: perception finds nothing
     feats, error = worker(black)
     assert not feats
+
+
+def test_both_rig_paths_start_at_the_same_default_offset():
+    """A rig file without [sim] offset_* starts the two-process (wall-time) path where the simulated-time
+    path (sipnav run / demo) starts: the paper's d_rib/2."""
+    from sipnav.defaults import OFFSET_FRAC
+    from sipnav.nav.spec import StartPose
+    from sipnav.sim import get_subject
+
+    truth, T_ref, T_start, _ = _sim_parts(parse_rig({"sim": {"subject": "human2"}}))
+    offset = (np.linalg.inv(T_ref) @ T_start)[0, 3] * 1000.0
+    assert offset == pytest.approx(OFFSET_FRAC * get_subject("human2").rib_spacing_mm)
+    assert np.allclose(T_start, T_ref @ StartPose(offset).T_sip_start())

@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..defaults import DESIRED_FORCE_N
+from ..defaults import DESIRED_FORCE_N, OFFSET_FRAC
 from ..frames import pose_distance
 from ..nav.session import apply_command
 from ..record.ros2_mcap import ROS2_TOPICS
@@ -253,7 +253,7 @@ def _sim_parts(rig: RigConfig):
 
     subject = get_subject(rig.sim.subject)
     truth, _ = build_world(WorldSpec(subject, seed=rig.sim.seed))
-    frac = 0.25 if rig.sim.offset_frac is None else rig.sim.offset_frac
+    frac = OFFSET_FRAC if rig.sim.offset_frac is None else rig.sim.offset_frac  # as the simulated-time path
     offset = rig.sim.offset_mm if rig.sim.offset_mm is not None else frac * subject.rib_spacing_mm
     T_ref = truth.sip_pose(DESIRED_FORCE_N, t=0.0)
     return truth, T_ref, T_ref @ StartPose(offset).T_sip_start(), PandaKinematics()
