@@ -89,3 +89,14 @@ def test_both_rig_paths_start_at_the_same_default_offset():
     offset = (np.linalg.inv(T_ref) @ T_start)[0, 3] * 1000.0
     assert offset == pytest.approx(OFFSET_FRAC * get_subject("human2").rib_spacing_mm)
     assert np.allclose(T_start, T_ref @ StartPose(offset).T_sip_start())
+
+
+def test_the_controller_keeps_a_bounded_window_of_cycle_times():
+    """A rig left running for hours must not grow its statistics without end."""
+    from sipnav.rig.runtime import STATS_WINDOW, FeatureInbox
+
+    inbox = FeatureInbox()
+    assert inbox.latencies_s.maxlen == STATS_WINDOW
+    for k in range(STATS_WINDOW + 50):
+        inbox.latencies_s.append(float(k))
+    assert len(inbox.latencies_s) == STATS_WINDOW and inbox.latencies_s[0] == 50.0

@@ -32,11 +32,15 @@ import subprocess
 import sys
 import threading
 import time
+from collections import deque
 from pathlib import Path
 
 import numpy as np
 
 from ..defaults import DESIRED_FORCE_N, OFFSET_FRAC
+
+#: Cycle times and feature ages kept for the run's report: the newest this many (100 s of 1 kHz cycles).
+STATS_WINDOW = 100_000
 from ..frames import pose_distance
 from ..nav.session import apply_command
 from ..record.ros2_mcap import ROS2_TOPICS
@@ -110,7 +114,7 @@ class FeatureInbox:
         self.latest: Stamped | None = None
         self.received = 0
         self.errors = 0
-        self.latencies_s: list[float] = []
+        self.latencies_s: deque[float] = deque(maxlen=STATS_WINDOW)  # the newest (a rig may run for hours)
 
     def on_message(self, payload: bytes, attachment) -> None:
         t, feats, error = m.decode_features(payload)
@@ -150,8 +154,8 @@ class RigController:
         self._lasers: Stamped | None = None
         self._state = ""
         self.cycles = self.overruns = 0
-        self.cycle_s: list[float] = []
-        self.stops: list[tuple[float, str]] = []
+        self.cycle_s: deque[float] = deque(maxlen=STATS_WINDOW)  # the newest cycles' times, for the report
+        self.stops: deque[tuple[float, str]] = deque(maxlen=100)
         self._last_status = 0.0
 
     def event(self, **kw) -> None:
@@ -229,7 +233,7 @@ class RigController:
         cyc = np.array(self.cycle_s) * 1e6 if self.cycle_s else np.zeros(1)
         report = {"cycles": self.cycles, "wall_s": round(time.time() - start, 3), "overruns": self.overruns,
                   "cycle_us_median": round(float(np.median(cyc)), 1), "cycle_us_p99": round(float(np.percentile(cyc, 99)), 1),
-                  "state": self._state, "stops": self.stops[-10:], "features_received": self.inbox.received,
+                  "state": self._state, "stops": list(self.stops)[-10:], "features_received": self.inbox.received,
                   "feature_errors": self.inbox.errors}
         if self.inbox.latencies_s:
             lat = np.array(self.inbox.latencies_s) * 1e3
