@@ -256,3 +256,13 @@ def test_evaluate_real_on_some_people_of_a_split(tmp_path, weights, capsys):
     assert main(["evaluate-real", "--data", str(tmp_path / "real"), "--split", "test", "--prior-split", "",
                  "--subjects", "s0", "--compare", f"m={weights}"]) == 2
     assert "no frames of ['s0']" in capsys.readouterr().err
+
+
+def test_randomised_sets_can_keep_the_paper_s_views(tmp_path):
+    """--views paper rebuilds the randomised sets made before the turned views (the simulator-only model's data)."""
+    for views in ("paper", "turned"):
+        assert main(["dataset", "generate", "--randomise", "--views", views, "--subjects", "train1", "--per-subject", "4",
+                     "--seed", "3", "--out", str(tmp_path / views)]) == 0
+    paper = [float(r["yaw_deg"]) for r in csv.DictReader((tmp_path / "paper" / "manifest.csv").open())]
+    turned = [float(r["yaw_deg"]) for r in csv.DictReader((tmp_path / "turned" / "manifest.csv").open())]
+    assert paper == [0.0] * 4 and any(y != 0.0 for y in turned)

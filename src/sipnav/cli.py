@@ -100,7 +100,7 @@ def cmd_dataset_generate(args: argparse.Namespace) -> int:
     from .lusnet.generate import PoseSampling, ScannerSampling
 
     manifest = generate_dataset(subjects, Path(args.out), args.per_subject, seed=args.seed,
-                                sampling=PoseSampling.randomised() if args.randomise else None,
+                                sampling=PoseSampling.randomised() if args.randomise and args.views == "turned" else None,
                                 scanner=ScannerSampling() if args.randomise else None)
     print(f"wrote {args.per_subject * len(subjects)} samples; manifest {manifest}")
     return 0
@@ -772,6 +772,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--randomise", action="store_true",
                    help="domain randomisation: probes, scanner settings, tissue looks and export effects vary, "
                         "views turn about the beam and 15%% are transverse intercostal views")
+    p.add_argument("--views", choices=("turned", "paper"), default="turned",
+                   help="with --randomise: turned (default: turned about the beam, 15%% transverse) or paper "
+                        "(the paper's longitudinal views only, as the randomised sets before them)")
     p.set_defaults(func=cmd_dataset_generate)
     p = ds.add_parser("import", help="import an image folder and one mask folder per class into sipnav's layout")
     p.add_argument("--images", required=True, type=Path)

@@ -134,6 +134,9 @@ JOBS: tuple[Job, ...] = (
         {"results/real_eval/compare_test.md": "docs/results/lusnet_real_compare.md"}, long=True),
     Job("lusnet_selftrain", (
         ("label", "build", "--splits", REAL_SPLITS, "--out", "results/real_labels"),
+        # the simulator-only model's data (src/sipnav/data/lusnet_sim.safetensors was trained on them)
+        ("dataset", "generate", "--randomise", "--views", "paper", "--per-subject", "300", "--seed", "11",
+         "--out", "results/dataset_dr"),
         # a teacher that never saw a real label: the simulator-only model, on the people outside both splits
         ("pseudo-label", "--weights", "src/sipnav/data/lusnet_sim.safetensors", "--every", "3",
          "--exclude-people", REAL_PEOPLE, "--out", "results/pseudo_e1", "--force"),
