@@ -266,3 +266,21 @@ def test_randomised_sets_can_keep_the_paper_s_views(tmp_path):
     paper = [float(r["yaw_deg"]) for r in csv.DictReader((tmp_path / "paper" / "manifest.csv").open())]
     turned = [float(r["yaw_deg"]) for r in csv.DictReader((tmp_path / "turned" / "manifest.csv").open())]
     assert paper == [0.0] * 4 and any(y != 0.0 for y in turned)
+
+
+def test_an_onnx_export_of_fixed_size_still_segments_cropped_to_the_grid(tmp_path, weights):
+    """ONNX files exported before the dynamic height and width run at 256 x 256 only: the fan is cropped to the
+    training grid instead of failing."""
+    from sipnav.lusnet.weights import load_lusnet
+
+    model, _ = load_lusnet(weights)
+    fixed = tmp_path / "fixed.onnx"
+    torch.onnx.export(model.eval(), (torch.zeros(1, 1, 256, 256),), str(fixed), input_names=["image"],
+                      output_names=["logits"], opset_version=17, dynamo=False)
+    frame = synthetic_frame(DEEP, ui=False)
+    old = Segmenter(weights, backend="onnx", onnx_path=fixed, threads=1)
+    assert old.fixed_size == (256, 256) and Segmenter(weights, backend="onnx", threads=1).fixed_size is None
+    got = old.predict_physical(frame, fan=DEEP, depth_mm=DEPTH_MM).prob
+    want = Segmenter(weights, backend="torch", threads=1).predict_physical(frame, fan=DEEP, depth_mm=DEPTH_MM,
+                                                                           cover=False).prob
+    assert np.abs(got - want).max() < 1e-4

@@ -110,6 +110,7 @@ class Segmenter:
         self.size = tuple(self.model.config.input_size)
         self.backend = backend
         self.threshold = threshold
+        self.fixed_size: tuple[int, int] | None = None
         if backend == "onnx":
             import onnxruntime as ort
 
@@ -124,6 +125,9 @@ class Segmenter:
             so.intra_op_num_threads = threads
             so.inter_op_num_threads = 1
             self._session = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+            dims = self._session.get_inputs()[0].shape[2:]
+            # an export with a fixed input size (before the exports had dynamic height and width) runs only there
+            self.fixed_size = tuple(dims) if all(isinstance(d, int) for d in dims) else None
         else:
             import torch
 
@@ -213,14 +217,15 @@ class Segmenter:
 
         ``cover``: the grid grows to hold the whole fan (:func:`~sipnav.perception.fan.covering_grid`; the
         network is fully convolutional), so a wide or deep scan is segmented to its edges and its bottom;
-        False crops it to the training grid's extent. ``flip``: average with the mirrored frame's prediction
+        False crops it to the training grid's extent (as does an ONNX file exported with a fixed input size,
+        ``fixed_size``; re-export it with ``sipnav export-onnx`` to cover). ``flip``: average with the mirrored frame's prediction
         (test-time augmentation: twice the compute, used for pseudo-labels)."""
         from ..perception.fan import covering_grid, detect_fan, resample_to_grid
 
         image = self._check(image)
         fan = fan if fan is not None else detect_fan(image)
         geometry = self.network_geometry()
-        if cover:
+        if cover and self.fixed_size is None:  # a fixed-size ONNX export cannot grow: the fan is cropped to the grid
             geometry = covering_grid(fan, geometry, depth_mm, face_radius_mm, multiple=self.size_multiple())
         grid, mapping = resample_to_grid(image, fan, geometry, depth_mm, face_radius_mm)
         x = grid.astype(np.float32)[None, None] / 255.0
