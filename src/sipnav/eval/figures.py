@@ -137,13 +137,15 @@ REAL_SIP_STEMS = (
 
 
 def real_segmentation_figure(data_dir: Path, out: Path, weights: str | None = None) -> tuple[Path, dict]:
-    """LUS-Net overlays on the middle frame of each real SIP clip, with detection counts."""
+    """LUS-Net overlays on the middle frame of each real SIP clip (segmented at its physical scale, the whole fan;
+    a frame whose fan is not found: its bounding box squashed), with detection counts."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     from ..lusnet.infer import Segmenter
+    from ..perception.fan import FanError
     from ..perception.instances import instances_from_mask
 
     clips = Path(data_dir) / "clips"
@@ -153,7 +155,10 @@ def real_segmentation_figure(data_dir: Path, out: Path, weights: str | None = No
     results = []
     for stem in REAL_SIP_STEMS:
         frame = read_clip_frame(clip_path(clips, stem))
-        s = seg.predict(frame)
+        try:
+            s = seg.predict_physical(frame)
+        except FanError:
+            s = seg.predict(frame)
         min_area = max(int(frame.size * 30 / 65536), 1)
         n_pl, n_rs = len(instances_from_mask(s.pl, min_area)), len(instances_from_mask(s.rs, min_area))
         results.append((stem, frame, s, n_pl, n_rs))
@@ -165,7 +170,8 @@ def real_segmentation_figure(data_dir: Path, out: Path, weights: str | None = No
     for ax, (stem, frame, s, n_pl, n_rs) in zip(axes.ravel(), results):
         ax.imshow(overlay_masks(frame, s.pl, s.rs)[..., ::-1])
         ax.set_title(f"{stem.replace('Reg_', '').replace('_crop', '')}\nPL {n_pl}  RS {n_rs}", fontsize=8)
-    fig.suptitle("LUS-Net (trained on simulation only) on real SIP frames: PL yellow, RS blue")
+    name = "the shipped model" if weights is None else Path(weights).name
+    fig.suptitle(f"LUS-Net ({name}) on real SIP frames at their physical scale: PL yellow, RS blue")
     fig.text(0.5, 0.005, REAL_CREDIT.replace("resized to 256x256, no other change", "masks overlaid"), ha="center", fontsize=7)
     fig.tight_layout(rect=(0, 0.02, 1, 0.97))
     out.parent.mkdir(parents=True, exist_ok=True)
