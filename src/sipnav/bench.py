@@ -138,14 +138,7 @@ def bench_seg(n_frames: int = 100, weights: str | None = None) -> dict[str, floa
     out: dict[str, float] = {}
     for backend in ("torch", "onnx"):
         seg = Segmenter(weights, backend=backend, threads=2)
-        for _ in range(5):
-            seg.logits(batch)
-        times = []
-        for _ in range(n_frames):
-            t0 = time.perf_counter()
-            seg.logits(batch)
-            times.append(time.perf_counter() - t0)
-        out[f"{backend}_ms"] = round(float(np.median(times)) * 1e3, 2)
+        out[f"{backend}_ms"] = round(seg.median_ms(batch, n_frames), 2)
     out["backend"] = min(("torch", "onnx"), key=lambda b: out[f"{b}_ms"])
     out["ms_per_frame"] = out[f"{out['backend']}_ms"]
     return out
@@ -203,26 +196,21 @@ def bench_trial(subject="human1", duration_s: float | None = None, perception: s
     nav = build_navigation(cfg.navigation_spec(subject, 0, seed), res)
     loop, clock = nav.loop, _Clock()
     seg = getattr(loop.features_fn, "segmenter", None)
-    if seg is not None:
-        seg.logits = clock.wrap("network", seg.logits)
-    loop.features_fn = clock.wrap("perception", loop.features_fn)
-    loop.image_source.render = clock.wrap("image", loop.image_source.render)
-    loop.controller.step = clock.wrap("control", loop.controller.step)
-    loop.kin.pose_and_jacobian = clock.wrap("kinematics", loop.kin.pose_and_jacobian)
-    loop.robot.step = clock.wrap("arm", loop.robot.step)
-    loop.force_sensor.contact_force = clock.wrap("sensors", loop.force_sensor.contact_force)
-    loop.laser_sensors.laser_distances = clock.wrap("sensors", loop.laser_sensors.laser_distances)
-    loop.world.true_force = clock.wrap("sensors", loop.world.true_force)
+    timed = [("network", seg, "logits"), ("image", loop.image_source, "render"), ("control", loop.controller, "step"),
+             ("kinematics", loop.kin, "pose_and_jacobian"), ("arm", loop.robot, "step"),
+             ("sensors", loop.force_sensor, "contact_force"), ("sensors", loop.laser_sensors, "laser_distances"),
+             ("sensors", loop.world, "true_force")]
+    timed = [t for t in timed if t[1] is not None]
+    loop.features_fn = clock.wrap("perception", loop.features_fn)  # the loop's own: it is not kept
+    for component, obj, name in timed:
+        setattr(obj, name, clock.wrap(component, getattr(obj, name)))
     try:
         t0 = time.perf_counter()
         loop.run(duration_s, stop_on_stop=False)
         wall = time.perf_counter() - t0
     finally:
-        for obj, name in ((seg, "logits"), (loop.image_source, "render"), (loop.controller, "step"),
-                          (loop.kin, "pose_and_jacobian"), (loop.robot, "step"), (loop.force_sensor, "contact_force"),
-                          (loop.laser_sensors, "laser_distances"), (loop.world, "true_force")):
-            if obj is not None:
-                obj.__dict__.pop(name, None)  # the shared resources get their own methods back
+        for _, obj, name in timed:
+            obj.__dict__.pop(name, None)  # the shared resources get their own methods back
     s = dict(clock.s)
     s["perception_other"] = s.pop("perception")  # instances, Eq. 5 (the network is its own entry)
     s["loop_other"] = wall - sum(s.values())

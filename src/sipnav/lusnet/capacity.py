@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import math
-import time
 from pathlib import Path
 
 import numpy as np
@@ -33,27 +32,19 @@ VARIANTS: dict[str, LUSNetConfig] = {
 
 
 def onnx_ms_per_frame(model: LUSNet, n: int = 30, threads: int = 1) -> float:
-    """Median ms of one ``input_size`` frame through the model exported to ONNX, on ``threads`` threads."""
+    """Median ms of one ``input_size`` frame through the model exported to ONNX, on ``threads`` threads (the
+    navigator's :class:`~sipnav.lusnet.infer.Segmenter` session)."""
     import tempfile
 
-    import onnxruntime as ort
-
-    from .infer import export_onnx
+    from .infer import Segmenter, export_onnx
+    from .weights import save_lusnet
 
     with tempfile.TemporaryDirectory() as tmp:
-        path = export_onnx(model.eval(), Path(tmp) / "m.onnx", tuple(model.config.input_size))
-        so = ort.SessionOptions()
-        so.intra_op_num_threads, so.inter_op_num_threads = threads, 1
-        sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+        weights = save_lusnet(model.eval(), Path(tmp) / "m.safetensors")
+        export_onnx(model, weights.with_suffix(".onnx"), tuple(model.config.input_size))
+        seg = Segmenter(weights, backend="onnx", threads=threads)
     x = np.random.default_rng(0).random((1, 1, *model.config.input_size), dtype=np.float32)
-    for _ in range(3):
-        sess.run(None, {"image": x})
-    times = []
-    for _ in range(n):
-        t0 = time.perf_counter()
-        sess.run(None, {"image": x})
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times) * 1e3)
+    return seg.median_ms(x, n, warmup=3)
 
 
 def capacity_study(sim_dir: str | Path, real_dir: str | Path, folds: list[list[str]], out: str | Path,

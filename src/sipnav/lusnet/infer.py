@@ -45,7 +45,7 @@ def fan_bbox(image: np.ndarray, threshold: int = 12) -> tuple[int, int, int, int
 
 def export_onnx(model, path: str | Path, size: tuple[int, int] = (256, 256)) -> Path:
     """Export ``model`` to ONNX at input ``(B, 1, H, W)``, batch, height and width dynamic (the network is
-    fully convolutional: any H, W that are multiples of :func:`size_multiple` run as traced)."""
+    fully convolutional: any H, W that are multiples of the U-Nets' ``multiple`` run as traced)."""
     import torch
 
     path = Path(path)
@@ -164,17 +164,31 @@ class Segmenter:
         crop = image[y0:y1, x0:x1]
         h, w = self.size
         x = cv2.resize(crop, (w, h), interpolation=cv2.INTER_AREA).astype(np.float32)[None, None] / 255.0
-        logit = self.logits(x)[0]
-        prob_small = 1.0 / (1.0 + np.exp(-logit))
+        prob_small = self._probabilities(x)
         prob = np.zeros((len(CLASSES), H, W), np.float32)
         for c in range(len(CLASSES)):
             prob[c, y0:y1, x0:x1] = cv2.resize(prob_small[c], (x1 - x0, y1 - y0), interpolation=cv2.INTER_LINEAR)
-        return Segmentation(pl=prob[0] > self.threshold, rs=prob[1] > self.threshold, prob=prob)
+        return self._segmentation(prob)
 
-    def size_multiple(self) -> int:
-        """Input height and width must be multiples of this (stem stride x the U-Nets' poolings)."""
-        c = self.model.config
-        return c.stem_stride * 2 ** (len(c.features) - 1)
+    def median_ms(self, batch: np.ndarray, n: int, warmup: int = 5) -> float:
+        """Median wall time [ms] of ``n`` network calls on ``batch`` after ``warmup`` untimed ones."""
+        import time
+
+        for _ in range(warmup):
+            self.logits(batch)
+        times = np.empty(n)
+        for k in range(n):
+            t0 = time.perf_counter()
+            self.logits(batch)
+            times[k] = time.perf_counter() - t0
+        return float(np.median(times)) * 1e3
+
+    def _probabilities(self, x: np.ndarray) -> np.ndarray:
+        """``(C, h, w)`` class probabilities of one prepared frame ``x (1, 1, h, w)``."""
+        return 1.0 / (1.0 + np.exp(-self.logits(x)[0]))
+
+    def _segmentation(self, prob: np.ndarray) -> Segmentation:
+        return Segmentation(pl=prob[0] > self.threshold, rs=prob[1] > self.threshold, prob=prob)
 
     def network_geometry(self):
         """The probe-frame grid the network was trained on (:func:`~sipnav.lusnet.data.network_grid`)."""
@@ -201,12 +215,11 @@ class Segmenter:
         src = cv2.GaussianBlur(image, (0, 0), 0.45 * shrink) if shrink > 1.2 else image
         grid = cv2.warpAffine(src, to_frame, (net.width, net.height), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                               borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        logit = self.logits(grid.astype(np.float32)[None, None] / 255.0)[0]
-        prob_grid = (1.0 / (1.0 + np.exp(-logit))).astype(np.float32)
+        prob_grid = self._probabilities(grid.astype(np.float32)[None, None] / 255.0).astype(np.float32)
         H, W = image.shape
         prob = np.stack([cv2.warpAffine(prob_grid[c], to_frame, (W, H), flags=cv2.INTER_LINEAR,
                                         borderMode=cv2.BORDER_CONSTANT, borderValue=0.0) for c in range(len(CLASSES))])
-        return Segmentation(pl=prob[0] > self.threshold, rs=prob[1] > self.threshold, prob=prob)
+        return self._segmentation(prob)
 
     def predict_physical(self, image: np.ndarray, fan=None, depth_mm: float | None = None,
                          face_radius_mm: float | None = None, cover: bool = True, flip: bool = False) -> Segmentation:
@@ -226,11 +239,10 @@ class Segmenter:
         fan = fan if fan is not None else detect_fan(image)
         geometry = self.network_geometry()
         if cover and self.fixed_size is None:  # a fixed-size ONNX export cannot grow: the fan is cropped to the grid
-            geometry = covering_grid(fan, geometry, depth_mm, face_radius_mm, multiple=self.size_multiple())
+            geometry = covering_grid(fan, geometry, depth_mm, face_radius_mm, multiple=self.model.pl.multiple)
         grid, mapping = resample_to_grid(image, fan, geometry, depth_mm, face_radius_mm)
         x = grid.astype(np.float32)[None, None] / 255.0
-        prob_grid = 1.0 / (1.0 + np.exp(-self.logits(x)[0]))
+        prob_grid = self._probabilities(x)
         if flip:  # the grid is symmetric about the beam axis (x = 0)
-            prob_grid = 0.5 * (prob_grid + (1.0 / (1.0 + np.exp(-self.logits(x[..., ::-1].copy())[0])))[..., ::-1])
-        prob = np.stack([mapping.to_source(prob_grid[c]) for c in range(len(CLASSES))])
-        return Segmentation(pl=prob[0] > self.threshold, rs=prob[1] > self.threshold, prob=prob)
+            prob_grid = 0.5 * (prob_grid + self._probabilities(x[..., ::-1].copy())[..., ::-1])
+        return self._segmentation(np.stack([mapping.to_source(prob_grid[c]) for c in range(len(CLASSES))]))
