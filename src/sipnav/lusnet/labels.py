@@ -29,7 +29,7 @@ from ..perception.fan import FanError, detect_fan, fan_region, mm_per_px
 from ..viz import overlay_masks
 
 __all__ = ["PL_BAND_MM", "Annotation", "LabelError", "build_real_set", "decode_frame", "grid_image",
-           "load_annotation", "rasterise", "subject_of_clip"]
+           "load_annotation", "people_clips", "rasterise", "subject_of_clip"]
 
 #: Thickness of the pleural-line band [mm] (the protocol: about 2-3 mm).
 PL_BAND_MM = 2.5
@@ -238,6 +238,17 @@ def build_real_set(annotations: str | Path, clips: str | Path, out: str | Path, 
     return rows
 
 
+def people_clips(clips_dir: str | Path, exclude_people: tuple[str, ...] = ()) -> list[Path]:
+    """The video clips of a folder, sorted, without those of ``exclude_people`` (:func:`subject_of_clip`);
+    a folder that holds no clips at all is an error."""
+    from .segment_files import VIDEO_SUFFIXES
+
+    clips = sorted(p for p in Path(clips_dir).iterdir() if p.suffix.lower() in VIDEO_SUFFIXES)
+    if not clips:
+        raise FileNotFoundError(f"clips folder {str(clips_dir)!r} holds no video clips")
+    return [c for c in clips if subject_of_clip(c.name) not in exclude_people]
+
+
 def real_grid_frames(clips_dir: str | Path, geometry, every: int = 10, exclude_people: tuple[str, ...] = (),
                      progress: bool = True) -> list[tuple[str, np.ndarray]]:
     """``(clip name, frame on ``geometry``)`` for every ``every``-th frame of each clip whose fan is found
@@ -246,15 +257,10 @@ def real_grid_frames(clips_dir: str | Path, geometry, every: int = 10, exclude_p
     from tqdm import tqdm
 
     from ..perception.fan import resample_to_grid
-    from .segment_files import VIDEO_SUFFIXES, iter_frames
+    from .segment_files import iter_frames
 
-    clips = sorted(p for p in Path(clips_dir).iterdir() if p.suffix.lower() in VIDEO_SUFFIXES)
-    if not clips:
-        raise FileNotFoundError(f"clips folder {str(clips_dir)!r} holds no video clips")
     out = []
-    for clip in tqdm(clips, desc="real clips", unit="clip", disable=not progress):
-        if subject_of_clip(clip.name) in exclude_people:
-            continue
+    for clip in tqdm(people_clips(clips_dir, exclude_people), desc="real clips", unit="clip", disable=not progress):
         try:
             fan = clip_fan(clip)
         except LabelError:

@@ -25,7 +25,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .labels import LabelError, clip_fan, subject_of_clip
+from .labels import LabelError, clip_fan, people_clips, subject_of_clip
 
 __all__ = ["pseudo_label"]
 
@@ -40,7 +40,7 @@ def pseudo_label(segmenter, clips_dir: str | Path, out: str | Path, every: int =
     from tqdm import tqdm
 
     from ..perception.fan import mm_per_px
-    from .segment_files import VIDEO_SUFFIXES, iter_frames
+    from .segment_files import iter_frames
 
     if isinstance(every, bool) or not isinstance(every, int) or every < 1:
         raise ValueError(f"every={every!r}: expected an integer >= 1")
@@ -49,8 +49,7 @@ def pseudo_label(segmenter, clips_dir: str | Path, out: str | Path, every: int =
     clips_dir = Path(clips_dir)
     if not clips_dir.is_dir():
         raise FileNotFoundError(f"clips_dir={str(clips_dir)!r} is not a folder")
-    clips = sorted(p for p in clips_dir.iterdir() if p.suffix.lower() in VIDEO_SUFFIXES)
-    clips = [c for c in clips if subject_of_clip(c.name) not in exclude_people]
+    clips = people_clips(clips_dir, exclude_people)
     if not clips:
         raise FileNotFoundError(f"clips_dir={str(clips_dir)!r}: no video clips left after excluding {list(exclude_people)}")
     out = Path(out)
