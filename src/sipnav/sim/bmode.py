@@ -26,10 +26,14 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from ._kernels import Anatomy, lateral_blur, scan_labels, tissue_echo
 from .chest import Chest, SpeckleField
 from .probe import ConvexProbe, ImageGeometry, ScanConverter
 
-__all__ = ["BModeSettings", "BModeSimulator", "PolarScan", "relabel_left_to_right"]
+__all__ = ["BModeSettings", "BModeSimulator", "PolarScan"]
+
+#: Labels of the polar ground truth lie in [0, _MAX_LABEL) (rib / space index + BModeSimulator._LABEL_OFFSET).
+_MAX_LABEL = 1 << 12
 
 
 @dataclass(frozen=True)
@@ -95,37 +99,6 @@ class PolarScan:
     indentation_mm: np.ndarray  # (n_lines,) face indentation per line
 
 
-def relabel_left_to_right(labels: np.ndarray) -> np.ndarray:
-    """Map arbitrary positive labels to 1..n ordered by mean column (0 stays 0)."""
-    lab = np.asarray(labels)
-    if lab.size and int(lab.min()) >= 0 and int(lab.max()) < 4096:  # small labels: counting, no sort
-        flat = lab.ravel().astype(np.intp)
-        cols = np.broadcast_to(np.arange(lab.shape[1]), lab.shape).ravel()
-        count = np.bincount(flat)
-        mean_col = np.bincount(flat, weights=cols) / np.maximum(count, 1)
-        fg = np.nonzero(count[1:])[0] + 1
-        lut = np.zeros(len(count), dtype=np.uint8)
-        lut[fg[np.argsort(mean_col[fg], kind="stable")]] = np.arange(1, len(fg) + 1)
-        return lut[flat].reshape(lab.shape)
-    values, inverse = np.unique(lab, return_inverse=True)
-    inverse = inverse.reshape(lab.shape)
-    cols = np.broadcast_to(np.arange(lab.shape[1]), lab.shape)
-    mean_col = np.bincount(inverse.ravel(), weights=cols.ravel(), minlength=len(values))
-    mean_col /= np.maximum(np.bincount(inverse.ravel(), minlength=len(values)), 1)
-    fg = np.nonzero(values > 0)[0]
-    lut = np.zeros(len(values), dtype=np.uint8)
-    lut[fg[np.argsort(mean_col[fg], kind="stable")]] = np.arange(1, len(fg) + 1)
-    return lut[inverse]
-
-
-def _mix(h: np.ndarray) -> np.ndarray:
-    """Integer hash finaliser (xor-shift-multiply) of int64 cell keys, in place (``h`` is a fresh array)."""
-    h ^= h >> 15
-    h *= 0x2C1B3C6D
-    h ^= h >> 12
-    return h
-
-
 @functools.lru_cache(maxsize=4)
 def _scatter_table(seed: int) -> np.ndarray:
     """2^20 complex Gaussian scatterers (8 MiB) for a seed, indexed by a hash of the tissue cell."""
@@ -165,8 +138,6 @@ class BModeSimulator:
         self.geometry = geometry
         self.settings = settings or BModeSettings()
         self.converter = ScanConverter(probe, geometry)
-        pts = probe.sample_points_mm().astype(np.float32)
-        self._pts = pts.reshape(-1, 3)
         self._face = probe.face_points_mm().reshape(-1, 3)
         self._n_elev = 3
         r = probe.ranges_mm.astype(np.float32)
@@ -199,59 +170,56 @@ class BModeSimulator:
             self._lat_w = [np.where(k == j, 1 - t, 0) + np.where(k + 1 == j, t, 0) for j in range(len(levels))]
             self._lat_w = [w.astype(np.float32) for w in self._lat_w]
         self._lat_levels = [float(v) for v in levels]
+        self._lat_half = np.array([int(np.ceil(3 * sig)) for sig in self._lat_levels], np.int64)
+        self._lat_taps = np.zeros((len(levels), 2 * int(self._lat_half.max()) + 1))
+        for j, sig in enumerate(self._lat_levels):
+            self._lat_taps[j, :2 * self._lat_half[j] + 1] = cv2.getGaussianKernel(2 * int(self._lat_half[j]) + 1, sig)[:, 0]
+        self._lat_w1 = np.stack(self._lat_w).astype(np.float32)  # (levels, S); interleaved twice for complex fields
+        self._lat_w2 = np.repeat(self._lat_w1, 2, axis=1)
         # Diffuse scatterers are white: a Gaussian of width sigma (unit sum) keeps 1 / sqrt(2 sqrt(pi) sigma) of
         # their amplitude. Undo that per depth, so speckle brightness does not depend on the beam (a specular,
         # coherent reflector keeps its amplitude under a unit-sum kernel).
         ax = self._axial_sigma if self._axial_sigma >= 0.3 else None
         g = np.sqrt(2 * np.sqrt(np.pi) * sigma_lines) * (np.sqrt(2 * np.sqrt(np.pi) * ax) if ax else 1.0)
         self._diffuse_gain = g.astype(np.float32)[None, :]
-        self._lat_used = [j for j, w in enumerate(self._lat_w) if w.any()]
         self._table = _scatter_table(int(seed))
+        # what the tissue kernel reads (sipnav.sim._kernels.tissue_echo)
+        self._pts = np.ascontiguousarray(probe.sample_points_mm(), dtype=float)
+        self._ranges64 = r.astype(float)
+        self._near = (st.near_field_reverb * np.exp(-self._ranges64 / 6.0)
+                      * (0.6 + 0.4 * np.cos(2 * np.pi * self._ranges64 / 2.6)))
+        self._anatomy = Anatomy(
+            a_u=chest._a_u, a_v=chest._a_v, k_uv=chest._k_uv, wall_mm=s.chest_wall_thickness_mm,
+            rib_compliance=chest.rib_compliance, rib_spacing=s.rib_spacing_mm, rib_half_w=0.5 * s.rib_width_mm,
+            rib_half_t=0.5 * s.rib_thickness_mm, rib_depth=s.rib_centre_depth_mm, rib_shadow=s.rib_shadow,
+            rib_echo=s.rib_echo, pleura_depth=s.pleura_depth_mm, pleura_echo=s.pleura_echo,
+            pleura_irregularity=s.pleura_irregularity_mm, soft_echo=s.soft_tissue_echo, lung_echo=s.lung_echo,
+            a_line=s.a_line_strength, fat_fraction=s.fat_fraction, comets_per_cm=s.comet_tails_per_cm,
+            clutter=st.clutter * s.soft_tissue_echo, pl_mask_half=st.pl_mask_half_mm,
+            label_offset=float(self._LABEL_OFFSET))
+        self._anatomy = Anatomy(*(float(x) for x in self._anatomy))
+        self._b_lines = np.asarray(s.b_lines_mm, dtype=float).reshape(-1)
+        self._spk_inv_spacing = np.array([1.0 / h for h in speckle.spacing_mm])
+        self._spk_log2 = np.array(speckle.shape_log2, dtype=np.int64)
+        self._label_index = self.converter.nearest_index()
 
     # --- beam formation helpers -----------------------------------------------------------
-    @staticmethod
-    def _cell_hash(u: np.ndarray, v: np.ndarray, d: np.ndarray) -> np.ndarray:
-        """Hash of the tissue cell (0.3 x 0.5 x 0.2 mm) of each point: scatterers are fixed in the tissue."""
-        iu = np.floor(u * (1 / 0.3)).astype(np.int64)
-        iv = np.floor(v * (1 / 0.5)).astype(np.int64)
-        idd = np.floor(d * (1 / 0.2)).astype(np.int64)
-        return _mix((iu * 0x9E3779B1) ^ (iv * 0x85EBCA77) ^ (idd * 0xC2B2AE3D))
-
-    def _scatterers(self, h: np.ndarray, offset: int = 0) -> np.ndarray:
-        """Complex Gaussian scatterers, white: the table at the cells' hashes (``offset``: another set, same cells)."""
-        return self._table[(h + offset) & ((1 << 20) - 1)]
-
-    def _comet_tails(self, u_pl: np.ndarray, per_cm: float) -> np.ndarray:
-        """Profile across the lines of comet tails fixed on the lung surface (``per_cm`` of them)."""
-        if per_cm <= 0:
-            return np.zeros(len(u_pl), np.float32)
-        cell = np.floor(u_pl / 2.0).astype(np.int64)
-        h = _mix((cell * 0x9E3779B1) ^ 0x7F4A7C15)
-        chosen = ((h & 0xFFFF) / 65536.0) < per_cm * 0.2
-        return np.where(chosen, np.exp(-0.5 * ((u_pl - (cell + 0.5) * 2.0) / 0.45) ** 2), 0.0).astype(np.float32)
-
     def _axial(self, field: np.ndarray) -> np.ndarray:
         """The pulse: Gaussian along each line (complex, as two channels)."""
         sig = self._axial_sigma
         if sig < 0.3:
             return field
-        two = np.stack([field.real, field.imag], axis=-1).astype(np.float32)
+        L, S = field.shape
+        two = np.ascontiguousarray(field, np.complex64).view(np.float32).reshape(L, S, 2)
         k = 2 * int(np.ceil(3 * sig)) + 1
-        two = cv2.GaussianBlur(two, (k, 1), sigmaX=sig, sigmaY=1e-6)
-        return two[..., 0] + 1j * two[..., 1]
+        return cv2.GaussianBlur(two, (k, 1), sigmaX=sig, sigmaY=1e-6).reshape(L, 2 * S).view(np.complex64)
 
     def _lateral(self, field: np.ndarray) -> np.ndarray:
         """The beam: Gaussian across the lines, as wide as the beam at each depth (blend of a few widths)."""
-        cplx = np.iscomplexobj(field)
-        src = np.stack([field.real, field.imag], axis=-1).astype(np.float32) if cplx else field.astype(np.float32)
-        out = None
-        for j in self._lat_used:
-            sig = self._lat_levels[j]
-            k = 2 * int(np.ceil(3 * sig)) + 1
-            b = cv2.GaussianBlur(src, (1, k), sigmaX=1e-6, sigmaY=sig, borderType=cv2.BORDER_REFLECT)
-            w = self._lat_w[j][None, :, None] if cplx else self._lat_w[j][None, :]
-            out = b * w if out is None else out + b * w
-        return out[..., 0] + 1j * out[..., 1] if cplx else out
+        if np.iscomplexobj(field):  # real and imaginary parts interleaved along the samples
+            two = np.ascontiguousarray(field, np.complex64).view(np.float32)
+            return lateral_blur(two, self._lat_w2, self._lat_taps, self._lat_half).view(np.complex64)
+        return lateral_blur(np.ascontiguousarray(field, np.float32), self._lat_w1, self._lat_taps, self._lat_half)
 
     def _noise(self, rng: np.random.Generator, L: int, S: int) -> np.ndarray:
         """Electronic noise: complex Gaussian, a random stretch of a long table (fresh per frame)."""
@@ -272,143 +240,59 @@ class BModeSimulator:
         ``R: (3, 3)``, ``p_mm: (3,)`` is the probe pose in the chest frame
         (translation in mm); ``t`` [s] sets breathing and lung sliding.
         """
-        chest, sub, st = self.chest, self.chest.subject, self.settings
+        sub, st = self.chest.subject, self.settings
         L, S = self.probe.n_lines, self.probe.n_samples
-        rise, slide = chest.breathing(t)
+        rise, slide = self.chest.breathing(t)
 
         indent = self.face_indentation_mm(R, p_mm, rise)
         coupling = np.clip((indent + st.gel_gap_mm) / 0.5, 0.0, 1.0).mean(axis=1)
         delta = np.maximum(indent[:, self._n_elev // 2], 0.0)
 
-        P = self._pts @ R.T.astype(np.float32) + p_mm.astype(np.float32)
-        # Tissue coordinates: foot point on the skin and depth along the skin normal.
-        u, v, d_obs = chest.normal_coordinates(P[:, 0].reshape(L, S), P[:, 1].reshape(L, S), P[:, 2].reshape(L, S), rise)
-        d = chest.undeform_depth(d_obs, delta[:, None]).astype(np.float32)
+        # Tissue, ribs, pleura, lung artefacts and ground truth per sample (sipnav.sim._kernels.tissue_echo).
+        echo = np.empty((L, S), np.complex64)
+        haze = np.empty((L, S), np.complex64)
+        trans = np.empty((L, S), np.float32)
+        pl_label = np.empty((L, S), np.int32)
+        rs_label = np.empty((L, S), np.int32)
+        spk = self.speckle
+        tissue_echo(self._pts, np.ascontiguousarray(R, float), np.ascontiguousarray(p_mm, float), float(rise),
+                    float(slide), delta, coupling > 0.5, self._ranges64, self._near, self._diffuse_gain[0],
+                    self._anatomy, self._b_lines, spk.values, self._spk_inv_spacing, self._spk_log2, self._table,
+                    echo, haze, trans, pl_label, rs_label)
 
-        # --- ribs and their shadows -------------------------------------------------------
-        half_w = 0.5 * sub.rib_width_mm
-        half_t = 0.5 * sub.rib_thickness_mm
-        k = chest.nearest_rib(u)
-        du_rib = (u - chest.rib_centre_u_mm(k)) / half_w
-        q = du_rib * du_rib + ((d - sub.rib_centre_depth_mm) / half_t) ** 2
-        in_rib = q < 1.0
-        hit = np.logical_or.accumulate(in_rib, axis=1)
-        any_hit = hit[:, -1]
-        first = np.argmax(in_rib, axis=1)
-        rows = np.arange(L)
-        rib_of_line = np.where(any_hit, k[rows, first], np.nan)
-        top = sub.rib_centre_depth_mm - half_t * np.sqrt(np.clip(1 - du_rib * du_rib, 0, 1))
-        s_in = d - top  # depth below the rib's superficial surface
-
-        # --- echogenicity: the mean echo of each tissue, and its specular (coherent) part ---
-        d_pl = sub.pleura_depth_mm
-        T = sub.chest_wall_thickness_mm
-        streak = self.speckle.sample(u * 0.12, v + 9.0, d * 0.9)  # smooth texture, elongated along the skin
-        # slow textures along the skin, one value per line (taken where the line crosses the chest wall)
-        k_wall = np.clip(np.argmax(d >= 0.5 * sub.pleura_depth_mm, axis=1), 0, S - 1)
-        u_w, v_w = u[rows, k_wall][:, None], v[rows, k_wall][:, None]
-        wobble = self.speckle.sample(u_w * 0.05, v_w + 3.0, np.full_like(u_w, 7.0)) - 1.0  # slow undulation, ~0
-        skin = 1.5 + 0.0 * d
-        fat_end = 1.5 + sub.fat_fraction * (T - 1.5)
-        fat = 0.35 * (0.6 + 0.8 * streak)
-        muscle = 0.85 * (0.45 + 0.55 * streak * streak)
-        diffuse = np.where(d < 1.5, skin, np.where(d < fat_end, fat, muscle)) * sub.soft_tissue_echo
-        specular = np.zeros_like(d)
-        # fasciae: thin bright lines at the layer boundaries, slightly irregular
-        patchy = np.clip(self.speckle.sample(u_w * 0.25, v_w + 5.0, np.full_like(u_w, 11.0)), 0.0, 2.5)  # bright/faint stretches
-        for n, (depth, gain) in enumerate(((fat_end, 1.6), (fat_end + 0.45 * (T - fat_end), 0.9), (T - 1.2, 1.3))):
-            bend = (1.2 + 0.4 * n) * wobble
-            specular = specular + gain * patchy * np.exp(-(((d - depth - bend) / 0.45) ** 2))
-        in_wall = (d >= 0) & (d < d_pl)
-        diffuse = np.where(in_wall, diffuse, 0.0)
-        specular = np.where(in_wall, specular, 0.0)
-
-        # Rib: only its superficial surface echoes (a bright curve); bone absorbs the rest.
-        rib_surface = 2.5 * sub.rib_echo * np.exp(-np.clip(s_in, 0, None) / 0.5) * (s_in > -0.4)
-        specular = np.where(in_rib, rib_surface, specular)
-        diffuse = np.where(in_rib, (1.0 - sub.rib_shadow) * 0.3 * sub.soft_tissue_echo, diffuse)
-
-        # Pleural line: thin, bright, slightly irregular (its depth wanders along the lung).
-        spk_lung = self.speckle.sample(u - slide, v + 16.0, d)
-        k_pl = np.clip(np.argmax(d >= d_pl, axis=1), 0, S - 1)
-        u_p, v_p = u[rows, k_pl][:, None] - slide, v[rows, k_pl][:, None]
-        irregular = sub.pleura_irregularity_mm * (self.speckle.sample(u_p * 0.6, v_p + 21.0, np.full_like(u_p, 3.0)) - 1.0)
-        d_line = d_pl + irregular
-        pleura = sub.pleura_echo * np.exp(-(((d - d_line) / 0.55) ** 2))
-        below = d > d_line + 0.6
-        first_pl = np.argmax(d >= d_pl, axis=1)
-        reaches = (d >= d_pl).any(axis=1)
-        r_pl = np.where(reaches, self._ranges[first_pl], np.inf)[:, None]
-        u_pl = u[rows, first_pl] - slide
-        b = np.zeros(L, dtype=np.float32)
-        for b_u in sub.b_lines_mm:
-            b = np.maximum(b, np.exp(-0.5 * ((u_pl - b_u) / 1.6) ** 2))
-        comet = self._comet_tails(u_pl, sub.comet_tails_per_cm)
-        b = np.where(reaches, b, 0.0)[:, None]
-        comet = np.where(reaches, comet, 0.0)[:, None]
-        r = self._ranges[None, :]
-        alines = np.zeros((L, S), dtype=np.float32)
-        for m in (2, 3, 4, 5):  # reverberations between the face and the pleura
-            alines += (0.6 ** (m - 2)) * np.exp(-(((r - m * r_pl) / (0.8 + 0.5 * m)) ** 2))
-        depth_below = d - d_pl
-        lung = sub.lung_echo * np.exp(-depth_below / 45.0) * (1 - 0.7 * b) * (0.6 + 0.4 * spk_lung)
-        lung_spec = sub.a_line_strength * sub.pleura_echo * alines * (1 - b)
-        lung_spec = lung_spec + 0.7 * sub.pleura_echo * b * np.exp(-depth_below / 160.0)  # B-lines: to the bottom
-        lung_spec = lung_spec + 0.8 * sub.pleura_echo * comet * np.exp(-depth_below / 6.0)  # comet tails: short
-        not_rib = ~in_rib
-        diffuse = np.where(below & not_rib, lung, diffuse)
-        specular = np.where(below & not_rib, lung_spec, specular) + np.where(not_rib, pleura, 0.0)
-        # near-field reverberation between the face and the skin's first layers
-        near = st.near_field_reverb * np.exp(-r / 6.0) * (0.6 + 0.4 * np.cos(2 * np.pi * r / 2.6))
-        specular = specular + np.where(d >= 0, near, 0.0)
-
-        # --- propagation: two-way transmission past the ribs, blurred by the beam's width ---
-        transmission = (1.0 - sub.rib_shadow) ** 2
-        after_rib = hit & ~(in_rib & (s_in < 0.8))
-        # the path through the bone is shorter near a rib's rounded edges: partial shadow there
-        chord = np.sqrt(np.clip(1.0 - du_rib[rows, first] ** 2, 0.0, 1.0))[:, None]
-        trans = np.where(after_rib, transmission ** chord, 1.0).astype(np.float32)
+        # --- propagation and beam formation: the PSF's blur on the scan-line grid ----------
         trans = self._lateral(trans)  # the beam's width softens the shadow's edges
-
-        # --- beam formation: complex scatterers fixed in the tissue, convolved with the PSF ---
-        cells = self._cell_hash(u, v, d)
-        z = self._scatterers(cells)
-        field = z * (diffuse.astype(np.float32) * self._diffuse_gain) + specular.astype(np.float32)  # specular: coherent
-        field = field * trans
-        clutter = self._scatterers(cells, 524287)  # other scatterers, same tissue
-        field = field + np.where(d > 0, st.clutter * sub.soft_tissue_echo, 0.0).astype(np.float32) * clutter * \
-            self._diffuse_gain
-        # (side-lobe / multipath clutter: fills the shadows with a dim haze)
+        field = np.multiply(echo, trans, out=echo)
+        field += haze  # haze: side-lobe / multipath clutter, fills the shadows with a dim haze
         rf = self._axial(field)
         rf = self._lateral(rf)
-        env = np.abs(rf) * self._depth_gain * coupling[:, None].astype(np.float32)
-        noise_amp = 10 ** (st.noise_db / 20)
-        env = np.abs(env + noise_amp * self._noise(noise_rng, L, S))
-        db = 20 * np.log10(env + 1e-6) + sub.gain_db + st.gain_db
+        env = np.abs(rf)
+        env *= self._depth_gain
+        env *= coupling[:, None].astype(np.float32)
+        env = np.abs(env + np.float32(10 ** (st.noise_db / 20)) * self._noise(noise_rng, L, S))
+        env += np.float32(1e-6)
+        db = np.log10(env, out=env)
+        db *= np.float32(20.0)
+        # level re. the bottom of the displayed range, in units of the range: [0, 1]
         lo = st.display_top_db - sub.dynamic_range_db
-        x = np.clip((db - lo) / sub.dynamic_range_db, 0.0, 1.0).astype(np.float32)
+        db += np.float32(sub.gain_db + st.gain_db - lo)
+        db *= np.float32(1.0 / sub.dynamic_range_db)
+        x = np.clip(db, 0.0, 1.0, out=db)
         if st.speckle_reduction > 0:  # the scanner's smoothing of the compressed image
             sr = st.speckle_reduction
             x = cv2.GaussianBlur(x, (2 * int(np.ceil(2 * sr)) + 1, 3), sigmaX=sr, sigmaY=0.6)
-        intensity = (x ** st.display_gamma) * 255.0
-
-        # --- ground truth -----------------------------------------------------------------
-        seen = (coupling > 0.5)[:, None]
-        space = chest.intercostal_space(u)
-        pl_band = (np.abs(d - d_pl) < st.pl_mask_half_mm) & ~hit & seen
-        pl_label = np.where(pl_band, space + self._LABEL_OFFSET, 0).astype(np.int32)
-        rs_region = hit & (s_in > -0.5) & seen
-        rs_label = np.where(rs_region, rib_of_line[:, None] + self._LABEL_OFFSET, 0)
-        rs_label = np.nan_to_num(rs_label).astype(np.int32)
-        return PolarScan(intensity.astype(np.float32), pl_label, rs_label, coupling, delta)
+        intensity = (x * 255.0 if st.display_gamma == 1.0 else (x ** st.display_gamma) * 255.0).astype(np.float32)
+        return PolarScan(intensity, pl_label, rs_label, coupling, delta)
 
     def render(
         self, R: np.ndarray, p_mm: np.ndarray, t: float, noise_rng: np.random.Generator
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, PolarScan]:
         """Scan-converted ``(image uint8, pl_instances uint8, rs_instances uint8, polar)``."""
         scan = self.polar(R, p_mm, t, noise_rng)
-        image = np.clip(self.converter.image(scan.intensity) + 0.5, 0, 255).astype(np.uint8)
-        pl = relabel_left_to_right(self.converter.labels(scan.pl_label))
-        rs = relabel_left_to_right(self.converter.labels(scan.rs_label))
+        image = self.converter.image(scan.intensity)
+        image += 0.5
+        image = np.clip(image, 0, 255, out=image).astype(np.uint8)
+        pl = scan_labels(scan.pl_label, self._label_index, _MAX_LABEL)
+        rs = scan_labels(scan.rs_label, self._label_index, _MAX_LABEL)
         return image, pl, rs, scan
 

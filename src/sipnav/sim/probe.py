@@ -161,7 +161,7 @@ class ScanConverter:
     """Polar (scan line x sample) to Cartesian image conversion with OpenCV ``remap``.
 
     The maps are computed once; :meth:`image` interpolates linearly,
-    :meth:`labels` takes nearest neighbours (for instance masks). Pixels outside
+    :meth:`nearest_index` gives the nearest neighbours (for instance masks). Pixels outside
     the fan are 0.
     """
 
@@ -189,14 +189,13 @@ class ScanConverter:
         """Scan-convert ``polar: (n_lines, n_samples)`` float32 -> ``(H, W)`` float32."""
         return cv2.remap(polar, self._map_x, self._map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
-    def labels(self, polar: np.ndarray) -> np.ndarray:
-        """Scan-convert integer labels ``(n_lines, n_samples)`` -> ``(H, W)`` uint8 (nearest)."""
-        out = cv2.remap(
-            polar.astype(np.float32),
-            self._map_x,
-            self._map_y,
-            cv2.INTER_NEAREST,
-            borderMode=cv2.BORDER_CONSTANT,
-            borderValue=0,
-        )
-        return out.astype(np.uint8)
+    def nearest_index(self) -> np.ndarray:
+        """``(H, W)`` int64 flat index ``line * n_samples + sample`` of each pixel's nearest polar sample (the one
+        OpenCV's nearest-neighbour ``remap`` takes), -1 outside the fan: scan conversion of labels."""
+        L, S = self.probe.n_lines, self.probe.n_samples
+        if L * S >= 1 << 24:  # float32 holds the indices exactly below 2^24
+            raise ValueError(f"ScanConverter: n_lines * n_samples = {L * S} must be < 2^24 for label scan conversion")
+        flat = np.arange(L * S, dtype=np.float32).reshape(L, S)
+        out = cv2.remap(flat, self._map_x, self._map_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
+                        borderValue=-1)
+        return np.where(self.fan_mask, out, -1).astype(np.int64)
