@@ -152,6 +152,21 @@ def test_onnx_runtime_gives_the_same_masks(tmp_path, world):
         Segmenter(w, backend="onnx", onnx_path=tmp_path / "nope.onnx")
 
 
+def test_working_resolution_logits_upsample_to_the_full_ones():
+    """The ONNX graph stops at the U-Nets' resolution; OpenCV's resize must give PyTorch's bilinear
+    interpolation (half-pixel centres, clamped edges) and the crop of a padded input."""
+    from sipnav.lusnet.infer import upsample_logits
+
+    torch.manual_seed(2)
+    model = LUSNet(LUSNetConfig(features=(4, 8, 16), dilations=(1, 2, 2), input_size=(64, 64))).eval()
+    x = torch.rand(2, 1, 50, 70)  # not multiples of 8: padded inside the network, cropped after
+    with torch.inference_mode():
+        full, small = model(x).numpy(), model.working(x).numpy()
+    assert small.shape == (2, 2, 28, 36)
+    np.testing.assert_allclose(upsample_logits(small, 2, 50, 70), full, rtol=0, atol=1e-5)
+    assert np.abs(upsample_logits(small[..., ::-1].copy(), 2, 50, 70) - full).max() > 1e-2  # the check can fail
+
+
 def _write_sample(root, sid, img, pl, rs):
     (root / "images").mkdir(parents=True, exist_ok=True)
     (root / "masks").mkdir(parents=True, exist_ok=True)

@@ -45,23 +45,45 @@ def fan_bbox(image: np.ndarray, threshold: int = 12) -> tuple[int, int, int, int
 
 def export_onnx(model, path: str | Path, size: tuple[int, int] = (256, 256)) -> Path:
     """Export ``model`` to ONNX at input ``(B, 1, H, W)``, batch, height and width dynamic (the network is
-    fully convolutional: any H, W that are multiples of the U-Nets' ``multiple`` run as traced)."""
+    fully convolutional: any H, W that are multiples of the U-Nets' ``multiple`` run as traced). The graph
+    returns the logits at the U-Nets' working resolution; :class:`Segmenter` upsamples them."""
     import torch
+
+    class _WorkingResolution(torch.nn.Module):
+        def __init__(self, net) -> None:
+            super().__init__()
+            self.net = net
+
+        def forward(self, x):
+            return self.net.working(x)
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     x = torch.zeros(1, 1, *size)
     torch.onnx.export(
-        model.eval(),
+        _WorkingResolution(model.eval()),
         (x,),
         str(path),
         input_names=["image"],
         output_names=["logits"],
-        dynamic_axes={"image": {0: "batch", 2: "height", 3: "width"}, "logits": {0: "batch", 2: "height", 3: "width"}},
+        dynamic_axes={"image": {0: "batch", 2: "height", 3: "width"}, "logits": {0: "batch", 2: "h", 3: "w"}},
         opset_version=17,
         dynamo=False,
     )
     return path
+
+
+def upsample_logits(logits: np.ndarray, stride: int, height: int, width: int) -> np.ndarray:
+    """Working-resolution logits ``(B, C, h, w)`` -> ``(B, C, height, width)``: bilinear by ``stride`` (half-pixel
+    centres, edges clamped: PyTorch's ``interpolate(align_corners=False)``), then cropped to the input's size."""
+    if stride == 1:
+        return logits[..., :height, :width]
+    B, C, h, w = logits.shape
+    out = np.empty((B, C, height, width), np.float32)
+    for b in range(B):
+        for c in range(C):
+            out[b, c] = cv2.resize(logits[b, c], (w * stride, h * stride), interpolation=cv2.INTER_LINEAR)[:height, :width]
+    return out
 
 
 @dataclass(frozen=True)
@@ -146,7 +168,11 @@ class Segmenter:
     def logits(self, batch: np.ndarray) -> np.ndarray:
         """Network logits ``(B, 2, h, w)`` of float32 ``batch (B, 1, h, w)`` in [0, 1] at the working size."""
         if self.backend == "onnx":
-            return self._session.run(None, {"image": batch.astype(np.float32)})[0]
+            out = self._session.run(None, {"image": batch.astype(np.float32)})[0]
+            h, w = batch.shape[-2:]
+            if out.shape[-2:] != (h, w):  # at the U-Nets' resolution (older exports return the full size)
+                out = upsample_logits(out, self.model.config.stem_stride, h, w)
+            return out
         import torch
 
         with torch.inference_mode():

@@ -109,6 +109,16 @@ class AttentionUNet2d(nn.Module):
         self.multiple = config.stem_stride * 2 ** (len(f) - 1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Logits at the input's size."""
+        h, w = x.shape[-2:]
+        y = self.working(x)
+        if self.stem_stride > 1:
+            y = F.interpolate(y, scale_factor=self.stem_stride, mode="bilinear", align_corners=False)
+        return y[..., :h, :w]
+
+    def working(self, x: torch.Tensor) -> torch.Tensor:
+        """Logits at the working resolution: the input, padded to the U-Net's ``multiple``, divided by the stem's
+        stride (:func:`sipnav.lusnet.infer.upsample_logits` gives :meth:`forward`'s)."""
         h, w = x.shape[-2:]
         m = self.multiple
         ph, pw = (-h) % m, (-w) % m
@@ -124,10 +134,7 @@ class AttentionUNet2d(nn.Module):
         for up, gate, dec, skip in zip(self.up, self.gates, self.dec, reversed(skips[:-1])):
             y = up(y)
             y = dec(torch.cat([gate(g=y, x=skip), y], dim=1))
-        y = self.head(y)
-        if self.stem_stride > 1:
-            y = F.interpolate(y, scale_factor=self.stem_stride, mode="bilinear", align_corners=False)
-        return y[..., :h, :w]
+        return self.head(y)
 
 
 class LUSNet(nn.Module):
@@ -140,6 +147,17 @@ class LUSNet(nn.Module):
         self.rs = AttentionUNet2d(self.config)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``(B, 1, H, W)`` -> logits ``(B, 2, H, W)``."""
+        self._check(x)
+        return torch.cat([self.pl(x), self.rs(x)], dim=1)
+
+    def working(self, x: torch.Tensor) -> torch.Tensor:
+        """Logits at the U-Nets' working resolution (what the ONNX export returns: ONNX Runtime's bilinear resize
+        took 8 % of the network's time, OpenCV's a fraction of that)."""
+        self._check(x)
+        return torch.cat([self.pl.working(x), self.rs.working(x)], dim=1)
+
+    @staticmethod
+    def _check(x: torch.Tensor) -> None:
         if x.ndim != 4 or x.shape[1] != 1:
             raise ValueError(f"LUSNet expects (B, 1, H, W) images, got shape {tuple(x.shape)}")
-        return torch.cat([self.pl(x), self.rs(x)], dim=1)
