@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from sipnav.sim import UltrasoundWorld, get_subject
-from sipnav.sim._kernels import lateral_blur, normal_coordinates, scan_labels, undeform_depth
+from sipnav.sim._kernels import hertz_force, lateral_blur, normal_coordinates, scan_labels, skin_height, undeform_depth
 from sipnav.sim.chest import Chest
 from sipnav.sim.probe import ConvexProbe, ImageGeometry, ScanConverter
 
@@ -19,6 +19,8 @@ def test_scalar_geometry_matches_the_chest():
     ref = chest.normal_coordinates(u, v, z, 1.3)
     got = np.array([normal_coordinates(a, b, c, 1.3, chest._a_u, chest._a_v, chest._k_uv, 2) for a, b, c in zip(u, v, z)])
     np.testing.assert_allclose(got.T, np.stack(ref), rtol=0, atol=1e-9)
+    np.testing.assert_allclose([skin_height(a, b, chest._a_u, chest._a_v, chest._k_uv) for a, b in zip(u, v)],
+                               chest.skin_height_mm(u, v), rtol=0, atol=1e-12)
     d_obs, delta = rng.uniform(-3, 60, 200), rng.uniform(0, 4, 200)
     T, c = chest.subject.chest_wall_thickness_mm, chest.rib_compliance
     got = [undeform_depth(a, b, T, c) for a, b in zip(d_obs, delta)]
@@ -97,3 +99,18 @@ def test_ground_truth_follows_the_geometry():
     assert not ((scan.rs_label > 0) & ~(hit & seen)).any()  # shadow only where a rib is above
     pl = (np.abs(d - s.pleura_depth_mm) < b.settings.pl_mask_half_mm) & ~hit & seen
     np.testing.assert_array_equal(scan.pl_label > 0, pl)
+
+
+def test_face_indentation_and_force_match_numpy():
+    w = UltrasoundWorld(get_subject("human2"), seed=0)
+    T = w.surface_pose(3.0, 1.0, 2.5, 0.2, tilt_y_rad=0.1)  # tilted: part of the face lifts off
+    R, p = w.probe_in_chest(T, 0.2)
+    rise, _ = w.chest.breathing(0.2)
+    f = w.bmode._face @ R.T + p
+    ref = (w.chest.skin_height_mm(f[:, 0], f[:, 1]) + rise - f[:, 2]).reshape(-1, 3)
+    got = w.face_indentation_mm(T, 0.2)
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-9)
+    assert (ref < 0).any() and (ref > 0).any()
+    k = w.subject.tissue_stiffness
+    assert w.true_force(T, 0.2) == pytest.approx(k * np.mean(np.maximum(ref, 0) ** 1.5), rel=1e-12)
+    assert hertz_force(np.array([-1.0, 4.0]), 2.0) == pytest.approx(8.0)  # lifted points count, with 0

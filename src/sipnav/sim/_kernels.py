@@ -21,8 +21,8 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
-__all__ = ["Anatomy", "CUT", "lateral_blur", "normal_coordinates", "scan_labels", "tissue_echo",
-           "undeform_depth"]
+__all__ = ["Anatomy", "CUT", "face_indentation", "hertz_force", "lateral_blur", "normal_coordinates", "scan_labels",
+           "skin_height", "tissue_echo", "undeform_depth"]
 
 #: Gaussian terms are skipped where their exponent is below ``-CUT`` (relative level ``exp(-CUT)`` ~ 1e-16).
 CUT = 36.0
@@ -58,6 +58,12 @@ class Anatomy(NamedTuple):
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def skin_height(u, v, a_u, a_v, k_uv):
+    """Undeformed skin height ``h(u, v)`` [mm] (scalar; :meth:`~sipnav.sim.chest.Chest.skin_height_mm`)."""
+    return -a_u * u * u - a_v * v * v + k_uv * u * v
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
 def normal_coordinates(u, v, z, rise, a_u, a_v, k_uv, iterations):
     """Foot ``(u0, v0)`` on the risen skin and depth ``d`` along its normal of a chest point (scalar)."""
     u0, v0, d = u, v, 0.0
@@ -65,7 +71,7 @@ def normal_coordinates(u, v, z, rise, a_u, a_v, k_uv, iterations):
         hu = -2 * a_u * u0 + k_uv * v0
         hv = -2 * a_v * v0 + k_uv * u0
         inv_n = 1.0 / math.sqrt(1.0 + hu * hu + hv * hv)
-        d = (-a_u * u0 * u0 - a_v * v0 * v0 + k_uv * u0 * v0 + rise - z) * inv_n
+        d = (skin_height(u0, v0, a_u, a_v, k_uv) + rise - z) * inv_n
         u0 = u - d * hu * inv_n
         v0 = v - d * hv * inv_n
     return u0, v0, d
@@ -78,6 +84,29 @@ def undeform_depth(d_obs, delta, wall, c):
         return d_obs - delta
     shallow = (d_obs - delta) / (1.0 - delta * (1.0 - c) / wall)
     return shallow if shallow <= wall else d_obs - c * delta
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def face_indentation(face, R, p, rise, a_u, a_v, k_uv):
+    """Indentation [mm] below the risen skin of probe-frame points ``face (N, 3)`` at the pose ``R, p`` (< 0: gap)."""
+    out = np.empty(face.shape[0])
+    for n in range(face.shape[0]):
+        x, y, z = face[n, 0], face[n, 1], face[n, 2]
+        cx = R[0, 0] * x + R[0, 1] * y + R[0, 2] * z + p[0]
+        cy = R[1, 0] * x + R[1, 1] * y + R[1, 2] * z + p[1]
+        cz = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z + p[2]
+        out[n] = skin_height(cx, cy, a_u, a_v, k_uv) + rise - cz
+    return out
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def hertz_force(indentation, stiffness):
+    """Hertz-like axial force [N]: ``stiffness * mean(max(indentation, 0) ** 1.5)`` over the face's points."""
+    acc = 0.0
+    for x in indentation:
+        if x > 0:
+            acc += x * math.sqrt(x)
+    return stiffness * acc / max(indentation.size, 1)
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from ._kernels import Anatomy, lateral_blur, scan_labels, tissue_echo
+from ._kernels import Anatomy, face_indentation, lateral_blur, scan_labels, tissue_echo
 from .chest import Chest, SpeckleField
 from .probe import ConvexProbe, ImageGeometry, ScanConverter
 
@@ -138,7 +138,7 @@ class BModeSimulator:
         self.geometry = geometry
         self.settings = settings or BModeSettings()
         self.converter = ScanConverter(probe, geometry)
-        self._face = probe.face_points_mm().reshape(-1, 3)
+        self._face = np.ascontiguousarray(probe.face_points_mm().reshape(-1, 3), dtype=float)
         self._n_elev = 3
         r = probe.ranges_mm.astype(np.float32)
         self._ranges = r
@@ -230,9 +230,9 @@ class BModeSimulator:
     # ------------------------------------------------------------------------------------
     def face_indentation_mm(self, R: np.ndarray, p_mm: np.ndarray, rise_mm: float) -> np.ndarray:
         """Indentation of the face points below the skin ``(n_lines, n_elev)`` [mm] (< 0: gap)."""
-        f = self._face @ R.T + p_mm
-        h = self.chest.skin_height_mm(f[:, 0], f[:, 1]) + rise_mm
-        return (h - f[:, 2]).reshape(self.probe.n_lines, self._n_elev)
+        an = self._anatomy
+        return face_indentation(self._face, np.ascontiguousarray(R, float), np.ascontiguousarray(p_mm, float),
+                                float(rise_mm), an.a_u, an.a_v, an.k_uv).reshape(self.probe.n_lines, self._n_elev)
 
     def polar(self, R: np.ndarray, p_mm: np.ndarray, t: float, noise_rng: np.random.Generator) -> PolarScan:
         """Render one frame on the scan-line grid.

@@ -18,6 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ._kernels import hertz_force
+
 __all__ = ["LaserModel", "ForceModel", "OUT_OF_RANGE"]
 
 #: Reading of a laser sensor that saw nothing in range.
@@ -94,8 +96,7 @@ class ForceModel:
     @staticmethod
     def contact_force_n(indentation_mm: np.ndarray, stiffness: float) -> float:
         """True axial force [N] from face indentations [mm] (Hertz-like, >= 0)."""
-        pen = np.maximum(np.asarray(indentation_mm, dtype=float), 0.0)
-        return float(stiffness * np.mean(pen**1.5))
+        return float(hertz_force(np.ascontiguousarray(indentation_mm, dtype=float).reshape(-1), float(stiffness)))
 
     def step_bias(self, bias: float, dt: float, rng: np.random.Generator) -> float:
         """Advance the Ornstein-Uhlenbeck bias by ``dt`` [s]."""
