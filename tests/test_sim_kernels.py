@@ -2,6 +2,8 @@
 same formulas: the chest's geometry, the depth-dependent lateral blur, the scan conversion of labels, and the
 tissue kernel's ground truth against the geometry it is drawn from."""
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
@@ -114,3 +116,23 @@ def test_face_indentation_and_force_match_numpy():
     k = w.subject.tissue_stiffness
     assert w.true_force(T, 0.2) == pytest.approx(k * np.mean(np.maximum(ref, 0) ** 1.5), rel=1e-12)
     assert hertz_force(np.array([-1.0, 4.0]), 2.0) == pytest.approx(8.0)  # lifted points count, with 0
+
+
+GOLDEN = Path(__file__).parent / "data" / "renderer_49de544.npz"
+
+
+@pytest.mark.parametrize("name, j", [("human1", 0), ("human5", 2)])
+def test_frames_match_the_numpy_renderer_the_network_was_trained_on(name, j):
+    """Frames of the NumPy renderer (commit 49de544, before the kernels; the shipped LUS-Net's training data came
+    from it), rendered the same way here: the masks are identical and all but a few pixels (speckle cells whose
+    floor() flips at round-off) equal."""
+    golden = np.load(GOLDEN)
+    from sipnav.defaults import DESIRED_FORCE_N
+
+    w = UltrasoundWorld(get_subject(name), seed=3)
+    u = (-12.0, 0.0, 7.0)[j]
+    f = w.render(w.surface_pose(u, 2.0 * j, w.indentation_for_force(DESIRED_FORCE_N), 0.0), 0.3 * j)
+    np.testing.assert_array_equal(f.pl_instances, golden[f"{name}_{j}_pl"])
+    np.testing.assert_array_equal(f.rs_instances, golden[f"{name}_{j}_rs"])
+    differ = f.image != golden[f"{name}_{j}_image"]
+    assert differ.mean() < 1e-3, f"{differ.sum()} pixels differ"
