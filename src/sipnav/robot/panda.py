@@ -125,8 +125,9 @@ class PandaKinematics:
         if self._cache is not None and self._cache[0] == key:
             return self._cache[1], self._cache[2]
         J = pin.computeFrameJacobian(self.model, self.data, q, self.probe_frame, pin.LOCAL_WORLD_ALIGNED)
-        pin.updateFramePlacement(self.model, self.data, self.probe_frame)
-        T = self.data.oMf[self.probe_frame].homogeneous.copy()
+        # updateFramePlacement returns the updated placement (data.oMf[probe]), and .homogeneous makes a new array:
+        # no copy needed (reading it back through data.oMf[...] and copying cost twice as much)
+        T = pin.updateFramePlacement(self.model, self.data, self.probe_frame).homogeneous
         T.setflags(write=False)
         J.setflags(write=False)
         self._cache = (key, T, J)

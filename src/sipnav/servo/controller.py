@@ -10,13 +10,16 @@ import numpy as np
 from ..robot.interface import RobotState
 from ..robot.panda import PandaKinematics
 from .force import ForceRegulation
-from .fusion import FusionLimits, fuse_twists, joint_velocity, limit_twist, probe_twist_to_base
+from . import _kernels
+from .fusion import FusionLimits, _fuse, _joint_velocity_probe, _limit, joint_velocity, probe_twist_to_base
 from .ibvs import IBVS
 from .limiter import JointMotionLimiter
-from .normal import NormalPositioning
+from .normal import RING_RADIUS_M, NormalPositioning
 from .types import LawOutput, Stamped
 
 __all__ = ["ServoController", "JointVelocityCommand", "StopCommand"]
+
+_F64 = np.dtype(float)
 
 
 @dataclass(frozen=True)
@@ -88,6 +91,7 @@ class ServoController:
         self.max_state_age_s = max_state_age_s
         self.limiter = JointMotionLimiter(kinematics.dq_max, kinematics.ddq_max, kinematics.dddq_max)
         self._waiting, self._tilt_deg = False, 0.0
+        _kernels.warm_up()  # the step's numba kernels compiled (or loaded from the disk cache) now, not in the loop
 
     def reset(self) -> None:
         self._waiting, self._tilt_deg = False, 0.0
@@ -100,9 +104,14 @@ class ServoController:
                  twist_target: np.ndarray | None = None) -> JointVelocityCommand:
         """The command ``dq`` with the probe-frame twist it realises at ``state``."""
         T, J = self.kin.pose_and_jacobian_unchecked(state.q)
-        v, R = J @ dq, T[:3, :3]  # probe-origin velocity in base axes (LOCAL_WORLD_ALIGNED)
-        return JointVelocityCommand(dq=dq, twist_probe=np.concatenate([R.T @ v[:3], R.T @ v[3:]]), laws=laws,
-                                    twist_target=twist_target)
+        dqa = np.ascontiguousarray(dq, dtype=float)
+        if J.shape[0] == 6 and dqa.shape == (J.shape[1],):
+            twist = np.empty(6)
+            _kernels.probe_twist_kernel(J, T, dqa, twist)
+        else:  # the general form: NumPy's broadcasting and errors
+            v, R = J @ dq, T[:3, :3]  # probe-origin velocity in base axes (LOCAL_WORLD_ALIGNED)
+            twist = np.concatenate([R.T @ v[:3], R.T @ v[3:]])
+        return _command(dq, twist, laws, twist_target)
 
     def step(
         self,
@@ -122,7 +131,7 @@ class ServoController:
     def _step(self, now, state, lasers, force, features) -> JointVelocityCommand | StopCommand:
         if state is None:
             return StopCommand("robot state: missing")
-        if not math.isfinite(float(state.q.sum() + state.dq.sum()) + state.t):
+        if not _state_sum_finite(state):
             return StopCommand("robot state: non-finite joints", latched=True)
         if now - state.t > self.max_state_age_s:
             return StopCommand(f"robot state: stale ({(now - state.t) * 1e3:.1f} ms old)")
@@ -130,23 +139,30 @@ class ServoController:
         for name, out in laws.items():
             if not out.valid:
                 return StopCommand(f"{name}: {out.reason}", latched=out.fault)
-        twist_p = limit_twist(fuse_twists(laws["normal"], laws["ibvs"], laws["force"], self.limits.axial_owner), self.limits)
-        return self.command(state, twist_p, laws)
+        twist_p = _limit(_fuse(laws["normal"], laws["ibvs"], laws["force"], self.limits.axial_owner), self.limits)
+        return self.command(state, np.array(twist_p), laws)
 
     def laws(
         self, now: float, lasers: Stamped | None, force: Stamped | None, features: Stamped | None
     ) -> dict[str, LawOutput]:
         """Each law's output at ``now`` (a disabled law gives a valid zero twist)."""
-        zero = LawOutput()
-        out = {
-            "normal": self.normal.update(lasers, now) if self.normal else zero,
-            "force": self.force.update(force, now) if self.force else zero,
-            "ibvs": self.ibvs.update(features, now) if self.ibvs else zero,
-        }
-        if out["ibvs"].valid and self._settling(out["normal"], lasers):
-            out["ibvs"] = LawOutput(np.zeros(6), True, f"waiting for A-SEE: {self._tilt_deg:.1f} deg off the normal",
-                                    waiting=True)
-        return out
+        zero = None  # one shared zero output for the disabled laws, made only when one is
+        if self.normal:
+            normal = self.normal.update(lasers, now)
+        else:
+            normal = zero = LawOutput()
+        if self.force:
+            force_out = self.force.update(force, now)
+        else:
+            force_out = zero = zero or LawOutput()
+        if self.ibvs:
+            ibvs = self.ibvs.update(features, now)
+        else:
+            ibvs = zero = zero or LawOutput()
+        if ibvs.valid and self._settling(normal, lasers):
+            ibvs = LawOutput(np.zeros(6), True, f"waiting for A-SEE: {self._tilt_deg:.1f} deg off the normal",
+                             waiting=True)
+        return {"normal": normal, "force": force_out, "ibvs": ibvs}
 
     def _settling(self, normal: LawOutput, lasers: Stamped | None) -> bool:
         """Whether IBVS waits for A-SEE (``IBVSGains.settle_tilt_deg``, with hysteresis); without valid
@@ -155,7 +171,13 @@ class ServoController:
         if gate is None or self.normal is None:
             return False
         if normal.valid and lasers is not None:
-            tilt = math.degrees(float(np.abs(NormalPositioning.tilt_rad(np.asarray(lasers.value, float))).max()))
+            d = np.asarray(lasers.value, float)
+            if d.shape == (4,):  # math.atan2 on the paired differences, as NormalPositioning.tilt_rad does
+                d0, d1, d2, d3 = d.tolist()
+                a, b = abs(math.atan2(d2 - d0, _TWO_RING_M)), abs(math.atan2(d3 - d1, _TWO_RING_M))
+                tilt = math.degrees(a if a > b or a != a else b)  # NaN propagates, as in NumPy's max
+            else:
+                tilt = math.degrees(float(np.abs(NormalPositioning.tilt_rad(d)).max()))
             if math.isfinite(tilt):
                 self._tilt_deg = tilt
                 if tilt > gate:
@@ -170,10 +192,48 @@ class ServoController:
         """Joint velocities realising a probe-frame twist (already fused and limited) at ``state``."""
         if state.q.shape != (self.kin.nq,):
             return StopCommand(f"robot state: expected {self.kin.nq} joints, got shape {state.q.shape}", latched=True)
-        if not math.isfinite(float(np.sum(twist_probe))):
-            return StopCommand("twist: non-finite", latched=True)
+        tw = np.asarray(twist_probe, float)
+        lst = tw.tolist() if tw.shape == (6,) else None
+        if lst is None or not _bounded(lst):
+            if not math.isfinite(float(np.sum(twist_probe))):
+                return StopCommand("twist: non-finite", latched=True)
         T, J = self.kin.pose_and_jacobian_unchecked(state.q)
-        dq = joint_velocity(J, probe_twist_to_base(T, twist_probe), self.kin.dq_max, self.limits)
-        if not math.isfinite(float(dq.sum())):
+        if lst is None:  # the general form
+            dq, finite = joint_velocity(J, probe_twist_to_base(T, twist_probe), self.kin.dq_max, self.limits), None
+        else:
+            dq, finite = _joint_velocity_probe(J, T, lst, np.asarray(self.kin.dq_max, dtype=float), self.limits)
+        if finite is None:
+            finite = math.isfinite(float(dq.sum()))
+        if not finite:  # the entries lie within dq_max where finite: their sum is finite exactly where they all are
             return StopCommand("joint velocity: non-finite (singular Jacobian)", latched=True)
-        return JointVelocityCommand(dq=dq, twist_probe=np.asarray(twist_probe, float), laws=laws or {})
+        return _command(dq, tw, laws or {})
+
+
+_TWO_RING_M = 2.0 * RING_RADIUS_M
+
+
+def _bounded(values: list[float]) -> bool:
+    """Whether every value is at most 1e300 in magnitude (so any sum of a few of them is finite; NaN fails)."""
+    for x in values:
+        if not abs(x) <= 1e300:
+            return False
+    return True
+
+
+def _state_sum_finite(state: RobotState) -> bool:
+    """``math.isfinite(q.sum() + dq.sum() + t)``, for float64 vectors without NumPy's reductions."""
+    q, dq, t = state.q, state.dq, state.t
+    if (type(q) is np.ndarray and type(dq) is np.ndarray and q.dtype is _F64 and dq.dtype is _F64 and q.ndim == 1
+            and dq.ndim == 1 and abs(t) <= 1e300 and _kernels.bounded2(q, dq)):
+        return True
+    return math.isfinite(float(q.sum() + dq.sum()) + t)
+
+
+def _command(dq: np.ndarray, twist_probe: np.ndarray, laws: dict, twist_target: np.ndarray | None = None
+             ) -> JointVelocityCommand:
+    """``JointVelocityCommand(dq, twist_probe, laws, twist_target)``, built without the frozen dataclass's
+    per-field ``object.__setattr__`` (the same object)."""
+    cmd = object.__new__(JointVelocityCommand)
+    d = cmd.__dict__
+    d["dq"], d["twist_probe"], d["laws"], d["twist_target"] = dq, twist_probe, laws, twist_target
+    return cmd

@@ -65,8 +65,7 @@ class ForceRegulation:
             self.reset()
             return bad
         g = self.gains
-        f = float(np.asarray(force.value, dtype=float))
+        v = force.value
+        f = float(v) if isinstance(v, float) else float(np.asarray(v, dtype=float))
         self.v = g.w * g.kp * (g.target_n - f) + (1 - g.w) * self.v
-        twist = np.zeros(6)
-        twist[2] = self.v
-        return LawOutput(twist)
+        return LawOutput._of(np.array([0.0, 0.0, self.v, 0.0, 0.0, 0.0]))

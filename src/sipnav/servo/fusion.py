@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import _kernels
 from .types import LawOutput
 
 __all__ = ["FusionLimits", "fuse_twists", "probe_twist_to_base", "paper_eq11", "joint_velocity"]
@@ -103,6 +104,29 @@ def limit_twist(twist: np.ndarray, limits: FusionLimits) -> np.ndarray:
     return out
 
 
+def _fuse(normal: LawOutput, ibvs: LawOutput, force: LawOutput, axial_owner: str = "force") -> list[float]:
+    """:func:`fuse_twists` as a list of 6 floats (the same additions)."""
+    n, i, f = normal.twist, ibvs.twist, force.twist
+    return [float(i[0]), 0.0, float(f[2]) + (float(i[2]) if axial_owner == "sum" else 0.0), float(n[3]),
+            float(n[4]) + float(i[4]), 0.0]
+
+
+def _limit(tw: list[float], limits: FusionLimits) -> list[float]:
+    """:func:`limit_twist` on a list of 6 floats, in place (the same scalings); returns it."""
+    v = math.sqrt(tw[0] * tw[0] + tw[1] * tw[1] + tw[2] * tw[2])
+    w = math.sqrt(tw[3] * tw[3] + tw[4] * tw[4] + tw[5] * tw[5])
+    if v > limits.max_linear_m_s:
+        k = limits.max_linear_m_s / v
+        tw[0], tw[1], tw[2] = tw[0] * k, tw[1] * k, tw[2] * k
+    if w > limits.max_angular_rad_s:
+        k = limits.max_angular_rad_s / w
+        tw[3], tw[4], tw[5] = tw[3] * k, tw[4] * k, tw[5] * k
+    return tw
+
+
+_I4 = np.eye(4)
+
+
 def joint_velocity(J: np.ndarray, twist_b: np.ndarray, dq_max: np.ndarray, limits: FusionLimits) -> np.ndarray:
     """Eq. (12) with damping: ``dq = J^+ twist_b`` scaled uniformly into the joint velocity limits.
 
@@ -110,6 +134,34 @@ def joint_velocity(J: np.ndarray, twist_b: np.ndarray, dq_max: np.ndarray, limit
     when the smallest singular value ``s_min < epsilon`` (Nakamura / Chiaverini), else the
     plain Moore-Penrose pseudo-inverse.
     """
+    J = np.asarray(J, dtype=float)
+    twist_b = np.asarray(twist_b, dtype=float)
+    dq_max = np.asarray(dq_max, dtype=float)
+    if J.ndim != 2 or J.shape[0] != 6 or twist_b.shape != (6,) or dq_max.shape != (J.shape[1],):
+        return _joint_velocity_np(J, twist_b, dq_max, limits)  # the general form (any shapes NumPy takes)
+    return _joint_velocity_probe(np.ascontiguousarray(J), _I4, twist_b.tolist(), np.ascontiguousarray(dq_max),
+                                 limits)[0]
+
+
+def _joint_velocity_probe(J: np.ndarray, T_base_probe: np.ndarray, twist_p: list[float], dq_max: np.ndarray,
+                          limits: FusionLimits) -> tuple[np.ndarray, bool | None]:
+    """:func:`joint_velocity` of the base twist that :func:`probe_twist_to_base` makes of ``twist_p`` (6 floats), in
+    one kernel (float64 ``J (6, n)``, ``T_base_probe (4, 4)``, ``dq_max (n,)``), and whether all of it is finite
+    (None: not known, the NumPy form answered)."""
+    out = np.empty(J.shape[1])
+    code = _kernels.joint_velocity_kernel(J, T_base_probe, *twist_p, dq_max, limits.dls_epsilon**2,
+                                          limits.dls_lambda_max**2, out)
+    if code == _kernels.JV_OK:
+        return out, True
+    if code == _kernels.JV_NONFINITE_DQ:
+        return out, False
+    if code == _kernels.JV_NONFINITE_JJT:
+        raise np.linalg.LinAlgError("Eigenvalues did not converge")  # as NumPy's eigvalsh on a non-finite J J^T
+    return _joint_velocity_np(J, probe_twist_to_base(T_base_probe, np.array(twist_p)), dq_max, limits), None
+
+
+def _joint_velocity_np(J: np.ndarray, twist_b: np.ndarray, dq_max: np.ndarray, limits: FusionLimits) -> np.ndarray:
+    """:func:`joint_velocity` in NumPy (any shapes)."""
     JJt = J @ J.T
     lam2 = _damping(J, limits.dls_epsilon, limits.dls_lambda_max, JJt)
     if lam2 > 0:

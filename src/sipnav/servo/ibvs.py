@@ -9,7 +9,7 @@ from typing import Mapping
 
 import numpy as np
 
-from .types import LawOutput, Stamped, check_fresh
+from .types import LawOutput, Stamped, check_stamp
 
 __all__ = ["IBVS", "IBVSGains", "interaction_matrix_point", "interaction_matrix_paper", "DOF_INDEX"]
 
@@ -102,6 +102,8 @@ class IBVS:
     def __init__(self, gains: IBVSGains | None = None) -> None:
         self.gains = gains or IBVSGains()
         self._cols = np.array([DOF_INDEX[d] for d in self.gains.dofs])
+        self._col_list = [DOF_INDEX[d] for d in self.gains.dofs]
+        self._default_form = tuple(self.ROWS) == (0, 2) and self._col_list == [0, 2, 4]  # see _twist_default
         self._rows = np.array(self.ROWS)
         self._rows_ix = self._rows[:, None]
         self.terminated = False
@@ -129,6 +131,33 @@ class IBVS:
         twist[self._cols] = sol
         return twist
 
+    def _class_sol(self, px: float, py: float, pz: float, sx: float, sy: float, sz: float) -> list[float] | None:
+        """Eq. (7) for one class on plain floats: the controlled components (in ``gains.dofs`` order), or None
+        where ``L L^T`` is singular (:meth:`class_twist` then gives NumPy's answer)."""
+        g = self.gains
+        if g.interaction == "point":
+            e, (x, y, z), sign = (px - sx, py - sy, pz - sz), (px, py, pz), -1.0
+        else:
+            e, sign = (sx - px, sy - py, sz - pz), 1.0
+            x, y, z = e
+        rows = ((-1.0, 0.0, 0.0, 0.0, -z, y), (0.0, -1.0, 0.0, z, 0.0, -x), (0.0, 0.0, -1.0, -y, x, 0.0))
+        r0, r1 = (rows[r] for r in self.ROWS)
+        la = [r0[c] for c in self._col_list]
+        lb = [r1[c] for c in self._col_list]
+        a = b = c = d = 0.0
+        for u, w in zip(la, lb):
+            a += u * u
+            b += u * w
+            c += w * u
+            d += w * w
+        det = a * d - b * c
+        if det == 0.0:
+            return None
+        ex, ez = (e[r] for r in self.ROWS)
+        y0, y1 = (d * ex - b * ez) / det, (a * ez - c * ex) / det
+        k = sign * g.lam
+        return [k * (u * y0 + w * y1) for u, w in zip(la, lb)]
+
     def weighted_error(self, features: Mapping[str, tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
         """``sum_i gamma_i (p_i - p_i*)`` ``(3,)`` [m] over the classes present."""
         out = np.zeros(3)
@@ -141,9 +170,10 @@ class IBVS:
         g = self.gains
         if features is None:
             return LawOutput.invalid("features: missing")
-        if not isinstance(features.value, Mapping):
+        value = features.value
+        if type(value) is not dict and not isinstance(value, Mapping):
             return LawOutput.invalid("features: expected a mapping {class: (p, p_star)}", fault=True)
-        bad = check_fresh("features", Stamped(features.t, 0.0), now, g.max_age_s)
+        bad = check_stamp("features", features.t, now, g.max_age_s)
         if bad is not None:
             return bad
         if self._memo is not None and self._memo[0] is features:
@@ -157,16 +187,44 @@ class IBVS:
         """Eq. (6)-(8) on fresh features (the same features always give the same output: ``terminated`` is
         decided by them)."""
         g = self.gains
-        feats = {}
+        weights = g.weights
+        feats = []  # (gamma, the six coordinates of p and p*) of the classes that count
         for name, pair in features.value.items():
-            p, p_star = (np.asarray(x, dtype=float) for x in pair)
-            if p.shape != (3,) or p_star.shape != (3,) or not math.isfinite(float(p.sum() + p_star.sum())):
+            try:
+                p, p_star = pair
+            except (TypeError, ValueError):
+                p, p_star = (np.asarray(x, dtype=float) for x in pair)  # raises as it always did
+            p, p_star = np.asarray(p, dtype=float), np.asarray(p_star, dtype=float)
+            if p.shape != (3,) or p_star.shape != (3,):
                 return LawOutput.invalid(f"features: class {name!r} has a non-finite or malformed point", fault=True)
-            if g.weights.get(name, 0.0) > 0:
-                feats[name] = (p, p_star)
+            px, py, pz = p.tolist()
+            sx, sy, sz = p_star.tolist()
+            # entries whose magnitudes add up to at most 6e300 (so no NaN, no inf) have a finite sum, in any order;
+            # otherwise the sum decides, as it always did
+            if (not abs(px) + abs(py) + abs(pz) + abs(sx) + abs(sy) + abs(sz) <= 6e300
+                    and not math.isfinite(float(p.sum() + p_star.sum()))):
+                return LawOutput.invalid(f"features: class {name!r} has a non-finite or malformed point", fault=True)
+            w = weights.get(name, 0.0)
+            if w > 0:
+                feats.append((w, px, py, pz, sx, sy, sz))
         if not feats:
             return LawOutput.invalid("features: no anatomy detected")
-        err = float(np.linalg.norm(self.weighted_error(feats)[self._rows]))
+        # ||sum_i gamma_i (p_i - p_i*)|| on the image-plane rows, as weighted_error does it, element by element
+        if self._default_form:
+            ax = az = 0.0
+            for w, px, _, pz, sx, _, sz in feats:
+                ax += w * (px - sx)
+                az += w * (pz - sz)
+            err = math.sqrt(ax * ax + az * az)
+        else:
+            err2 = 0.0
+            for r in self.ROWS:
+                acc = 0.0
+                i, j = 1 + r, 4 + r
+                for f in feats:
+                    acc += f[0] * (f[i] - f[j])
+                err2 += acc * acc
+            err = math.sqrt(err2)
         if self.terminated:
             if g.rearm_factor is not None and err > g.rearm_factor * g.stop_threshold_m:
                 self.terminated = False
@@ -175,7 +233,38 @@ class IBVS:
         elif err < g.stop_threshold_m:
             self.terminated = True
             return LawOutput(np.zeros(6), True, "converged")
-        twist = np.zeros(6)
-        for name, (p, p_star) in feats.items():
-            twist += g.weights[name] * self.class_twist(p, p_star)
-        return LawOutput(twist)
+        if self._default_form:
+            return LawOutput._of(self._twist_default(feats))
+        acc6 = [0.0] * 6
+        for w, *pts in feats:
+            sol = self._class_sol(*pts)
+            if sol is None:
+                ct = self.class_twist(np.array(pts[:3]), np.array(pts[3:])).tolist()
+            else:
+                ct = [0.0] * 6
+                for col, v in zip(self._col_list, sol):
+                    ct[col] = v
+            for k in range(6):
+                acc6[k] += w * ct[k]
+        return LawOutput._of(np.array(acc6))
+
+    def _twist_default(self, feats: list[tuple[float, ...]]) -> np.ndarray:
+        """Eq. (7)-(8) for the image-plane rows (x, z) and the DOFs (vx, vz, wy), in closed form: with the
+        interaction point ``(x, y, z)``, ``L = [[-1, 0, -z], [0, -1, x]]``, ``L L^T = [[1 + z^2, -zx], [-zx, 1 + x^2]]``
+        (never singular: its determinant is ``1 + x^2 + z^2``)."""
+        lam, point = self.gains.lam, self.gains.interaction == "point"
+        k = -lam if point else lam
+        t0 = t2 = t4 = 0.0
+        for w, px, py, pz, sx, sy, sz in feats:
+            if point:
+                ex, ez, x, z = px - sx, pz - sz, px, pz
+            else:
+                ex, ez = sx - px, sz - pz
+                x, z = ex, ez
+            a, b, d = 1.0 + z * z, -(z * x), 1.0 + x * x
+            det = a * d - b * b
+            y0, y1 = (d * ex - b * ez) / det, (a * ez - b * ex) / det
+            t0 += w * (k * -y0)
+            t2 += w * (k * -y1)
+            t4 += w * (k * (-z * y0 + x * y1))
+        return np.array([t0, 0.0, t2, 0.0, t4, 0.0])

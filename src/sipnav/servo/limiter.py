@@ -19,6 +19,10 @@ The profile is a first-order approach to the target (time constant ``tau_s``):
 the acceleration that would close the gap in ``tau_s`` is scaled, as one vector,
 into the acceleration limits, and the current acceleration moves towards it as
 fast as the jerk limits allow, again by one scale for the whole vector.
+
+The arithmetic of a step runs in one numba kernel (:func:`sipnav.servo._kernels.limiter_kernel`, the same
+operations in the same order); :meth:`JointMotionLimiter._step_np` is the NumPy form, used where the state
+was set from outside with other shapes.
 """
 
 from __future__ import annotations
@@ -26,6 +30,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
+from . import _kernels
 
 __all__ = ["JointMotionLimiter"]
 
@@ -62,12 +68,24 @@ class JointMotionLimiter:
 
     def reset(self, dq: np.ndarray | None = None) -> None:
         """Start the next profile from velocity ``dq`` (zero if None) at zero acceleration."""
-        self.dq = np.zeros(self.n) if dq is None else np.asarray(dq, dtype=float).copy()
+        self.dq = np.zeros(self.n) if dq is None else np.array(dq, dtype=float)  # own copies: step updates them
         self.ddq = np.zeros(self.n)
 
     def step(self, target_dq: np.ndarray) -> np.ndarray:
         """The next command ``(n,)`` [rad/s] on the way to ``target_dq``."""
         target = np.asarray(target_dq, dtype=float)
+        if target.shape == (self.n,):
+            out = np.empty(self.n)
+            code = _kernels.limiter_kernel(np.ascontiguousarray(target), self.dq, self.ddq, self.dq_max, self.ddq_max,
+                                           self.dddq_max, self.dt, self.tau_s, self.SNAP_RAD_S, out)
+            if code == _kernels.LIM_OK:
+                return out
+            if code == _kernels.LIM_SHAPES:  # a state set from outside: NumPy's rules
+                return self._step_np(target, target_dq)
+        raise ValueError(f"JointMotionLimiter.step: target_dq must be a finite ({self.n},) vector, got {target_dq!r}")
+
+    def _step_np(self, target: np.ndarray, target_dq: np.ndarray) -> np.ndarray:
+        """:meth:`step` in NumPy."""
         if target.shape != (self.n,) or not np.isfinite(target).all():
             raise ValueError(f"JointMotionLimiter.step: target_dq must be a finite ({self.n},) vector, got {target_dq!r}")
         over = float((np.abs(target) / self.dq_max).max())

@@ -12,6 +12,9 @@ from .types import LawOutput, Stamped, check_fresh
 
 __all__ = ["NormalPositioning", "NormalGains"]
 
+#: Radius [m] of the A-SEE laser ring (:class:`~sipnav.end_effector.ASeeLayout`), the default of ``tilt_rad``.
+RING_RADIUS_M = ASeeLayout().ring_radius_m
+
 
 @dataclass(frozen=True)
 class NormalGains:
@@ -61,15 +64,20 @@ class NormalPositioning:
         self.reset()
 
     def reset(self) -> None:
-        self._prev: tuple[float, np.ndarray] | None = None
-        self._de = np.zeros(2)
+        self._prev: tuple[float, float, float] | None = None  # (stamp, filtered e13, filtered e24)
+        self._de0, self._de1 = 0.0, 0.0  # filtered derivatives of e13, e24
+
+    @property
+    def _de(self) -> np.ndarray:
+        """The filtered derivatives ``[d/dt e13, d/dt e24]``."""
+        return np.array([self._de0, self._de1])
 
     def errors(self, d: np.ndarray) -> np.ndarray:
         """``[e13, e24]`` [m] from readings ``d: (4,)``."""
         return np.array([d[2] - d[0], d[3] - d[1]])
 
     @staticmethod
-    def tilt_rad(d: np.ndarray, ring_radius_m: float = ASeeLayout().ring_radius_m) -> np.ndarray:
+    def tilt_rad(d: np.ndarray, ring_radius_m: float = RING_RADIUS_M) -> np.ndarray:
         """``[out-of-plane, in-plane]`` [rad]: the probe's tilt from the local surface normal that the paired
         laser differences imply (a plane under two sensors ``2 ring_radius_m`` apart); NaN where a reading is."""
         e = np.array([d[2] - d[0], d[3] - d[1]], dtype=float)
@@ -86,16 +94,21 @@ class NormalPositioning:
             self.reset()
             return LawOutput.invalid(f"lasers: expected 4 readings, got shape {d.shape}", fault=True)
         g = self.gains
-        if self._prev is None:
-            self._prev = (lasers.t, self.errors(d))
-        elif lasers.t > self._prev[0]:
-            t_prev, e_prev = self._prev
+        # plain floats: the same IEEE operations as on the 2-vectors [e13, e24], element by element
+        prev = self._prev
+        if prev is None:
+            d0, d1, d2, d3 = d.tolist()
+            prev = self._prev = (lasers.t, d2 - d0, d3 - d1)
+        elif lasers.t > prev[0]:
+            t_prev, p0, p1 = prev
+            d0, d1, d2, d3 = d.tolist()
             dt = lasers.t - t_prev
-            e_new = e_prev + dt / (g.error_tau_s + dt) * (self.errors(d) - e_prev)
-            self._de = self._de + dt / (g.derivative_tau_s + dt) * ((e_new - e_prev) / dt - self._de)
-            self._prev = (lasers.t, e_new)
-        e = self._prev[1]
-        w = g.kp * e + g.kd * self._de
-        twist = np.zeros(6)
-        twist[3], twist[4] = w[0], w[1]
-        return LawOutput(twist)
+            a = dt / (g.error_tau_s + dt)
+            e0 = p0 + a * ((d2 - d0) - p0)
+            e1 = p1 + a * ((d3 - d1) - p1)
+            b = dt / (g.derivative_tau_s + dt)
+            self._de0 = self._de0 + b * ((e0 - p0) / dt - self._de0)
+            self._de1 = self._de1 + b * ((e1 - p1) / dt - self._de1)
+            prev = self._prev = (lasers.t, e0, e1)
+        return LawOutput._of(np.array([0.0, 0.0, 0.0, g.kp * prev[1] + g.kd * self._de0,
+                                       g.kp * prev[2] + g.kd * self._de1, 0.0]))

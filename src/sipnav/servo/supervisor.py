@@ -48,14 +48,17 @@ import numpy as np
 import pinocchio as pin
 
 from ..robot.interface import RobotState
+from . import _kernels
 from .controller import JointVelocityCommand, ServoController, StopCommand
-from .fusion import fuse_twists, limit_twist
+from .fusion import _fuse, _limit
 from .limiter import JointMotionLimiter
 from .types import LawOutput, Stamped, check_fresh
 
 __all__ = ["State", "SupervisorLimits", "Supervisor", "Transition"]
 
 log = logging.getLogger("sipnav.safety")
+
+_I4 = np.eye(4)
 
 
 class State(str, Enum):
@@ -64,6 +67,9 @@ class State(str, Enum):
     DONE = "done"
     HOLD = "hold"
     ABORT = "abort"
+
+
+_APPROACH, _SERVO, _DONE, _HOLD, _ABORT = State.APPROACH, State.SERVO, State.DONE, State.HOLD, State.ABORT
 
 
 @dataclass(frozen=True)
@@ -220,7 +226,7 @@ class Supervisor:
         self.limits = limits or SupervisorLimits()
         frac = self.limits.joint_accel_fraction
         self.limiter = JointMotionLimiter(self.kin.dq_max, self.kin.ddq_max, self.kin.dddq_max, fraction=frac)
-        self.state = State.APPROACH
+        self.state = _APPROACH
         self.reason = "start: establishing contact"
         self.transitions: list[Transition] = []
         self.normal_paused: str = ""  # why A-SEE is paused ("" = running)
@@ -246,9 +252,10 @@ class Supervisor:
         self._force_recent: deque[tuple[float, float]] = deque(maxlen=64)  # (t, f) of the latest valid readings
         self._frame_stamps: deque[float] = deque(maxlen=2)  # stamps of the last two frames used or seen
         self._future_stamps: deque[float] = deque(maxlen=256)  # frames seen stamped in the future
-        self._laser_repeat = [None, np.zeros(4, dtype=int)]  # last laser reading, times each sensor repeated
+        self._laser_repeat: list = [None, [0, 0, 0, 0]]  # last laser reading (4 floats), times each sensor repeated
         self._retreat_from: np.ndarray | None = None  # (position, direction) of a retreat, base frame [m]
         self._can_retreat = True
+        self._envelope_params: tuple[SupervisorLimits, np.ndarray, np.ndarray] | None = None  # (of limits, near, away)
 
     # --- bookkeeping ------------------------------------------------------------------
     @property
@@ -257,33 +264,33 @@ class Supervisor:
         return f"{self.state.value}: {self.reason}"
 
     def _go(self, t: float, target: State, reason: str, hold_kind: str = "") -> None:
-        if target == self.state and (target != State.HOLD or hold_kind == self._hold_kind):
+        if target == self.state and (target != _HOLD or hold_kind == self._hold_kind):
             return
         self.transitions.append(Transition(t, self.state, target, reason))
-        (log.warning if target in (State.HOLD, State.ABORT) else log.info)(
+        (log.warning if target in (_HOLD, _ABORT) else log.info)(
             "t=%.3f s %s -> %s: %s", t, self.state.value, target.value, reason
         )
-        if target == State.HOLD and self.state != State.HOLD:
+        if target == _HOLD and self.state != _HOLD:
             if self._left_hold is None or t - self._left_hold > self.limits.hold_clear_s:
                 self._hold_before = 0.0  # a new run of holds
             self._hold_entered = t
-        elif target != State.HOLD and self.state == State.HOLD:
+        elif target != _HOLD and self.state == _HOLD:
             self._hold_before += t - self._hold_entered
             self._left_hold = t
         self.state, self.reason, self._hold_kind = target, reason, hold_kind
-        if target == State.APPROACH:
+        if target == _APPROACH:
             self._approach_from = None
-        if target != State.DONE:
+        if target != _DONE:
             self._converged_since = None
 
     def hold_time(self, now: float) -> float:
         """Time [s] spent in holds of the current run (any kinds; see ``hold_clear_s``)."""
-        return self._hold_before + (now - self._hold_entered if self.state == State.HOLD else 0.0)
+        return self._hold_before + (now - self._hold_entered if self.state == _HOLD else 0.0)
 
     def _abort(self, t: float, reason: str, state: RobotState, retreat: bool = True,
                f: float = math.nan) -> JointVelocityCommand | StopCommand:
         """Go to ``abort`` and start the controlled retreat (or stop at once where no retreat is possible)."""
-        self._go(t, State.ABORT, reason)
+        self._go(t, _ABORT, reason)
         self._can_retreat = self._can_retreat and retreat
         return self._retreat(t, state, f)
 
@@ -309,20 +316,33 @@ class Supervisor:
         smoothly; a sensor step or spike rises in one reading and is not a trend. Medians of three readings
         at each end, so one wild reading does not count. 0 until there are enough readings."""
         rec, span = self._force_recent, self.limits.force_rate_s
-        if len(rec) < 3:
+        n = len(rec)
+        if n < 3:
             return 0.0
-        ends = [len(rec) - 1]  # index of the last reading of each triple: now, span earlier, 2 span earlier
-        k = ends[0] - 1
-        for back in (span, 2.0 * span):
-            while k >= 2 and rec[-1][0] - rec[k][0] < back - 1e-9:
-                k -= 1
-            if k < 2 or rec[-1][0] - rec[k][0] < back - 1e-9:
-                return 0.0
-            ends.append(k)
-        m = [_median3(rec[e - 2][1], rec[e - 1][1], rec[e][1]) for e in ends]
-        if m[1] - m[2] <= self.limits.force_rise_n:
+        # the last reading of each triple: now (n - 1), span earlier (k1), 2 span earlier (k2)
+        t_last = rec[-1][0]
+        back = span - 1e-9
+        k = n - 2
+        while k >= 2 and t_last - rec[k][0] < back:
+            k -= 1
+        if k < 2 or t_last - rec[k][0] < back:
             return 0.0
-        return (m[0] - m[1]) / (rec[ends[0] - 1][0] - rec[ends[1] - 1][0])
+        k1 = k
+        back = 2.0 * span - 1e-9
+        while k >= 2 and t_last - rec[k][0] < back:
+            k -= 1
+        if k < 2 or t_last - rec[k][0] < back:
+            return 0.0
+        # medians of three (_median3, inline)
+        a, b, c = rec[k - 2][1], rec[k - 1][1], rec[k][1]
+        m2 = max(min(a, b), min(max(a, b), c))
+        a, b, c = rec[k1 - 2][1], rec[k1 - 1][1], rec[k1][1]
+        m1 = max(min(a, b), min(max(a, b), c))
+        if m1 - m2 <= self.limits.force_rise_n:
+            return 0.0
+        a, (t0, b), c = rec[-3][1], rec[-2], rec[-1][1]
+        m0 = max(min(a, b), min(max(a, b), c))
+        return (m0 - m1) / (t0 - rec[k1 - 1][0])
 
     def predicted_force(self, f: float) -> float:
         """The force ``force_predict_s`` ahead: the reading ``f`` plus the predicted rise (never less than ``f``)."""
@@ -370,26 +390,36 @@ class Supervisor:
         d = np.asarray(lasers.value, dtype=float)
         if d.shape != (4,):
             return False, f"lasers: expected 4 readings, got shape {d.shape}"
-        if np.isnan(d).any():
+        d = d.tolist()  # four floats: the comparisons below are the element-wise ones of NumPy
+        d0, d1, d2, d3 = d
+        if d0 != d0 or d1 != d1 or d2 != d2 or d3 != d3:
             return False, "lasers: NaN reading"
-        if not np.isfinite(d).all():
+        if not (math.isfinite(d0) and math.isfinite(d1) and math.isfinite(d2) and math.isfinite(d3)):
             return False, "lasers: out of range"
         if lasers.t != self._laser_seen_t:  # judge each reading once
             self._laser_seen_t = lasers.t
             last, runs = self._laser_repeat
-            runs = np.where(d == last, runs + 1, 0) if last is not None else runs
-            self._laser_repeat = [d.copy(), runs]
+            if last is not None:
+                r0, r1, r2, r3 = runs
+                runs = [r0 + 1 if d0 == last[0] else 0, r1 + 1 if d1 == last[1] else 0,
+                        r2 + 1 if d2 == last[2] else 0, r3 + 1 if d3 == last[3] else 0]
+            self._laser_repeat = [d, runs]
             last = self._laser_last
-            jump = last is not None and float(np.abs(d - last[1]).max()) > self.limits.laser_jump_m
+            if last is not None:
+                l0, l1, l2, l3 = last[1]
+                jump = max(abs(d0 - l0), abs(d1 - l1), abs(d2 - l2), abs(d3 - l3)) > self.limits.laser_jump_m
+            else:
+                jump = False
             if jump and lasers.t - last[0] <= self.limits.laser_jump_s:
                 self._laser_jump = True
             else:
-                self._laser_last, self._laser_jump = (lasers.t, d.copy()), False
+                self._laser_last, self._laser_jump = (lasers.t, d), False
         if self._laser_jump:
             return False, f"lasers: implausible jump (> {self.limits.laser_jump_m * 1e3:.0f} mm in one reading)"
-        stuck = np.nonzero(self._laser_repeat[1] + 1 >= self.limits.laser_stuck_readings)[0]
-        if stuck.size:
-            return False, f"lasers: sensor {int(stuck[0]) + 1} stuck (the same reading {self.limits.laser_stuck_readings} times)"
+        n_stuck = self.limits.laser_stuck_readings
+        for i, r in enumerate(self._laser_repeat[1]):
+            if r + 1 >= n_stuck:
+                return False, f"lasers: sensor {i + 1} stuck (the same reading {n_stuck} times)"
         return True, ""
 
     def _check_force(self, force: Stamped | None, now: float) -> str:
@@ -399,9 +429,10 @@ class Supervisor:
         bad = check_fresh("force", force, now, self.limits.force_timeout_s)
         if bad is not None:
             return bad.reason
-        if np.ndim(force.value) != 0:
+        v = force.value
+        if not isinstance(v, float) and np.ndim(v) != 0:
             return f"force: value {force.value!r} is not a number"
-        f = float(force.value)
+        f = float(v)
         self._force_repeat = [f, self._force_repeat[1] + 1 if f == self._force_repeat[0] else 1]
         if self._force_repeat[1] >= self.limits.force_stuck_readings:
             return f"force: sensor stuck ({f:.3f} N {self._force_repeat[1]} times in a row)"
@@ -482,6 +513,37 @@ class Supervisor:
         """
         lim, kin = self.limits, self.kin
         dq = np.asarray(cmd.dq, dtype=float)
+        T, J = kin.pose_and_jacobian_unchecked(state.q)
+        params = self._envelope_params
+        if params is None or params[0] is not lim:
+            row = [lim.joint_velocity_fraction, lim.max_linear_m_s, lim.max_angular_rad_s, lim.horizon_s,
+                   lim.joint_margin_rad, lim.workspace_m, lim.workspace_rad]
+            params = self._envelope_params = (lim, np.array(row), np.array([row[0], lim.max_retreat_m_s, *row[2:]]))
+        q = np.asarray(state.q, dtype=float)
+        if dq.ndim != 1 or q.ndim != 1:
+            return self._envelope_np(state, cmd, workspace, away)
+        check_ws = workspace and self._T_start is not None
+        out = np.empty(dq.shape)
+        code = _kernels.envelope_kernel(
+            np.ascontiguousarray(dq), J, T, np.ascontiguousarray(q), np.asarray(kin.dq_max, dtype=float),
+            np.asarray(kin.q_min, dtype=float), np.asarray(kin.q_max, dtype=float),
+            self._T_start if check_ws else _I4, params[2] if away else params[1], check_ws, out)
+        if code == _kernels.ENVELOPE_OK:
+            return out, ""
+        if code == _kernels.ENVELOPE_WORKSPACE:
+            return np.zeros_like(dq), (
+                f"workspace bound ({lim.workspace_m * 1e3:.0f} mm, {math.degrees(lim.workspace_rad):.0f} deg "
+                f"from the start pose) reached"
+            )
+        if code == _kernels.ENVELOPE_SHAPES:
+            return self._envelope_np(state, cmd, workspace, away)
+        return np.zeros_like(dq), f"joint {code + 1} at its position limit"
+
+    def _envelope_np(self, state: RobotState, cmd: JointVelocityCommand, workspace: bool = True,
+                     away: bool = False) -> tuple[np.ndarray, str]:
+        """:meth:`_envelope` in NumPy (any shapes NumPy takes)."""
+        lim, kin = self.limits, self.kin
+        dq = np.asarray(cmd.dq, dtype=float)
         # joint velocity
         ratio = float((np.abs(dq) / (lim.joint_velocity_fraction * kin.dq_max)).max())
         if ratio > 1.0:
@@ -532,15 +594,15 @@ class Supervisor:
     ) -> JointVelocityCommand | StopCommand:
         lim = self.limits
         if state is None:
-            return StopCommand(f"abort: {self.reason}", latched=True) if self.state == State.ABORT else \
+            return StopCommand(f"abort: {self.reason}", latched=True) if self.state == _ABORT else \
                 self._rest(now, "robot state: missing")
         q, dq = np.asarray(state.q, dtype=float), np.asarray(state.dq, dtype=float)
         if q.shape != (self.kin.nq,) or dq.shape != (self.kin.nq,):
             return self._abort(now, f"robot state: expected {self.kin.nq} joints, got shapes {q.shape}, {dq.shape}", state,
                                retreat=False)
-        if not (np.isfinite(q).all() and np.isfinite(dq).all() and math.isfinite(state.t)):
+        if not ((_kernels.bounded2(q, dq) or np.isfinite(q).all() and np.isfinite(dq).all()) and math.isfinite(state.t)):
             return self._abort(now, "robot state: non-finite joints", state, retreat=False)
-        if self.state == State.ABORT:
+        if self.state == _ABORT:
             ok = not self._check_force(force, now)
             if ok:
                 self._note_force(force)
@@ -561,11 +623,11 @@ class Supervisor:
         if self._hard_count >= lim.force_hard_steps:
             return self._abort(now, f"force {f:.1f} N above the hard limit {lim.force_hard_n} N", state, f=f_ahead)
         if f > lim.force_soft_n:
-            self._go(now, State.HOLD, f"force {f:.1f} N above the soft limit {lim.force_soft_n} N", "force")
+            self._go(now, _HOLD, f"force {f:.1f} N above the soft limit {lim.force_soft_n} N", "force")
         elif f_ahead > lim.force_soft_n:
-            self._go(now, State.HOLD, f"force {f:.1f} N rising at {self.force_rate():.0f} N/s: {f_ahead:.1f} N in "
+            self._go(now, _HOLD, f"force {f:.1f} N rising at {self.force_rate():.0f} N/s: {f_ahead:.1f} N in "
                                       f"{lim.force_predict_s * 1e3:.0f} ms, above the soft limit {lim.force_soft_n} N", "force")
-        over_force = self.state == State.HOLD and self._hold_kind == "force"
+        over_force = self.state == _HOLD and self._hold_kind == "force"
         if not over_force:
             implausible = self._force_plausible(f, now)
             if implausible:
@@ -587,38 +649,38 @@ class Supervisor:
             features = None  # an unconfirmed frame is no frame, for the laws and for the watchdog
         fresh = features is not None and self._image_overdue(features, now) <= 0
 
-        if self.state in (State.SERVO, State.DONE, State.HOLD) and f < lim.contact_lost_n:
+        if self.state in (_SERVO, _DONE, _HOLD) and f < lim.contact_lost_n:
             self._low_since = now if self._low_since is None else self._low_since
             if now - self._low_since >= lim.contact_lost_s:
-                self._go(now, State.APPROACH, f"contact lost (force {f:.2f} N < {lim.contact_lost_n} N)")
+                self._go(now, _APPROACH, f"contact lost (force {f:.2f} N < {lim.contact_lost_n} N)")
         else:
             self._low_since = None
 
         # --- state rules ---
-        if self.state == State.APPROACH:
+        if self.state == _APPROACH:
             T = self.kin.pose_and_jacobian_unchecked(q)[0]
             if self._approach_from is None:
                 self._approach_from = T[:3, 3].copy()
             if f >= lim.contact_n:
-                self._go(now, State.SERVO, f"contact established ({f:.2f} N)")
-            elif np.linalg.norm(T[:3, 3] - self._approach_from) > lim.approach_max_m:
+                self._go(now, _SERVO, f"contact established ({f:.2f} N)")
+            elif math.dist(T[:3, 3].tolist(), self._approach_from.tolist()) > lim.approach_max_m:
                 return self._abort(now, f"contact not made within {lim.approach_max_m * 1e3:.0f} mm of approach", state)
-        if self.state == State.HOLD:
+        if self.state == _HOLD:
             kind = self._hold_kind
             if kind == "force" and f_ahead < lim.force_resume_n:
-                self._go(now, State.SERVO, f"force back to {f:.1f} N")
+                self._go(now, _SERVO, f"force back to {f:.1f} N")
                 self._force_last, self._force_candidate = (now, f), None
             elif kind == "image" and fresh:
-                self._go(now, State.SERVO, "images back")
+                self._go(now, _SERVO, "images back")
             elif kind == "anatomy" and anatomy and fresh:
-                self._go(now, State.SERVO, "anatomy found again")
-        if self.state in (State.SERVO, State.DONE):
+                self._go(now, _SERVO, "anatomy found again")
+        if self.state in (_SERVO, _DONE):
             if self._image_overdue(features, now) > 0:
                 age = self._image_overdue(features, now) + lim.image_timeout_s
-                self._go(now, State.HOLD, f"image watchdog: no fresh frame for {age * 1e3:.0f} ms", "image")
+                self._go(now, _HOLD, f"image watchdog: no fresh frame for {age * 1e3:.0f} ms", "image")
             elif not anatomy:
-                self._go(now, State.HOLD, f"anatomy lost: no PL and no RS in {self._lost_frames} frames", "anatomy")
-        if self.state == State.HOLD:
+                self._go(now, _HOLD, f"anatomy lost: no PL and no RS in {self._lost_frames} frames", "anatomy")
+        if self.state == _HOLD:
             if self._hold_kind == "anatomy" and self._lost_since is not None and now - self._lost_since > lim.anatomy_abort_s:
                 return self._abort(now, f"anatomy lost for more than {lim.anatomy_abort_s} s", state)
             if self.hold_time(now) > lim.hold_timeout_s:
@@ -626,52 +688,58 @@ class Supervisor:
 
         # --- the twist of the state ---
         laws = self.controller.laws(now, lasers if lasers_ok else None, force, features if fresh else None)
-        zero = LawOutput()
-        normal = laws["normal"] if lasers_ok and laws["normal"].valid else zero
-        force_law = laws["force"]
+        normal, force_law, ibvs = laws["normal"], laws["force"], laws["ibvs"]
         if not force_law.valid:
             return self._abort(now, f"force law: {force_law.reason}", state)
-        ibvs = laws["ibvs"]
-        use_ibvs = self.state in (State.SERVO, State.DONE) and ibvs.valid
+        use_normal = lasers_ok and normal.valid
+        use_ibvs = self.state in (_SERVO, _DONE) and ibvs.valid
+        hold_envelope = self.state == _HOLD and self._hold_kind in ("workspace", "joint")
+        # the zero output of the slots without a law (one object for all of them), made only where one is needed
+        zero = LawOutput() if not (use_normal and use_ibvs) or hold_envelope else None
+        if not use_normal:
+            normal = zero
         used = {"normal": normal, "force": force_law, "ibvs": ibvs if use_ibvs else zero}
-        if self.state == State.APPROACH:
-            twist = np.zeros(6)
-            twist[2] = lim.approach_speed_m_s
+        backing_off = False
+        owner = self.controller.limits.axial_owner
+        # the twist as 6 floats (fuse_twists, limit_twist: the same operations on plain floats)
+        if self.state == _APPROACH:
+            twist = [0.0, 0.0, lim.approach_speed_m_s, 0.0, 0.0, 0.0]
             used = {}
-        elif self.state == State.HOLD and self._hold_kind == "force":
-            twist = np.zeros(6)
+        elif self.state == _HOLD and self._hold_kind == "force":
             # over-force: back off along the probe axis, nothing else moves; never slower than the force loop
-            twist[2] = -min(max(self._backoff_speed(f_ahead), -float(force_law.twist[2])), lim.max_retreat_m_s)
+            twist = [0.0, 0.0, -min(max(self._backoff_speed(f_ahead), -float(force_law.twist[2])), lim.max_retreat_m_s),
+                     0.0, 0.0, 0.0]
             used = {}
-        elif self.state == State.HOLD and self._hold_kind in ("workspace", "joint"):
-            twist = fuse_twists(zero, zero, force_law, self.controller.limits.axial_owner)
+            backing_off = True
+        elif hold_envelope:
+            twist = _fuse(zero, zero, force_law, owner)
             used = {"force": force_law}
         else:
-            twist = fuse_twists(normal, ibvs if use_ibvs else zero, force_law, self.controller.limits.axial_owner)
-        if self.state in (State.SERVO, State.DONE) and use_ibvs and not ibvs.waiting:
+            twist = _fuse(normal, ibvs if use_ibvs else zero, force_law, owner)
+        if use_ibvs and not ibvs.waiting and self.state in (_SERVO, _DONE):
             # converged: the in-plane motion IBVS asks for has died out (not merely waiting for A-SEE)
-            slack = 2.0 if self.state == State.DONE else 1.0  # hysteresis: leave done only at twice the thresholds
+            slack = 2.0 if self.state == _DONE else 1.0  # hysteresis: leave done only at twice the thresholds
             settled = abs(ibvs.twist[0]) < slack * lim.done_speed_m_s and abs(ibvs.twist[4]) < slack * lim.done_rate_rad_s
             if settled:
                 self._converged_since = now if self._converged_since is None else self._converged_since
-                if self.state == State.SERVO and now - self._converged_since >= lim.done_after_s:
-                    self._go(now, State.DONE, "IBVS converged (in-plane motion below the done thresholds)")
+                if self.state == _SERVO and now - self._converged_since >= lim.done_after_s:
+                    self._go(now, _DONE, "IBVS converged (in-plane motion below the done thresholds)")
             else:
                 self._converged_since = None
-                if self.state == State.DONE:
-                    self._go(now, State.SERVO, "IBVS moving again (the error grew)")
-        backing_off = self.state == State.HOLD and self._hold_kind == "force"
+                if self.state == _DONE:
+                    self._go(now, _SERVO, "IBVS moving again (the error grew)")
         if not backing_off:
-            twist = limit_twist(twist, self.controller.limits)
+            twist = _limit(twist, self.controller.limits)
         if f < lim.contact_n and twist[2] > lim.approach_speed_m_s:
             twist[2] = lim.approach_speed_m_s  # little contact: towards the body no faster than an approach
+        twist = np.array(twist)
         cmd = self.controller.command(state, twist, used)
         if isinstance(cmd, StopCommand):
             return self._abort(now, cmd.reason, state, retreat=False) if cmd.latched else self._rest(now, cmd.reason)
         dq_safe, blocked = self._envelope(state, cmd, workspace=not backing_off, away=backing_off)
-        if blocked and self.state != State.HOLD or blocked and self._hold_kind not in ("workspace", "joint"):
+        if blocked and self.state != _HOLD or blocked and self._hold_kind not in ("workspace", "joint"):
             # sticky: the envelope was reached, so the navigation went wrong; it ends in the hold timeout
-            self._go(now, State.HOLD, blocked, "joint" if blocked.startswith("joint") else "workspace")
+            self._go(now, _HOLD, blocked, "joint" if blocked.startswith("joint") else "workspace")
         return self._out(state, dq_safe, used, twist)
 
 
