@@ -89,15 +89,12 @@ def bench_control(n_steps: int = 20000, seed: int = 0) -> dict[str, float]:
     kin = PandaKinematics()
     robot = SimulatedRobot(kin, kin.inverse_kinematics(world.surface_pose(16.0, 0.0, 3.0)))
     control = ControlSpec(ibvs=IBVSGains(stop_threshold_m=0.0))  # IBVS never terminates: every step does the work
-    ctl = build_controller(kin, control)
-    supervised = build_controller(kin, control, SupervisorLimits())
-
     out: dict[str, float] = {"steps": n_steps}
-    for key, c, every in (("step_us", ctl, (1, 1)), ("supervised_step_us", supervised, (1, 1)),
-                          ("loop_step_us", ctl, (IMAGE_EVERY_STEPS, LASER_EVERY_STEPS)),
-                          ("loop_supervised_step_us", supervised, (IMAGE_EVERY_STEPS, LASER_EVERY_STEPS))):
-        c.reset()
-        step = c.step
+    for key, limits, every in (("step_us", None, (1, 1)), ("supervised_step_us", SupervisorLimits(), (1, 1)),
+                               ("loop_step_us", None, (IMAGE_EVERY_STEPS, LASER_EVERY_STEPS)),
+                               ("loop_supervised_step_us", SupervisorLimits(), (IMAGE_EVERY_STEPS, LASER_EVERY_STEPS))):
+        # a fresh controller per schedule: a supervisor remembers the newest frame it saw, and the clock restarts
+        step = build_controller(kin, control, limits).step
         rng = np.random.default_rng(seed)
         state = robot.read_state()
         p_star = np.array([0.0, 0.0, 0.03])
