@@ -99,8 +99,9 @@ duration_s = 200.0
         back = events.wait(lambda e: e.get("state") in ("servo", "done") and e["t"] > t_restart, 90,
                            "servoing to resume after perception restarted")
         assert back["t"] > hold["t"]
-        events.wait(lambda e: e.get("status") in ("servo", "done") and e["t"] > back["t"] + 1.0 and e["err_mm"] < 3.0,
-                    30, "the probe to stay at the SIP after the restart")
+        end = events.wait(lambda e: e.get("status") in ("servo", "done") and e["t"] > back["t"] + 1.0 and e["err_mm"] < 3.0,
+                          30, "the probe to stay at the SIP after the restart")
+        status = [e for e in events.seen if "status" in e]
     finally:
         for name in ("perception", "scanner", "controller"):
             p = procs.get(name)
@@ -113,4 +114,12 @@ duration_s = 200.0
                 p.kill()
     report = json.loads((out / "controller.json").read_text())
     assert report["state"] in ("servo", "done") and not any("abort" in r for _, r in report["stops"])
-    assert report["features_received"] > 100
+    assert report["features_received"] >= end["features"]
+    # while perception ran, its features came at >= half the scanner's 30 Hz: from the first to the kill, and after
+    # the restart (the status lines count them)
+    def rate(t0: float, t1: float) -> float:
+        inside = [e for e in status if t0 <= e["t"] <= t1]
+        return (inside[-1]["features"] - inside[0]["features"]) / (inside[-1]["t"] - inside[0]["t"])
+
+    first = next(e["t"] for e in status if e["features"] > 0)
+    assert rate(first, t_kill - 0.3) > 15 and rate(back["t"], end["t"]) > 15, status

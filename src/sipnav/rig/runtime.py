@@ -183,7 +183,7 @@ class RigController:
         self._publish(now, state, T, force, twist, dq)
         if now - self._last_status >= 0.25:
             self._last_status = now
-            self.event(t=now, status=st, **self._pose_error(T, tw))
+            self.event(t=now, status=st, features=self.inbox.received, **self._pose_error(T, tw))
         return cmd
 
     def _pose_error(self, T: np.ndarray, tw: float) -> dict:
