@@ -144,6 +144,8 @@ def tissue_echo(pts, R, p, rise, slide, delta, seen, ranges, near, diffuse_gain,
     d = np.empty(S)
     rib_k = np.empty(S)
     du = np.empty(S)
+    z_echo = np.empty(S, np.complex64)
+    z_haze = np.empty(S, np.complex64)
     d_pl, wall = an.pleura_depth, an.wall_mm
     fat_end = 1.5 + an.fat_fraction * (wall - 1.5)
     fascia_depth = (fat_end, fat_end + 0.45 * (wall - fat_end), wall - 1.2)
@@ -162,6 +164,14 @@ def tissue_echo(pts, R, p, rise, slide, delta, seen, ranges, near, diffuse_gain,
             k = np.rint(uu / an.rib_spacing - 0.5)
             rib_k[j] = k
             du[j] = (uu - (k + 0.5) * an.rib_spacing) / an.rib_half_w
+        # complex scatterers fixed in the tissue (0.3 x 0.5 x 0.2 mm cells), and the clutter's of the same cell:
+        # gathered in a loop of their own (many loads in flight)
+        for j in range(S):
+            cell = _mix((np.int64(math.floor(u[j] * (1 / 0.3))) * 0x9E3779B1)
+                        ^ (np.int64(math.floor(v[j] * (1 / 0.5))) * 0x85EBCA77)
+                        ^ (np.int64(math.floor(d[j] * (1 / 0.2))) * 0xC2B2AE3D))
+            z_echo[j] = table[cell & _MASK20]
+            z_haze[j] = table[(cell + 524287) & _MASK20]
         # ... then the first sample inside a rib, in the wall's middle and at the pleura
         first_rib, k_wall, first_pl = -1, -1, -1
         for j in range(S):
@@ -248,13 +258,10 @@ def tissue_echo(pts, R, p, rise, slide, delta, seen, ranges, near, diffuse_gain,
                 specular += near[j]
             # propagation past the ribs (partial near a rib's rounded edges, where the path is shorter)
             trans[i, j] = t_rib if hit and not (in_rib and s_in < 0.8) else 1.0
-            # beam formation: complex scatterers fixed in the tissue (0.3 x 0.5 x 0.2 mm cells)
-            cell = _mix((np.int64(math.floor(uu * (1 / 0.3))) * 0x9E3779B1)
-                        ^ (np.int64(math.floor(vv * (1 / 0.5))) * 0x85EBCA77)
-                        ^ (np.int64(math.floor(dd * (1 / 0.2))) * 0xC2B2AE3D))
+            # beam formation: the scatterers times the diffuse echo, plus the coherent specular echo
             g = diffuse_gain[j]
-            echo[i, j] = table[cell & _MASK20] * np.float32(diffuse * g) + np.float32(specular)
-            haze[i, j] = table[(cell + 524287) & _MASK20] * np.float32(an.clutter * g) if dd > 0 else 0.0
+            echo[i, j] = z_echo[j] * np.float32(diffuse * g) + np.float32(specular)
+            haze[i, j] = z_haze[j] * np.float32(an.clutter * g) if dd > 0 else 0.0
             # ground truth
             pl_label[i, j] = 0
             rs_label[i, j] = 0
