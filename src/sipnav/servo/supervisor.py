@@ -333,7 +333,7 @@ class Supervisor:
             k -= 1
         if k < 2 or t_last - rec[k][0] < back:
             return 0.0
-        # medians of three (_median3, inline)
+        # medians of three readings at each end: max(min(a, b), min(max(a, b), c))
         a, b, c = rec[k - 2][1], rec[k - 1][1], rec[k][1]
         m2 = max(min(a, b), min(max(a, b), c))
         a, b, c = rec[k1 - 2][1], rec[k1 - 1][1], rec[k1][1]
@@ -741,10 +741,6 @@ class Supervisor:
             # sticky: the envelope was reached, so the navigation went wrong; it ends in the hold timeout
             self._go(now, _HOLD, blocked, "joint" if blocked.startswith("joint") else "workspace")
         return self._out(state, dq_safe, used, twist)
-
-
-def _median3(a: float, b: float, c: float) -> float:
-    return max(min(a, b), min(max(a, b), c))
 
 
 def _offset(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float, np.ndarray]:
