@@ -1,5 +1,7 @@
 """Panda kinematics, the twist -> joint-velocity mapping and the simulated arm."""
 
+import math
+
 import numpy as np
 import pinocchio as pin
 import pytest
@@ -143,3 +145,75 @@ def test_robot_refuses_bad_commands_and_latches_stop(kin):
     robot.command_joint_velocity(np.full(7, 0.1))
     robot.run(0.2)
     np.testing.assert_allclose(robot.read_state().q, PANDA_READY_Q)
+
+
+class _NumPyArm:
+    """The simulated arm's step and reflex check in NumPy, the formulas of sipnav.robot.sim_robot written out."""
+
+    def __init__(self, kin, q0, lag_s):
+        self.kin, self.lag_s, self.dt = kin, lag_s, 1e-3
+        self.q, self.dq, self.cmd, self.cmd_acc = q0.copy(), np.zeros(7), np.zeros(7), np.zeros(7)
+        self.stop_reason = ""
+
+    def reflex(self, dq):
+        kin, tol = self.kin, 1.0 + 1e-6
+        acc = (dq - self.cmd) / self.dt
+        for name, value, limit in (("velocity", dq, kin.dq_max), ("acceleration", acc, kin.ddq_max),
+                                   ("jerk", (acc - self.cmd_acc) / self.dt, kin.dddq_max)):
+            if (np.abs(value) > limit * tol).any():
+                j = int(np.argmax(np.abs(value) / limit))
+                return f"joint {j + 1} commanded {name} {abs(value[j]):.3g} above its limit {limit[j]:.3g}"
+        q_next = self.q + dq * self.dt
+        past = ((q_next > kin.q_max) & (dq > 0)) | ((q_next < kin.q_min) & (dq < 0))
+        return f"joint {int(np.argmax(past)) + 1} commanded past its position limit" if past.any() else ""
+
+    def command(self, dq):
+        if self.stop_reason:
+            return
+        reflex = self.reflex(dq)
+        if reflex:
+            self.stop_reason, self.cmd, self.cmd_acc = "reflex: " + reflex, np.zeros(7), np.zeros(7)
+        else:
+            self.cmd_acc, self.cmd = (dq - self.cmd) / self.dt, dq.copy()
+
+    def step(self):
+        kin, dt = self.kin, self.dt
+        cmd = np.clip(self.cmd, -kin.dq_max, kin.dq_max)
+        want = self.dq + (cmd - self.dq) * (1.0 - math.exp(-dt / self.lag_s)) if self.lag_s > 0 else cmd
+        a = kin.ddq_max
+        v_up = a * (np.sqrt(dt * dt / 4 + 2 * np.maximum(kin.q_max - self.q, 0.0) / a) - dt / 2)
+        v_down = a * (np.sqrt(dt * dt / 4 + 2 * np.maximum(self.q - kin.q_min, 0.0) / a) - dt / 2)
+        want = np.clip(want, -v_down, v_up)
+        ddq = np.clip((want - self.dq) / dt, -kin.ddq_max, kin.ddq_max)
+        dq = np.clip(self.dq + ddq * dt, -kin.dq_max, kin.dq_max)
+        q = self.q + dq * dt
+        dq[(q < kin.q_min) | (q > kin.q_max)] = 0.0
+        self.q, self.dq = np.clip(q, kin.q_min, kin.q_max), dq
+
+
+@pytest.mark.parametrize("lag_s", [0.005, 0.0])
+def test_simulated_arm_kernel_is_bit_identical_to_numpy(kin, lag_s):
+    """Smooth commands that run into the position limits, now and then too fast or a step (the reflexes): the
+    compiled arm gives the same joints, bit for bit, and the same reflex messages."""
+    rng = np.random.default_rng(0)
+    q0 = 0.5 * (kin.q_min + kin.q_max) + 0.3 * (kin.q_max - kin.q_min) * rng.uniform(-1, 1, 7)
+    arm, ref = SimulatedRobot(kin, q0, lag_s=lag_s), _NumPyArm(kin, q0, lag_s)
+    amp, w, ph = rng.uniform(0.2, 1.1, 7) * kin.dq_max, rng.uniform(0.5, 3.0, 7), rng.uniform(0, 6.3, 7)
+    reasons, moving = set(), 0
+    for k in range(6000):
+        if k % 1500 == 0:  # resume from rest
+            arm.resume()
+            arm.hold()
+            ref.stop_reason, ref.cmd, ref.cmd_acc, start = "", np.zeros(7), np.zeros(7), k
+        t = (k - start) * 1e-3
+        cmd = min(t / 0.5, 1.0) ** 3 * amp * np.sin(w * t + ph) + (0.2 if k % 1500 == 900 else 0.0)
+        arm.command_joint_velocity(cmd)
+        ref.command(cmd)
+        assert arm.stop_reason == ref.stop_reason, k
+        reasons.add(arm.stop_reason)
+        moving += not arm.stopped
+        arm.step()
+        ref.step()
+        state = arm.read_state()
+        assert np.array_equal(state.q, ref.q) and np.array_equal(state.dq, ref.dq), k
+    assert moving > 1000 and any("position" in r for r in reasons) and any("above its limit" in r for r in reasons)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
 
 from .interface import Robot, RobotState
@@ -79,18 +80,13 @@ class SimulatedRobot(Robot):
 
     def _reflex(self, dq: np.ndarray) -> str:
         """Why the command ``dq`` breaks a limit ("" if it does not), as a Panda's reflex would."""
-        kin, tol = self.kin, 1.0 + self.REFLEX_TOLERANCE
-        acc = (dq - self._cmd) / self.dt
-        for name, value, limit in (("velocity", dq, kin.dq_max), ("acceleration", acc, kin.ddq_max),
-                                   ("jerk", (acc - self._cmd_acc) / self.dt, kin.dddq_max)):
-            over = np.abs(value) > limit * tol
-            if over.any():
-                j = int(np.argmax(np.abs(value) / limit))
-                return f"joint {j + 1} commanded {name} {abs(value[j]):.3g} above its limit {limit[j]:.3g}"
-        q_next = self._q + dq * self.dt
-        past = ((q_next > kin.q_max) & (dq > 0)) | ((q_next < kin.q_min) & (dq < 0))
-        if past.any():
-            return f"joint {int(np.argmax(past)) + 1} commanded past its position limit"
+        kin = self.kin
+        kind, j, value, limit = _reflex_check(dq, self._cmd, self._cmd_acc, self._q, kin.dq_max, kin.ddq_max,
+                                              kin.dddq_max, kin.q_min, kin.q_max, self.dt, 1.0 + self.REFLEX_TOLERANCE)
+        if kind == _REFLEX_POSITION:
+            return f"joint {j + 1} commanded past its position limit"
+        if kind != _REFLEX_NONE:
+            return f"joint {j + 1} commanded {_REFLEX_NAMES[kind]} {value:.3g} above its limit {limit:.3g}"
         return ""
 
     def hold(self) -> None:
@@ -120,24 +116,9 @@ class SimulatedRobot(Robot):
     def step(self) -> None:
         """Advance one step ``dt``."""
         kin, dt = self.kin, self.dt
-        cmd = np.clip(self._cmd, -kin.dq_max, kin.dq_max)
-        if self.lag_s > 0:
-            want = self._dq + (cmd - self._dq) * (1.0 - math.exp(-dt / self.lag_s))
-        else:
-            want = cmd
-        # Brake ahead of the position limits: never faster than what can still stop in time.
-        room_up = np.maximum(kin.q_max - self._q, 0.0)
-        room_down = np.maximum(self._q - kin.q_min, 0.0)
-        a = kin.ddq_max
-        v_up = a * (np.sqrt(dt * dt / 4 + 2 * room_up / a) - dt / 2)  # discrete-time stopping speed
-        v_down = a * (np.sqrt(dt * dt / 4 + 2 * room_down / a) - dt / 2)
-        want = np.clip(want, -v_down, v_up)
-        ddq = np.clip((want - self._dq) / dt, -kin.ddq_max, kin.ddq_max)
-        dq = np.clip(self._dq + ddq * dt, -kin.dq_max, kin.dq_max)
-        q = self._q + dq * dt
-        at_limit = (q < kin.q_min) | (q > kin.q_max)
-        q = np.clip(q, kin.q_min, kin.q_max)
-        dq[at_limit] = 0.0
+        follow = 1.0 - math.exp(-dt / self.lag_s) if self.lag_s > 0 else -1.0
+        q, dq = np.empty_like(self._q), np.empty_like(self._dq)
+        _integrate(self._q, self._dq, self._cmd, kin.dq_max, kin.ddq_max, kin.q_min, kin.q_max, dt, follow, q, dq)
         self._q, self._dq = q, dq
         self._t += dt
 
@@ -145,3 +126,60 @@ class SimulatedRobot(Robot):
         """Advance ``duration`` [s] with the current command."""
         for _ in range(int(round(duration / self.dt))):
             self.step()
+
+
+@numba.njit(cache=True, nogil=True)
+def _integrate(q, dq, cmd, dq_max, ddq_max, q_min, q_max, dt, follow, q_out, dq_out):
+    """One step of the joints (into ``q_out``, ``dq_out``): the command clipped to the velocity limits, followed
+    through the lag (``follow = 1 - exp(-dt / lag)``, < 0 without lag), never faster than what can still stop before
+    a position limit (discrete-time stopping speed), acceleration- and velocity-saturated; a joint that reaches a
+    position limit stops on it."""
+    half_dt2 = dt * dt / 4
+    half_dt = dt / 2
+    for k in range(q.shape[0]):
+        c = min(max(cmd[k], -dq_max[k]), dq_max[k])
+        want = dq[k] + (c - dq[k]) * follow if follow >= 0 else c
+        a = ddq_max[k]
+        v_up = a * (math.sqrt(half_dt2 + 2 * max(q_max[k] - q[k], 0.0) / a) - half_dt)
+        v_down = a * (math.sqrt(half_dt2 + 2 * max(q[k] - q_min[k], 0.0) / a) - half_dt)
+        want = min(max(want, -v_down), v_up)
+        ddq = min(max((want - dq[k]) / dt, -a), a)
+        v = min(max(dq[k] + ddq * dt, -dq_max[k]), dq_max[k])
+        p = q[k] + v * dt
+        if p < q_min[k] or p > q_max[k]:
+            v = 0.0
+        q_out[k] = min(max(p, q_min[k]), q_max[k])
+        dq_out[k] = v
+
+
+_REFLEX_NONE, _REFLEX_POSITION = 0, 4
+_REFLEX_NAMES = {1: "velocity", 2: "acceleration", 3: "jerk"}
+
+
+@numba.njit(cache=True, nogil=True)
+def _reflex_check(dq, cmd, cmd_acc, q, dq_max, ddq_max, dddq_max, q_min, q_max, dt, tol):
+    """``(kind, joint, |value|, limit)`` of the first limit the command ``dq`` breaks: velocity (1), commanded
+    acceleration (2), jerk (3), each naming the joint furthest over it, or a joint carried past its position limit
+    within one step (4); ``(0, -1, 0, 0)`` when none."""
+    n = dq.shape[0]
+    acc = (dq - cmd) / dt
+    jerk = (acc - cmd_acc) / dt
+    for kind in range(1, 4):
+        value = dq if kind == 1 else (acc if kind == 2 else jerk)
+        limit = dq_max if kind == 1 else (ddq_max if kind == 2 else dddq_max)
+        over = False
+        for k in range(n):
+            if abs(value[k]) > limit[k] * tol:
+                over = True
+        if over:
+            j, worst = 0, -1.0
+            for k in range(n):
+                r = abs(value[k]) / limit[k]
+                if r > worst:
+                    j, worst = k, r
+            return kind, j, abs(value[j]), limit[j]
+    for k in range(n):
+        p = q[k] + dq[k] * dt
+        if (p > q_max[k] and dq[k] > 0) or (p < q_min[k] and dq[k] < 0):
+            return _REFLEX_POSITION, k, 0.0, 0.0
+    return _REFLEX_NONE, -1, 0.0, 0.0
