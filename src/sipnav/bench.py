@@ -118,11 +118,12 @@ def bench_control(n_steps: int = 20000, seed: int = 0) -> dict[str, float]:
 
 
 def bench_seg(n_frames: int = 100, weights: str | None = None) -> dict[str, float]:
-    """LUS-Net milliseconds per 256x256 frame on 2 threads, PyTorch and ONNX Runtime.
+    """LUS-Net milliseconds per 256x256 frame: ONNX Runtime on one and on two threads, PyTorch on two.
 
     Frames are simulated B-mode images; timing covers the network call on a
-    prepared (1, 1, 256, 256) batch. ``ms_per_frame`` is the faster backend,
-    the one the navigator uses.
+    prepared (1, 1, 256, 256) batch (the logits at the frame's size). ``ms_per_frame`` is the faster backend on
+    two threads, the one the navigator uses; a navigation in a one-core worker (the experiment, ``bench trial``)
+    runs ONNX Runtime on one.
     """
     from .lusnet.infer import Segmenter
     from .sim import UltrasoundWorld, get_subject
@@ -133,11 +134,11 @@ def bench_seg(n_frames: int = 100, weights: str | None = None) -> dict[str, floa
     T = world.sip_pose()
     batch = world.render(T).image.astype(np.float32)[None, None] / 255.0
     out: dict[str, float] = {}
-    for backend in ("torch", "onnx"):
-        seg = Segmenter(weights, backend=backend, threads=2)
-        out[f"{backend}_ms"] = round(seg.median_ms(batch, n_frames), 2)
-    out["backend"] = min(("torch", "onnx"), key=lambda b: out[f"{b}_ms"])
-    out["ms_per_frame"] = out[f"{out['backend']}_ms"]
+    for backend, threads in (("torch", 2), ("onnx", 2), ("onnx", 1)):
+        seg = Segmenter(weights, backend=backend, threads=threads)
+        out[f"{backend}_{threads}_thread{'s' if threads > 1 else ''}_ms"] = round(seg.median_ms(batch, n_frames), 2)
+    out["backend"] = min(("torch", "onnx"), key=lambda b: out[f"{b}_2_threads_ms"])
+    out["ms_per_frame"] = out[f"{out['backend']}_2_threads_ms"]
     return out
 
 

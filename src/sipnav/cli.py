@@ -432,7 +432,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     print(text)
     sim_s = result.simulated_s
     print(f"wall time {result.wall_s:.1f} s for {sim_s:.0f} s of navigation ({sim_s / result.wall_s:.2f}x real time, "
-          f"{result.workers} workers); results in {out}")
+          f"{result.workers} worker{'s' if result.workers != 1 else ''}); results in {out}")
     return 0
 
 
