@@ -87,6 +87,18 @@ def test_bad_inputs_stop_never_move(world, kin):
     assert isinstance(ctl.step(0.5, state, lasers, Stamped(0.5, 3.0)), StopCommand)  # stale joint state
 
 
+def test_a_force_reading_that_is_not_one_number_stops_with_a_fault(kin):
+    """A wrench (or any vector) where the axial force belongs: a latched stop that says so, not a crash."""
+    from sipnav.robot import PANDA_READY_Q
+    from sipnav.robot.interface import RobotState
+
+    ctl = ServoController(kin, force=ForceRegulation())
+    state = RobotState(t=0.0, q=PANDA_READY_Q.copy(), dq=np.zeros(7))
+    cmd = ctl.step(0.0, state, None, Stamped(0.0, np.array([0.1, 0.2, 3.5, 0.0, 0.0, 0.0])))
+    assert isinstance(cmd, StopCommand) and cmd.latched and "one axial force" in cmd.reason and "(6,)" in cmd.reason
+    assert not isinstance(ctl.step(0.0, state, None, Stamped(0.0, np.array([3.5]))), StopCommand)  # one number
+
+
 def test_loop_with_a_nan_force_stops_the_arm(world, kin):
     class NanForceWorld:
         def __init__(self, w):

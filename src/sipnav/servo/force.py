@@ -66,6 +66,13 @@ class ForceRegulation:
             return bad
         g = self.gains
         v = force.value
-        f = float(v) if isinstance(v, float) else float(np.asarray(v, dtype=float))
+        if isinstance(v, float):
+            f = v
+        else:
+            a = np.asarray(v, dtype=float)
+            if a.size != 1:  # e.g. a wrench passed for the axial force
+                self.reset()
+                return LawOutput.invalid(f"force: expected one axial force [N], got shape {a.shape}", fault=True)
+            f = float(a.reshape(()))
         self.v = g.w * g.kp * (g.target_n - f) + (1 - g.w) * self.v
         return LawOutput._of(np.array([0.0, 0.0, self.v, 0.0, 0.0, 0.0]))
