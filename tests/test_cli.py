@@ -30,6 +30,18 @@ def test_bench_control_prints_json_last(capsys):
     assert result["step_us"] > 0 and result["supervised_step_us"] > 0 and result["steps"] == 300
 
 
+def test_bench_seg_times_the_shipped_network_or_an_architecture(capsys):
+    assert main(["bench", "seg", "--frames", "10"]) == 0
+    r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert r["onnx_1_thread_ms"] > 0 and r["onnx_2_threads_ms"] > 0 and r["torch_2_threads_ms"] > 0
+    assert r["ms_per_frame"] == r[f"{r['backend']}_2_threads_ms"]
+    assert main(["bench", "seg", "--frames", "10", "--widths", "2,4"]) == 0
+    r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert r["widths"] == [2, 4] and 0 < r["parameters_m"] < 0.01 and r["onnx_1_thread_ms"] > 0
+    assert main(["bench", "seg", "--widths", "4"]) == 2
+    assert "--widths='4'" in capsys.readouterr().err
+
+
 def test_bench_trial_splits_a_navigation_s_wall_time_by_component(capsys):
     assert main(["bench", "trial", "--duration", "0.3"]) == 0
     r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])

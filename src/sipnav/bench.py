@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import time
 import tracemalloc
+from pathlib import Path
 
 import numpy as np
 
@@ -117,26 +118,46 @@ def bench_control(n_steps: int = 20000, seed: int = 0) -> dict[str, float]:
     return out
 
 
-def bench_seg(n_frames: int = 100, weights: str | None = None) -> dict[str, float]:
+def bench_seg(n_frames: int = 100, weights: str | None = None, widths: tuple[int, ...] | None = None
+              ) -> dict[str, float]:
     """LUS-Net milliseconds per 256x256 frame: ONNX Runtime on one and on two threads, PyTorch on two.
 
     Frames are simulated B-mode images; timing covers the network call on a
     prepared (1, 1, 256, 256) batch (the logits at the frame's size). ``ms_per_frame`` is the faster backend on
     two threads, the one the navigator uses; a navigation in a one-core worker (the experiment, ``bench trial``)
-    runs ONNX Runtime on one.
+    runs ONNX Runtime on one. ``widths``: time an untrained network with these channels per level instead (the
+    shipped dilations, the speed of an architecture before one is trained; not with ``weights``).
     """
+    import tempfile
+
     from .lusnet.infer import Segmenter
     from .sim import UltrasoundWorld, get_subject
 
     if n_frames < 10:
         raise ValueError(f"n_frames={n_frames!r} must be >= 10")
+    if widths is not None and weights is not None:
+        raise ValueError("bench seg: give weights or widths, not both")
     world = UltrasoundWorld(get_subject("human1"))
     T = world.sip_pose()
     batch = world.render(T).image.astype(np.float32)[None, None] / 255.0
     out: dict[str, float] = {}
-    for backend, threads in (("torch", 2), ("onnx", 2), ("onnx", 1)):
-        seg = Segmenter(weights, backend=backend, threads=threads)
-        out[f"{backend}_{threads}_thread{'s' if threads > 1 else ''}_ms"] = round(seg.median_ms(batch, n_frames), 2)
+    with tempfile.TemporaryDirectory() as tmp:
+        if widths is not None:
+            import torch
+
+            from .lusnet import LUSNet, LUSNetConfig, export_onnx, save_lusnet
+
+            shipped = LUSNetConfig()
+            dil = tuple(shipped.dilations[min(i, len(shipped.dilations) - 1)] for i in range(len(widths)))
+            torch.manual_seed(0)
+            model = LUSNet(LUSNetConfig(features=tuple(widths), dilations=dil)).eval()
+            weights = save_lusnet(model, Path(tmp) / "untrained.safetensors")
+            export_onnx(model, Path(weights).with_suffix(".onnx"))
+            out["widths"] = list(widths)
+            out["parameters_m"] = round(sum(p.numel() for p in model.parameters()) / 1e6, 3)
+        for backend, threads in (("torch", 2), ("onnx", 2), ("onnx", 1)):
+            seg = Segmenter(weights, backend=backend, threads=threads)
+            out[f"{backend}_{threads}_thread{'s' if threads > 1 else ''}_ms"] = round(seg.median_ms(batch, n_frames), 2)
     out["backend"] = min(("torch", "onnx"), key=lambda b: out[f"{b}_2_threads_ms"])
     out["ms_per_frame"] = out[f"{out['backend']}_2_threads_ms"]
     return out

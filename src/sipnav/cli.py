@@ -738,7 +738,15 @@ def cmd_bench_trial(args: argparse.Namespace) -> int:
 def cmd_bench_seg(args: argparse.Namespace) -> int:
     from .bench import bench_seg
 
-    return _print_bench(bench_seg(n_frames=args.frames, weights=args.weights))
+    return _print_bench(bench_seg(n_frames=args.frames, weights=args.weights,
+                                  widths=_widths(args.widths) if args.widths else None))
+
+
+def _widths(text: str) -> tuple[int, ...]:
+    values = _floats(text, "--widths")
+    if len(values) < 2 or any(v != int(v) or v < 1 for v in values):
+        raise CliError(f"--widths={text!r}: expected >= 2 comma-separated channel counts >= 1, e.g. 4,8,16,24")
+    return tuple(int(v) for v in values)
 
 
 # --- parser ------------------------------------------------------------------------------
@@ -1064,9 +1072,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = bench.add_parser("control", help="one 1 kHz servo step (kinematics, laws, fusion, pseudo-inverse)")
     p.add_argument("--steps", type=int, default=20000)
     p.set_defaults(func=cmd_bench_control)
-    p = bench.add_parser("seg", help="LUS-Net ms per 256x256 frame, PyTorch and ONNX Runtime, 2 threads")
+    p = bench.add_parser("seg", help="LUS-Net ms per 256x256 frame: ONNX Runtime on 1 and 2 threads, PyTorch on 2")
     p.add_argument("--frames", type=int, default=100)
     p.add_argument("--weights", default=None)
+    p.add_argument("--widths", default=None,
+                   help="channels per level of an untrained network to time instead, e.g. 4,8,16,24")
     p.set_defaults(func=cmd_bench_seg)
     p = bench.add_parser("trial", help="one navigation's wall time by component (image, network, control, ...)")
     _add_subject_args(p)
