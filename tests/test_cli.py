@@ -30,6 +30,17 @@ def test_bench_control_prints_json_last(capsys):
     assert result["step_us"] > 0 and result["supervised_step_us"] > 0 and result["steps"] == 300
 
 
+def test_train_refuses_bad_distillation_options(tmp_path, capsys):
+    assert main(["train", "--data", str(tmp_path), "--teacher", str(tmp_path / "none.safetensors")]) == 2
+    assert "--teacher=" in capsys.readouterr().err
+    assert main(["train", "--data", str(tmp_path), "--distill", "1.5"]) == 2
+    assert "--distill=1.5" in capsys.readouterr().err
+    w = tmp_path / "w.safetensors"
+    w.write_bytes(b"x")
+    assert main(["train", "--data", str(tmp_path), "--widths", "4,8", "--init", str(w)]) == 2
+    assert "--widths" in capsys.readouterr().err
+
+
 def test_bench_seg_times_the_shipped_network_or_an_architecture(capsys):
     assert main(["bench", "seg", "--frames", "10"]) == 0
     r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])

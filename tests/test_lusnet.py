@@ -105,6 +105,41 @@ def test_tiny_training_lowers_the_loss_and_is_deterministic(tiny_dataset, tmp_pa
         assert torch.equal(va, vb), k
 
 
+def test_distillation_pulls_a_narrower_student_towards_its_teacher(tiny_dataset, tmp_path):
+    """distill=1: the student learns the teacher's probabilities, whatever the labels say; distill=0: the
+    teacher has no say (the same weights as training without one)."""
+    torch.manual_seed(7)
+    model = LUSNet(TINY).eval()
+    with torch.no_grad():  # a teacher that disagrees with every label: pleural line everywhere, no rib shadow
+        for head, bias in ((model.pl.head, 5.0), (model.rs.head, -5.0)):
+            head.weight.zero_()
+            head.bias.fill_(bias)
+    teacher = save_lusnet(model, tmp_path / "teacher.safetensors")
+    student_cfg = LUSNetConfig(features=(2, 4), dilations=(1, 2), input_size=(64, 64))
+    cfg = TrainConfig(epochs=20, batch_size=4, lr=1e-2, seed=2, threads=1, augment=False)
+    ds = SegmentationDataset(read_manifest(tiny_dataset), size=(64, 64))
+    x = torch.stack([ds[i][0] for i in range(len(ds))])
+
+    def gap(weights):
+        a, _ = load_lusnet(weights)
+        with torch.inference_mode():
+            return float((torch.sigmoid(a.eval()(x)) - torch.sigmoid(load_lusnet(teacher)[0].eval()(x))).abs().mean())
+
+    plain = train(tiny_dataset, tmp_path / "plain", config=cfg, model_config=student_cfg, progress=False)
+    taught = train(tiny_dataset, tmp_path / "taught", config=cfg, model_config=student_cfg, teacher=teacher,
+                   distill=1.0, progress=False)
+    assert taught["teacher"] == {"weights": str(teacher), "distill": 1.0}
+    assert gap(tmp_path / "taught" / "model.safetensors") < 0.7 * gap(tmp_path / "plain" / "model.safetensors")
+    train(tiny_dataset, tmp_path / "zero", config=cfg, model_config=student_cfg, teacher=teacher, distill=0.0,
+          progress=False)
+    za, _ = load_lusnet(tmp_path / "zero" / "model.safetensors")
+    pa, _ = load_lusnet(tmp_path / "plain" / "model.safetensors")
+    assert all(torch.equal(a, b) for a, b in zip(za.state_dict().values(), pa.state_dict().values()))
+    with pytest.raises(ValueError, match="distill"):
+        train(tiny_dataset, tmp_path / "bad", config=cfg, model_config=student_cfg, teacher=teacher, distill=1.5,
+              progress=False)
+
+
 def test_training_resumes_from_checkpoint(tiny_dataset, tmp_path):
     cfg2 = TrainConfig(epochs=2, batch_size=4, seed=1, threads=1)
     train(tiny_dataset, tmp_path / "r", config=TrainConfig(epochs=1, batch_size=4, seed=1, threads=1), model_config=TINY, progress=False)

@@ -129,11 +129,25 @@ def cmd_train(args: argparse.Namespace) -> int:
     for flag, value in (("--mix", args.mix), ("--pseudo", args.pseudo)):
         if value is not None and not Path(value).is_dir():
             raise CliError(f"{flag}={value!r} is not a data set folder")
+    if args.teacher is not None and not Path(args.teacher).is_file():
+        raise CliError(f"--teacher={str(args.teacher)!r}: no such weights file")
+    if not 0.0 <= args.distill <= 1.0:
+        raise CliError(f"--distill={args.distill!r} must lie in [0, 1]")
+    model_config = None
+    if args.widths:
+        from .lusnet import LUSNetConfig
+
+        if args.init is not None:
+            raise CliError("--widths: a new architecture starts from scratch; leave out --init")
+        shipped, widths = LUSNetConfig(), _widths(args.widths)
+        model_config = _config(LUSNetConfig, features=widths, dilations=tuple(
+            shipped.dilations[min(i, len(shipped.dilations) - 1)] for i in range(len(widths))))
     summary = train(Path(args.data), Path(args.out), _names(args.subjects) if args.subjects else None,
                     _names(args.val_subjects) if args.val_subjects else None, cfg, resume=args.resume,
                     init=args.init, physical=args.physical, mix_dir=Path(args.mix) if args.mix else None,
                     mix_subjects=_names(args.mix_subjects) if args.mix_subjects else None, mix_repeat=args.mix_repeat,
-                    pseudo_dir=Path(args.pseudo) if args.pseudo else None, pseudo_repeat=args.pseudo_repeat)
+                    pseudo_dir=Path(args.pseudo) if args.pseudo else None, pseudo_repeat=args.pseudo_repeat,
+                    model_config=model_config, teacher=args.teacher, distill=args.distill)
     print(f"trained {len(summary['history'])} epochs in {summary['train_minutes']:.1f} min; last epoch {summary['history'][-1]}")
     print(f"weights: {Path(args.out) / 'model.safetensors'}")
     return 0
@@ -831,6 +845,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-augment", action="store_true")
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
     p.add_argument("--init", type=Path, default=None, help="start from these weights (fine-tuning)")
+    p.add_argument("--widths", default=None,
+                   help="channels per level of a new network (e.g. 4,8,16,24; the shipped dilations), from scratch")
+    p.add_argument("--teacher", type=Path, default=None,
+                   help="distil these weights' probabilities into the network (soft targets)")
+    p.add_argument("--distill", type=float, default=0.5,
+                   help="weight of the teacher's targets against the labels' in the loss, in [0, 1]")
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads (1 on a busy machine)")
     p.add_argument("--style-clips", default=None,
                    help="unlabelled real clips whose low-frequency spectrum half the training images take (FDA)")

@@ -130,6 +130,8 @@ def train(
     mix_repeat: int = 1,
     pseudo_dir: Path | None = None,
     pseudo_repeat: int = 1,
+    teacher: Path | None = None,
+    distill: float = 0.5,
 ) -> dict:
     """Train LUS-Net; checkpoints ``out_dir/last.pt`` every epoch (resumable), writes
     ``out_dir/model.safetensors`` and ``out_dir/history.json``. Returns the summary.
@@ -145,7 +147,11 @@ def train(
 
     ``pseudo_dir``: scanner frames labelled by a teacher network (``sipnav pseudo-label``,
     :func:`~sipnav.lusnet.pseudo.pseudo_label`), mixed in the same way, each ``pseudo_repeat`` times:
-    self-training on unlabelled real frames."""
+    self-training on unlabelled real frames.
+
+    ``teacher``: knowledge distillation from these weights (e.g. the shipped network into a narrower student
+    given by ``model_config``): the loss is ``(1 - distill) * Eq. 2 against the labels + distill * Eq. 2 against
+    the teacher's probabilities`` on the same augmented batch (soft targets: BCE and soft Dice)."""
     from tqdm import tqdm
 
     cfg = config or TrainConfig()
@@ -162,6 +168,15 @@ def train(
         log.info("fine-tuning from %s", init)
     else:
         model = LUSNet(model_config)
+    if not 0.0 <= distill <= 1.0:
+        raise ValueError(f"train: distill={distill!r} must lie in [0, 1]")
+    tutor = None
+    if teacher is not None:
+        from .weights import load_lusnet
+
+        tutor, _ = load_lusnet(teacher)
+        tutor.eval()
+        log.info("distilling %s into %s (weight %.2f)", teacher, model.config.features, distill)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     start_epoch, history = 0, []
     ckpt_path = out_dir / "last.pt"
@@ -211,7 +226,13 @@ def train(
         bar = tqdm(range(0, len(order), cfg.batch_size), desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="batch", disable=not progress)
         for b in bar:
             xs, ys = zip(*(ds[i] for i in order[b : b + cfg.batch_size]))
-            loss = lusnet_loss(model(torch.stack(xs)), torch.stack(ys), cfg.alpha)
+            x = torch.stack(xs)
+            logits = model(x)
+            loss = lusnet_loss(logits, torch.stack(ys), cfg.alpha)
+            if tutor is not None:
+                with torch.no_grad():
+                    soft = torch.sigmoid(tutor(x))
+                loss = (1.0 - distill) * loss + distill * lusnet_loss(logits, soft, cfg.alpha)
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -236,6 +257,7 @@ def train(
         "train_subjects": train_subjects,
         "mix": None if mix_dir is None else {"data": str(mix_dir), "subjects": mix_subjects, "repeat": mix_repeat},
         "pseudo": None if pseudo_dir is None else {"data": str(pseudo_dir), "repeat": pseudo_repeat},
+        "teacher": None if teacher is None else {"weights": str(teacher), "distill": distill},
         "val_subjects": val_subjects,
         "train_config": asdict(cfg),
         "init": None if init is None else str(init),
