@@ -53,6 +53,16 @@ def _cholesky_inplace(A, n):
     return True
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _matvec(A, x, out):
+    """``out = A x`` (each entry summed over the columns in order)."""
+    for i in range(A.shape[0]):
+        s = 0.0
+        for k in range(A.shape[1]):
+            s += A[i, k] * x[k]
+        out[i] = s
+
+
 @numba.njit(cache=True, nogil=True)
 def joint_velocity_kernel(J, T, v0, v1, v2, w0, w1, w2, dq_max, eps2, lam_max2, out):
     """``out (n,)`` = ``J^+ diag(R, R) [v; w]`` (damped when ``s_min^2 = lambda_min(J J^T) < eps2``), scaled
@@ -175,13 +185,8 @@ def limiter_kernel(target, dq, ddq, dq_max, ddq_max, dddq_max, dt, tau, snap, ou
 @numba.njit(cache=True, nogil=True)
 def probe_twist_kernel(J, T, dq, out):
     """``out (6,)``: the probe-frame twist ``[R^T v; R^T w]`` of ``[v; w] = J dq`` (``R`` of ``T (4, 4)``)."""
-    m, n = J.shape
-    v = np.empty(m)
-    for i in range(m):
-        s = 0.0
-        for k in range(n):
-            s += J[i, k] * dq[k]
-        v[i] = s
+    v = np.empty(J.shape[0])
+    _matvec(J, dq, v)
     for i in range(3):
         out[i] = T[0, i] * v[0] + T[1, i] * v[1] + T[2, i] * v[2]
         out[3 + i] = T[0, i] * v[3] + T[1, i] * v[4] + T[2, i] * v[5]
@@ -269,11 +274,7 @@ def envelope_kernel(dq_in, J, T, q, dq_max, q_min, q_max, T_start, params, works
     for k in range(n):
         out[k] = dq_in[k] / ratio if ratio > 1.0 else dq_in[k]
     v = np.empty(m)
-    for i in range(m):
-        s = 0.0
-        for k in range(n):
-            s += J[i, k] * out[k]
-        v[i] = s
+    _matvec(J, out, v)
     a = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]) / max_linear
     b = math.sqrt(v[3] * v[3] + v[4] * v[4] + v[5] * v[5]) / max_ang
     scale = a  # Python's max(a, b, 1.0): the first of the largest, NaN kept only in front
@@ -288,11 +289,7 @@ def envelope_kernel(dq_in, J, T, q, dq_max, q_min, q_max, T_start, params, works
         if (q_next < q_min[k] + margin and out[k] < 0) or (q_next > q_max[k] - margin and out[k] > 0):
             return k
     if workspace:
-        for i in range(m):
-            s = 0.0
-            for k in range(n):
-                s += J[i, k] * out[k]
-            v[i] = s
+        _matvec(J, out, v)  # the scaled command's twist
         Rba = np.empty((3, 3))  # R_b R_a^T
         for i in range(3):
             for j in range(3):

@@ -14,8 +14,8 @@ from . import _kernels
 from .fusion import FusionLimits, _fuse, _joint_velocity_probe, _limit, joint_velocity, probe_twist_to_base
 from .ibvs import IBVS
 from .limiter import JointMotionLimiter
-from .normal import RING_RADIUS_M, NormalPositioning
-from .types import LawOutput, Stamped
+from .normal import NormalPositioning
+from .types import ZERO_OUTPUT, LawOutput, Stamped
 
 __all__ = ["ServoController", "JointVelocityCommand", "StopCommand"]
 
@@ -146,19 +146,9 @@ class ServoController:
         self, now: float, lasers: Stamped | None, force: Stamped | None, features: Stamped | None
     ) -> dict[str, LawOutput]:
         """Each law's output at ``now`` (a disabled law gives a valid zero twist)."""
-        zero = None  # one shared zero output for the disabled laws, made only when one is
-        if self.normal:
-            normal = self.normal.update(lasers, now)
-        else:
-            normal = zero = LawOutput()
-        if self.force:
-            force_out = self.force.update(force, now)
-        else:
-            force_out = zero = zero or LawOutput()
-        if self.ibvs:
-            ibvs = self.ibvs.update(features, now)
-        else:
-            ibvs = zero = zero or LawOutput()
+        normal = self.normal.update(lasers, now) if self.normal else ZERO_OUTPUT
+        force_out = self.force.update(force, now) if self.force else ZERO_OUTPUT
+        ibvs = self.ibvs.update(features, now) if self.ibvs else ZERO_OUTPUT
         if ibvs.valid and self._settling(normal, lasers):
             ibvs = LawOutput(np.zeros(6), True, f"waiting for A-SEE: {self._tilt_deg:.1f} deg off the normal",
                              waiting=True)
@@ -171,13 +161,7 @@ class ServoController:
         if gate is None or self.normal is None:
             return False
         if normal.valid and lasers is not None:
-            d = np.asarray(lasers.value, float)
-            if d.shape == (4,):  # math.atan2 on the paired differences, as NormalPositioning.tilt_rad does
-                d0, d1, d2, d3 = d.tolist()
-                a, b = abs(math.atan2(d2 - d0, _TWO_RING_M)), abs(math.atan2(d3 - d1, _TWO_RING_M))
-                tilt = math.degrees(a if a > b or a != a else b)  # NaN propagates, as in NumPy's max
-            else:
-                tilt = math.degrees(float(np.abs(NormalPositioning.tilt_rad(d)).max()))
+            tilt = math.degrees(NormalPositioning.max_tilt_rad(lasers.value))  # four readings: A-SEE took them
             if math.isfinite(tilt):
                 self._tilt_deg = tilt
                 if tilt > gate:
@@ -209,7 +193,6 @@ class ServoController:
         return _command(dq, tw, laws or {})
 
 
-_TWO_RING_M = 2.0 * RING_RADIUS_M
 
 
 def _bounded(values: list[float]) -> bool:

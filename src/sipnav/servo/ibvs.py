@@ -102,8 +102,7 @@ class IBVS:
     def __init__(self, gains: IBVSGains | None = None) -> None:
         self.gains = gains or IBVSGains()
         self._cols = np.array([DOF_INDEX[d] for d in self.gains.dofs])
-        self._col_list = [DOF_INDEX[d] for d in self.gains.dofs]
-        self._default_form = tuple(self.ROWS) == (0, 2) and self._col_list == [0, 2, 4]  # see _twist_default
+        self._default_form = tuple(self.ROWS) == (0, 2) and self._cols.tolist() == [0, 2, 4]  # see _twist_default
         self._rows = np.array(self.ROWS)
         self._rows_ix = self._rows[:, None]
         self.terminated = False
@@ -130,33 +129,6 @@ class IBVS:
         twist = np.zeros(6)
         twist[self._cols] = sol
         return twist
-
-    def _class_sol(self, px: float, py: float, pz: float, sx: float, sy: float, sz: float) -> list[float] | None:
-        """Eq. (7) for one class on plain floats: the controlled components (in ``gains.dofs`` order), or None
-        where ``L L^T`` is singular (:meth:`class_twist` then gives NumPy's answer)."""
-        g = self.gains
-        if g.interaction == "point":
-            e, (x, y, z), sign = (px - sx, py - sy, pz - sz), (px, py, pz), -1.0
-        else:
-            e, sign = (sx - px, sy - py, sz - pz), 1.0
-            x, y, z = e
-        rows = ((-1.0, 0.0, 0.0, 0.0, -z, y), (0.0, -1.0, 0.0, z, 0.0, -x), (0.0, 0.0, -1.0, -y, x, 0.0))
-        r0, r1 = (rows[r] for r in self.ROWS)
-        la = [r0[c] for c in self._col_list]
-        lb = [r1[c] for c in self._col_list]
-        a = b = c = d = 0.0
-        for u, w in zip(la, lb):
-            a += u * u
-            b += u * w
-            c += w * u
-            d += w * w
-        det = a * d - b * c
-        if det == 0.0:
-            return None
-        ex, ez = (e[r] for r in self.ROWS)
-        y0, y1 = (d * ex - b * ez) / det, (a * ez - c * ex) / det
-        k = sign * g.lam
-        return [k * (u * y0 + w * y1) for u, w in zip(la, lb)]
 
     def weighted_error(self, features: Mapping[str, tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
         """``sum_i gamma_i (p_i - p_i*)`` ``(3,)`` [m] over the classes present."""
@@ -209,22 +181,15 @@ class IBVS:
                 feats.append((w, px, py, pz, sx, sy, sz))
         if not feats:
             return LawOutput.invalid("features: no anatomy detected")
-        # ||sum_i gamma_i (p_i - p_i*)|| on the image-plane rows, as weighted_error does it, element by element
-        if self._default_form:
+        # ||sum_i gamma_i (p_i - p_i*)|| on the image-plane rows, as weighted_error does it
+        if self._default_form:  # element by element on plain floats
             ax = az = 0.0
             for w, px, _, pz, sx, _, sz in feats:
                 ax += w * (px - sx)
                 az += w * (pz - sz)
             err = math.sqrt(ax * ax + az * az)
         else:
-            err2 = 0.0
-            for r in self.ROWS:
-                acc = 0.0
-                i, j = 1 + r, 4 + r
-                for f in feats:
-                    acc += f[0] * (f[i] - f[j])
-                err2 += acc * acc
-            err = math.sqrt(err2)
+            err = float(np.linalg.norm(sum(w * (np.array(pts[:3]) - np.array(pts[3:])) for w, *pts in feats)[self._rows]))
         if self.terminated:
             if g.rearm_factor is not None and err > g.rearm_factor * g.stop_threshold_m:
                 self.terminated = False
@@ -235,18 +200,10 @@ class IBVS:
             return LawOutput(np.zeros(6), True, "converged")
         if self._default_form:
             return LawOutput._of(self._twist_default(feats))
-        acc6 = [0.0] * 6
+        twist = np.zeros(6)  # other rows or DOFs: Eq. (7) per class in NumPy (class_twist)
         for w, *pts in feats:
-            sol = self._class_sol(*pts)
-            if sol is None:
-                ct = self.class_twist(np.array(pts[:3]), np.array(pts[3:])).tolist()
-            else:
-                ct = [0.0] * 6
-                for col, v in zip(self._col_list, sol):
-                    ct[col] = v
-            for k in range(6):
-                acc6[k] += w * ct[k]
-        return LawOutput._of(np.array(acc6))
+            twist += w * self.class_twist(np.array(pts[:3]), np.array(pts[3:]))
+        return LawOutput._of(twist)
 
     def _twist_default(self, feats: list[tuple[float, ...]]) -> np.ndarray:
         """Eq. (7)-(8) for the image-plane rows (x, z) and the DOFs (vx, vz, wy), in closed form: with the

@@ -83,6 +83,14 @@ class NormalPositioning:
         e = np.array([d[2] - d[0], d[3] - d[1]], dtype=float)
         return np.arctan2(e, 2.0 * ring_radius_m)
 
+    @staticmethod
+    def max_tilt_rad(d: np.ndarray, ring_radius_m: float = RING_RADIUS_M) -> float:
+        """The larger of :meth:`tilt_rad`'s two magnitudes, on plain floats (``math.atan2``), for four readings
+        ``d``; NaN where a reading is."""
+        d0, d1, d2, d3 = np.asarray(d, dtype=float).tolist()
+        a, b = abs(math.atan2(d2 - d0, 2.0 * ring_radius_m)), abs(math.atan2(d3 - d1, 2.0 * ring_radius_m))
+        return a if a > b or a != a else b  # NaN propagates, as in NumPy's max
+
     def update(self, lasers: Stamped | None, now: float) -> LawOutput:
         """Angular velocity command from a stamped ``(4,)`` laser reading [m]."""
         bad = check_fresh("lasers", lasers, now, self.gains.max_age_s)

@@ -52,7 +52,7 @@ from . import _kernels
 from .controller import JointVelocityCommand, ServoController, StopCommand
 from .fusion import _fuse, _limit
 from .limiter import JointMotionLimiter
-from .types import LawOutput, Stamped, check_fresh
+from .types import ZERO_OUTPUT, Stamped, check_fresh
 
 __all__ = ["State", "SupervisorLimits", "Supervisor", "Transition"]
 
@@ -316,33 +316,21 @@ class Supervisor:
         smoothly; a sensor step or spike rises in one reading and is not a trend. Medians of three readings
         at each end, so one wild reading does not count. 0 until there are enough readings."""
         rec, span = self._force_recent, self.limits.force_rate_s
-        n = len(rec)
-        if n < 3:
+        if len(rec) < 3:
             return 0.0
-        # the last reading of each triple: now (n - 1), span earlier (k1), 2 span earlier (k2)
         t_last = rec[-1][0]
-        back = span - 1e-9
-        k = n - 2
-        while k >= 2 and t_last - rec[k][0] < back:
-            k -= 1
-        if k < 2 or t_last - rec[k][0] < back:
+        ends = [len(rec) - 1]  # index of the last reading of each triple: now, span earlier, 2 span earlier
+        k = ends[0] - 1
+        for back in (span - 1e-9, 2.0 * span - 1e-9):
+            while k >= 2 and t_last - rec[k][0] < back:
+                k -= 1
+            if k < 2 or t_last - rec[k][0] < back:
+                return 0.0
+            ends.append(k)
+        m = [_median3(rec[e - 2][1], rec[e - 1][1], rec[e][1]) for e in ends]
+        if m[1] - m[2] <= self.limits.force_rise_n:
             return 0.0
-        k1 = k
-        back = 2.0 * span - 1e-9
-        while k >= 2 and t_last - rec[k][0] < back:
-            k -= 1
-        if k < 2 or t_last - rec[k][0] < back:
-            return 0.0
-        # medians of three readings at each end: max(min(a, b), min(max(a, b), c))
-        a, b, c = rec[k - 2][1], rec[k - 1][1], rec[k][1]
-        m2 = max(min(a, b), min(max(a, b), c))
-        a, b, c = rec[k1 - 2][1], rec[k1 - 1][1], rec[k1][1]
-        m1 = max(min(a, b), min(max(a, b), c))
-        if m1 - m2 <= self.limits.force_rise_n:
-            return 0.0
-        a, (t0, b), c = rec[-3][1], rec[-2], rec[-1][1]
-        m0 = max(min(a, b), min(max(a, b), c))
-        return (m0 - m1) / (t0 - rec[k1 - 1][0])
+        return (m[0] - m[1]) / (rec[ends[0] - 1][0] - rec[ends[1] - 1][0])
 
     def predicted_force(self, f: float) -> float:
         """The force ``force_predict_s`` ahead: the reading ``f`` plus the predicted rise (never less than ``f``)."""
@@ -694,8 +682,7 @@ class Supervisor:
         use_normal = lasers_ok and normal.valid
         use_ibvs = self.state in (_SERVO, _DONE) and ibvs.valid
         hold_envelope = self.state == _HOLD and self._hold_kind in ("workspace", "joint")
-        # the zero output of the slots without a law (one object for all of them), made only where one is needed
-        zero = LawOutput() if not (use_normal and use_ibvs) or hold_envelope else None
+        zero = ZERO_OUTPUT  # the slots without a law
         if not use_normal:
             normal = zero
         used = {"normal": normal, "force": force_law, "ibvs": ibvs if use_ibvs else zero}
@@ -741,6 +728,10 @@ class Supervisor:
             # sticky: the envelope was reached, so the navigation went wrong; it ends in the hold timeout
             self._go(now, _HOLD, blocked, "joint" if blocked.startswith("joint") else "workspace")
         return self._out(state, dq_safe, used, twist)
+
+
+def _median3(a: float, b: float, c: float) -> float:
+    return max(min(a, b), min(max(a, b), c))
 
 
 def _offset(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float, np.ndarray]:

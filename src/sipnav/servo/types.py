@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["LawOutput", "Stamped", "check_fresh", "check_stamp"]
+__all__ = ["LawOutput", "Stamped", "ZERO_OUTPUT", "check_fresh", "check_stamp"]
 
 _F64 = np.dtype(float)
 
@@ -61,6 +61,16 @@ class LawOutput:
         d = out.__dict__
         d["twist"], d["valid"], d["reason"], d["fault"], d["waiting"] = twist, True, "", False, False
         return out
+
+
+def _zero_output() -> LawOutput:
+    twist = np.zeros(6)
+    twist.setflags(write=False)
+    return LawOutput._of(twist)
+
+
+#: The valid zero output of a law that is disabled or not used in a step (one shared object: its twist is read-only).
+ZERO_OUTPUT = _zero_output()
 
 
 def check_fresh(name: str, m: Stamped | None, now: float, max_age: float) -> LawOutput | None:
