@@ -147,10 +147,8 @@ def bench_seg(n_frames: int = 100, weights: str | None = None, widths: tuple[int
 
             from .lusnet import LUSNet, LUSNetConfig, export_onnx, save_lusnet
 
-            shipped = LUSNetConfig()
-            dil = tuple(shipped.dilations[min(i, len(shipped.dilations) - 1)] for i in range(len(widths)))
             torch.manual_seed(0)
-            model = LUSNet(LUSNetConfig(features=tuple(widths), dilations=dil)).eval()
+            model = LUSNet(LUSNetConfig.with_widths(widths)).eval()
             weights = save_lusnet(model, Path(tmp) / "untrained.safetensors")
             export_onnx(model, Path(weights).with_suffix(".onnx"))
             out["widths"] = list(widths)

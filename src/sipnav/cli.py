@@ -139,9 +139,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
         if args.init is not None:
             raise CliError("--widths: a new architecture starts from scratch; leave out --init")
-        shipped, widths = LUSNetConfig(), _widths(args.widths)
-        model_config = _config(LUSNetConfig, features=widths, dilations=tuple(
-            shipped.dilations[min(i, len(shipped.dilations) - 1)] for i in range(len(widths))))
+        model_config = _config(LUSNetConfig.with_widths, _widths(args.widths))
     summary = train(Path(args.data), Path(args.out), _names(args.subjects) if args.subjects else None,
                     _names(args.val_subjects) if args.val_subjects else None, cfg, resume=args.resume,
                     init=args.init, physical=args.physical, mix_dir=Path(args.mix) if args.mix else None,

@@ -52,6 +52,14 @@ class LUSNetConfig:
         if len(self.input_size) != 2 or any(s < 16 for s in self.input_size):
             raise ValueError(f"LUSNetConfig: input_size={self.input_size!r} must be (H, W) >= 16")
 
+    @classmethod
+    def with_widths(cls, widths: tuple[int, ...]) -> "LUSNetConfig":
+        """The shipped architecture with other channels per level (the shipped dilations, the last one repeated
+        for deeper levels): a student's, or one to time before it is trained."""
+        shipped = cls()
+        dil = tuple(shipped.dilations[min(i, len(shipped.dilations) - 1)] for i in range(len(widths)))
+        return cls(features=tuple(widths), dilations=dil)
+
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
 

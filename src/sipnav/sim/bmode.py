@@ -164,18 +164,17 @@ class BModeSimulator:
             np.array([sigma_lines.min()])
         k = np.clip(np.searchsorted(levels, sigma_lines) - 1, 0, max(len(levels) - 2, 0))
         if len(levels) == 1:
-            self._lat_w = [np.ones(len(r), np.float32)]
-        else:
+            weights = np.ones((1, len(r)))
+        else:  # each depth blends the two levels around its width
             t = np.clip((sigma_lines - levels[k]) / (levels[k + 1] - levels[k]), 0, 1)
-            self._lat_w = [np.where(k == j, 1 - t, 0) + np.where(k + 1 == j, t, 0) for j in range(len(levels))]
-            self._lat_w = [w.astype(np.float32) for w in self._lat_w]
-        self._lat_levels = [float(v) for v in levels]
-        self._lat_half = np.array([int(np.ceil(3 * sig)) for sig in self._lat_levels], np.int64)
-        self._lat_taps = np.zeros((len(levels), 2 * int(self._lat_half.max()) + 1))
-        for j, sig in enumerate(self._lat_levels):
-            self._lat_taps[j, :2 * self._lat_half[j] + 1] = cv2.getGaussianKernel(2 * int(self._lat_half[j]) + 1, sig)[:, 0]
-        self._lat_w1 = np.stack(self._lat_w).astype(np.float32)  # (levels, S); interleaved twice for complex fields
+            weights = np.stack([np.where(k == j, 1 - t, 0) + np.where(k + 1 == j, t, 0) for j in range(len(levels))])
+        self._lat_w1 = weights.astype(np.float32)  # (levels, S); interleaved twice for complex fields
         self._lat_w2 = np.repeat(self._lat_w1, 2, axis=1)
+        self._lat_half = np.array([int(np.ceil(3 * sig)) for sig in levels], np.int64)
+        self._lat_taps = np.zeros((len(levels), 2 * int(self._lat_half.max()) + 1))
+        for j, sig in enumerate(levels):
+            self._lat_taps[j, :2 * self._lat_half[j] + 1] = cv2.getGaussianKernel(2 * int(self._lat_half[j]) + 1,
+                                                                                  float(sig))[:, 0]
         # Diffuse scatterers are white: a Gaussian of width sigma (unit sum) keeps 1 / sqrt(2 sqrt(pi) sigma) of
         # their amplitude. Undo that per depth, so speckle brightness does not depend on the beam (a specular,
         # coherent reflector keeps its amplitude under a unit-sum kernel).
@@ -188,7 +187,7 @@ class BModeSimulator:
         self._ranges64 = r.astype(float)
         self._near = (st.near_field_reverb * np.exp(-self._ranges64 / 6.0)
                       * (0.6 + 0.4 * np.cos(2 * np.pi * self._ranges64 / 2.6)))
-        self._anatomy = Anatomy(
+        self._anatomy = Anatomy(**{key: float(value) for key, value in dict(
             a_u=chest._a_u, a_v=chest._a_v, k_uv=chest._k_uv, wall_mm=s.chest_wall_thickness_mm,
             rib_compliance=chest.rib_compliance, rib_spacing=s.rib_spacing_mm, rib_half_w=0.5 * s.rib_width_mm,
             rib_half_t=0.5 * s.rib_thickness_mm, rib_depth=s.rib_centre_depth_mm, rib_shadow=s.rib_shadow,
@@ -196,8 +195,7 @@ class BModeSimulator:
             pleura_irregularity=s.pleura_irregularity_mm, soft_echo=s.soft_tissue_echo, lung_echo=s.lung_echo,
             a_line=s.a_line_strength, fat_fraction=s.fat_fraction, comets_per_cm=s.comet_tails_per_cm,
             clutter=st.clutter * s.soft_tissue_echo, pl_mask_half=st.pl_mask_half_mm,
-            label_offset=float(self._LABEL_OFFSET))
-        self._anatomy = Anatomy(*(float(x) for x in self._anatomy))
+            label_offset=self._LABEL_OFFSET).items()})
         self._b_lines = np.asarray(s.b_lines_mm, dtype=float).reshape(-1)
         self._spk_inv_spacing = np.array([1.0 / h for h in speckle.spacing_mm])
         self._spk_log2 = np.array(speckle.shape_log2, dtype=np.int64)
