@@ -187,6 +187,43 @@ def test_onnx_runtime_gives_the_same_masks(tmp_path, world):
         Segmenter(w, backend="onnx", onnx_path=tmp_path / "nope.onnx")
 
 
+def test_onnx_branches_side_by_side_give_the_one_graph_logits(tmp_path):
+    """Two threads run the PL and RS U-Nets side by side (one thread each): the logits must be the whole graph's,
+    per branch in its own channel, and a graph that is not two branches must be refused by name."""
+    import onnx
+
+    torch.manual_seed(3)
+    model = LUSNet(LUSNetConfig(features=(4, 8, 16), dilations=(1, 2, 2), input_size=(64, 64))).eval()
+    w = save_lusnet(model, tmp_path / "m.safetensors")
+    export_onnx(model, tmp_path / "m.onnx")
+    assert not model.training  # the export leaves the caller's model in eval mode
+    one, side = Segmenter(w, threads=1), Segmenter(w, threads=2)
+    serial = Segmenter(w, threads=2, branches="serial")
+    assert (one.branches, side.branches, serial.branches) == ("serial", "parallel", "serial")
+    x = np.random.default_rng(0).random((2, 1, 48, 80), dtype=np.float32)
+    ref = one.logits(x)
+    np.testing.assert_array_equal(side.logits(x), ref)
+    np.testing.assert_allclose(serial.logits(x), ref, atol=1e-5)
+    with torch.inference_mode():  # each channel is its own branch (a swap would pass the equality only if equal)
+        pl = torch.nn.functional.interpolate(model.pl.working(torch.from_numpy(x)), scale_factor=2, mode="bilinear")
+    np.testing.assert_allclose(side.logits(x)[:, :1], pl.numpy(), atol=1e-4)
+    assert np.abs(ref[:, 0] - ref[:, 1]).max() > 1e-3
+    # a graph whose output is not a Concat of two branches: 'parallel' is refused, 'auto' runs it whole
+    g = onnx.load(str(tmp_path / "m.onnx"))
+    concat = next(n for n in g.graph.node if g.graph.output[0].name in n.output)
+    g.graph.node.append(onnx.helper.make_node("Identity", [concat.output[0]], ["logits_id"]))
+    g.graph.output[0].name = "logits_id"
+    onnx.save(g, str(tmp_path / "plain.onnx"))
+    with pytest.raises(ValueError, match="branches='parallel'.*Concat"):
+        Segmenter(w, threads=2, branches="parallel", onnx_path=tmp_path / "plain.onnx")
+    plain = Segmenter(w, threads=2, onnx_path=tmp_path / "plain.onnx")
+    assert plain.branches == "serial"
+    np.testing.assert_allclose(plain.logits(x), ref, atol=1e-5)
+    for bad in ({"branches": "both"}, {"threads": 0}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            Segmenter(w, **bad)
+
+
 def test_working_resolution_logits_upsample_to_the_full_ones():
     """The ONNX graph stops at the U-Nets' resolution; OpenCV's resize must give PyTorch's bilinear
     interpolation (half-pixel centres, clamped edges) and the crop of a padded input."""

@@ -122,6 +122,10 @@ def bench_seg(n_frames: int = 100, weights: str | None = None, widths: tuple[int
               ) -> dict[str, float]:
     """LUS-Net milliseconds per 256x256 frame: ONNX Runtime on one and on two threads, PyTorch on two.
 
+    ONNX Runtime on two threads runs the two U-Nets side by side, one thread each (``onnx_2_threads_ms``, the
+    Segmenter's default), and, for comparison, the whole graph with both threads on each operator
+    (``onnx_2_threads_serial_ms``).
+
     Frames are simulated B-mode images; timing covers the network call on a
     prepared (1, 1, 256, 256) batch (the logits at the frame's size). ``ms_per_frame`` is the faster backend on
     two threads, the one the navigator uses; a navigation in a one-core worker (the experiment, ``bench trial``)
@@ -153,9 +157,13 @@ def bench_seg(n_frames: int = 100, weights: str | None = None, widths: tuple[int
             export_onnx(model, Path(weights).with_suffix(".onnx"))
             out["widths"] = list(widths)
             out["parameters_m"] = round(sum(p.numel() for p in model.parameters()) / 1e6, 3)
-        for backend, threads in (("torch", 2), ("onnx", 2), ("onnx", 1)):
-            seg = Segmenter(weights, backend=backend, threads=threads)
-            out[f"{backend}_{threads}_thread{'s' if threads > 1 else ''}_ms"] = round(seg.median_ms(batch, n_frames), 2)
+        for backend, threads, branches in (("torch", 2, "auto"), ("onnx", 2, "auto"), ("onnx", 2, "serial"),
+                                           ("onnx", 1, "auto")):
+            seg = Segmenter(weights, backend=backend, threads=threads, branches=branches)
+            key = f"{backend}_{threads}_thread{'s' if threads > 1 else ''}{'_serial' if branches == 'serial' else ''}_ms"
+            out[key] = round(seg.median_ms(batch, n_frames), 2)
+            if backend == "onnx" and threads == 2 and branches == "auto":
+                out["onnx_2_threads_branches"] = seg.branches
     out["backend"] = min(("torch", "onnx"), key=lambda b: out[f"{b}_2_threads_ms"])
     out["ms_per_frame"] = out[f"{out['backend']}_2_threads_ms"]
     return out

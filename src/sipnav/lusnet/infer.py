@@ -61,7 +61,8 @@ def export_onnx(model, path: str | Path, size: tuple[int, int] = (256, 256)) -> 
     path.parent.mkdir(parents=True, exist_ok=True)
     x = torch.zeros(1, 1, *size)
     torch.onnx.export(
-        _WorkingResolution(model.eval()),
+        _WorkingResolution(model.eval()).eval(),  # the exporter restores the wrapper's mode: a fresh one would
+        # put the caller's model back in training mode (its batch norms then learn from every later call)
         (x,),
         str(path),
         input_names=["image"],
@@ -71,6 +72,32 @@ def export_onnx(model, path: str | Path, size: tuple[int, int] = (256, 256)) -> 
         dynamo=False,
     )
     return path
+
+
+def _session_options(threads: int):
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = threads
+    so.inter_op_num_threads = 1
+    return so
+
+
+def branch_graphs(path: str | Path) -> tuple[bytes, bytes] | None:
+    """The two U-Nets of an exported LUS-Net as two serialised ONNX graphs (input ``image``, output the branch's
+    logits), or ``None`` where the graph's output is not the Concat of two branches."""
+    import onnx
+    from onnx.utils import Extractor
+
+    model = onnx.load(str(path))
+    out = model.graph.output[0].name
+    node = next((n for n in model.graph.node if out in n.output), None)
+    if node is None or node.op_type != "Concat" or len(node.input) != 2 or len(model.graph.input) != 1:
+        return None
+    model = onnx.shape_inference.infer_shapes(model)
+    extractor = Extractor(model)
+    name = model.graph.input[0].name
+    return tuple(extractor.extract_model([name], [branch]).SerializeToString() for branch in node.input)
 
 
 def upsample_logits(logits: np.ndarray, stride: int, height: int, width: int) -> np.ndarray:
@@ -111,6 +138,11 @@ class Segmenter:
     onnx_path: ONNX file for the onnx backend (default: the shipped export).
     threads: CPU threads.
     threshold: probability threshold of the masks.
+    branches: ONNX Runtime, two threads or more: run the two U-Nets (PL, RS) side by side, each on half the
+        threads (``"parallel"``; the default ``"auto"`` does where the graph has two branches), or the whole graph
+        with every thread on each operator (``"serial"``). The U-Nets share nothing, and one operator's
+        threads get little from a 128 x 128 level: ``sipnav bench seg`` measures both. On one thread per branch
+        the logits are bit-identical to a one-thread run.
     """
 
     def __init__(
@@ -120,11 +152,16 @@ class Segmenter:
         onnx_path: str | Path | None = None,
         threads: int = 2,
         threshold: float = 0.5,
+        branches: str = "auto",
     ) -> None:
         from .weights import load_lusnet
 
         if backend not in ("onnx", "torch"):
             raise ValueError(f"backend={backend!r}, expected 'onnx' or 'torch'")
+        if branches not in ("auto", "parallel", "serial"):
+            raise ValueError(f"branches={branches!r}, expected 'auto', 'parallel' or 'serial'")
+        if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+            raise ValueError(f"threads={threads!r} must be an integer >= 1")
         if not 0.0 < threshold < 1.0:
             raise ValueError(f"threshold={threshold!r} must lie in (0, 1)")
         self.weights = Path(weights) if weights is not None else default_weights_path()
@@ -133,6 +170,8 @@ class Segmenter:
         self.backend = backend
         self.threshold = threshold
         self.fixed_size: tuple[int, int] | None = None
+        self.branches = "serial"
+        self._branch_sessions: tuple | None = None
         if backend == "onnx":
             import onnxruntime as ort
 
@@ -143,13 +182,22 @@ class Segmenter:
                 raise FileNotFoundError(
                     f"ONNX file {str(path)!r} does not exist; export it with 'sipnav export-onnx' or use backend='torch'"
                 )
-            so = ort.SessionOptions()
-            so.intra_op_num_threads = threads
-            so.inter_op_num_threads = 1
-            self._session = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+            self._session = ort.InferenceSession(str(path), _session_options(threads), providers=["CPUExecutionProvider"])
             dims = self._session.get_inputs()[0].shape[2:]
             # an export with a fixed input size (before the exports had dynamic height and width) runs only there
             self.fixed_size = tuple(dims) if all(isinstance(d, int) for d in dims) else None
+            if branches != "serial" and threads >= 2:
+                graphs = branch_graphs(path)
+                if graphs is None and branches == "parallel":
+                    raise ValueError(f"branches='parallel': {str(path)!r} does not end in the two U-Nets' Concat")
+                if graphs is not None:
+                    from concurrent.futures import ThreadPoolExecutor
+
+                    opts = _session_options(threads // 2)
+                    self._branch_sessions = tuple(
+                        ort.InferenceSession(g, opts, providers=["CPUExecutionProvider"]) for g in graphs)
+                    self._pool = ThreadPoolExecutor(1, thread_name_prefix="lusnet-rs")
+                    self.branches = "parallel"
         else:
             import torch
 
@@ -168,7 +216,13 @@ class Segmenter:
     def logits(self, batch: np.ndarray) -> np.ndarray:
         """Network logits ``(B, 2, h, w)`` of float32 ``batch (B, 1, h, w)`` in [0, 1] at the working size."""
         if self.backend == "onnx":
-            out = self._session.run(None, {"image": batch.astype(np.float32)})[0]
+            feed = {"image": batch.astype(np.float32)}
+            if self._branch_sessions is not None:
+                pl, rs = self._branch_sessions
+                pending = self._pool.submit(rs.run, None, feed)  # ONNX Runtime releases the GIL while it runs
+                out = np.concatenate([pl.run(None, feed)[0], pending.result()[0]], axis=1)
+            else:
+                out = self._session.run(None, feed)[0]
             h, w = batch.shape[-2:]
             if out.shape[-2:] != (h, w):  # at the U-Nets' resolution (older exports return the full size)
                 out = upsample_logits(out, self.model.config.stem_stride, h, w)
