@@ -314,7 +314,10 @@ def test_shipped_model_is_small_safe_and_onnx_matches_pytorch(world):
     w, o = default_weights_path(), default_onnx_path()
     assert w.stat().st_size < 10 * 2**20 and o.stat().st_size < 10 * 2**20
     model, meta = load_lusnet(w)
-    assert json.loads(meta["train"])["train_config"]["seed"] == 0
+    # the README's recipe: the last distillation stage (seed 3) of a (4, 8, 16, 24) student of the full model
+    assert json.loads(meta["train"])["train_config"]["seed"] == 3 and model.config.features == (4, 8, 16, 24)
+    full, _ = load_lusnet(w.with_name("lusnet_full.safetensors"))
+    assert full.config.features == (8, 16, 32, 48)
     frame = world.render(world.sip_pose())
     a = Segmenter(backend="torch").predict(frame.image, crop_fan=False)
     b = Segmenter(backend="onnx").predict(frame.image, crop_fan=False)

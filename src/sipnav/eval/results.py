@@ -121,17 +121,45 @@ JOBS: tuple[Job, ...] = (
         ("train", "--data", "results/dataset_dr2", "--init", "runs/lusnet_dr2/model.safetensors", "--mix",
          "results/real_labels", "--mix-subjects", REAL_VALIDATION, "--mix-repeat", "8", "--pseudo", "results/pseudo_final",
          "--epochs", "6", "--lr", "1e-4", "--seed", "0", "--threads", "1", "--out", "runs/student_final", "--resume"),
-        ("train", "--data", "results/real_labels", "--subjects", REAL_VALIDATION, "--init", "src/sipnav/data/lusnet.safetensors",
+        ("train", "--data", "results/real_labels", "--subjects", REAL_VALIDATION, "--init",
+         "src/sipnav/data/lusnet_full.safetensors",
          "--physical", "--epochs", "40", "--lr", "1e-4", "--seed", "0", "--threads", "1", "--out", "runs/ft_val"),
         ("evaluate-real", "--data", "results/real_labels", "--split", "test", "--threads", "1",
          "--compare", "simulator + randomisation=src/sipnav/data/lusnet_sim.safetensors",
          "--compare", "+ views turned about the beam, transverse views=runs/lusnet_dr2/model.safetensors",
          "--compare", "+ validation frames mixed into training=runs/mix2/model.safetensors",
          "--compare", "+ self-training on the unlabelled clips=runs/student_final/model.safetensors",
-         "--compare", "shipped=src/sipnav/data/lusnet.safetensors",
-         "--compare", "shipped, fine-tuned on the validation frames alone=runs/ft_val/model.safetensors",
+         "--compare", "full model (shipped before the distillation)=src/sipnav/data/lusnet_full.safetensors",
+         "--compare", "full model, fine-tuned on the validation frames alone=runs/ft_val/model.safetensors",
          "--out", "results/real_eval/compare_test.md")),
         {"results/real_eval/compare_test.md": "docs/results/lusnet_real_compare.md"}, long=True),
+    Job("lusnet_distill", (
+        # the shipped (4, 8, 16, 24) network: distilled from the full model (lusnet_full) in four stages, each going on
+        # from the last with a lower learning rate, the last with more weight on the teacher; the data of
+        # lusnet_real_compare (results/dataset_dr2, results/pseudo_final)
+        ("label", "build", "--splits", REAL_SPLITS, "--out", "results/real_labels"),
+        *(("train", "--data", "results/dataset_dr2", *start, "--teacher", "src/sipnav/data/lusnet_full.safetensors",
+           "--distill", distill, "--mix", "results/real_labels", "--mix-subjects", REAL_VALIDATION, "--mix-repeat", "8",
+           "--pseudo", "results/pseudo_final", "--epochs", epochs, "--lr", lr, "--seed", seed, "--threads", "2",
+           "--out", out, "--resume")
+          for start, distill, epochs, lr, seed, out in (
+              (("--widths", "4,8,16,24"), "0.5", "12", "5e-4", "0", "runs/distill_4_8_16_24"),
+              (("--init", "runs/distill_4_8_16_24/model.safetensors"), "0.5", "10", "1.5e-4", "1", "runs/distill_b"),
+              (("--init", "runs/distill_b/model.safetensors"), "0.5", "10", "7e-5", "2", "runs/distill_c"),
+              (("--init", "runs/distill_c/model.safetensors"), "0.8", "8", "5e-5", "3", "runs/distill_d"))),
+        ("evaluate-real", "--data", "results/real_labels", "--split", "validation", "--threads", "1", "--prior-split", "",
+         "--compare", "full model (8, 16, 32, 48)=src/sipnav/data/lusnet_full.safetensors",
+         "--compare", "shipped: distilled (4, 8, 16, 24)=src/sipnav/data/lusnet.safetensors",
+         "--out", "results/real_eval/distill_validation.md"),
+        ("evaluate-real", "--data", "results/real_labels", "--split", "test", "--threads", "1",
+         "--compare", "full model (8, 16, 32, 48)=src/sipnav/data/lusnet_full.safetensors",
+         "--compare", "shipped: distilled (4, 8, 16, 24)=src/sipnav/data/lusnet.safetensors",
+         "--out", "results/real_eval/distill_test.md"),
+        ("dataset", "generate", "--subjects", HUMANS, "--per-subject", "60", "--seed", "7", "--out", "results/dataset_eval"),
+        ("evaluate", "--weights", "src/sipnav/data/lusnet_full.safetensors", "--data", "results/dataset_eval")),
+        {"results/real_eval/distill_validation.md": "docs/results/lusnet_distill_validation.md",
+         "results/real_eval/distill_test.md": "docs/results/lusnet_distill_test.md"},
+        stdout_json="docs/results/lusnet_full_eval.json", long=True),
     Job("lusnet_selftrain", (
         ("label", "build", "--splits", REAL_SPLITS, "--out", "results/real_labels"),
         # the simulator-only model's data (src/sipnav/data/lusnet_sim.safetensors was trained on them)
