@@ -100,25 +100,3 @@ def test_noise_seed_changes_noise_not_tissue(human1):
     assert np.corrcoef(fa.image.ravel().astype(float), fb.image.ravel().astype(float))[0, 1] > 0.95
     assert not np.array_equal(fa.image, fb.image)
     assert a.laser_distances(T)[0] != b.laser_distances(T)[0] or a.laser_distances(T)[1] != b.laser_distances(T)[1]
-
-
-def test_true_force_gives_the_last_answer_again_only_for_the_same_pose_and_time(human1):
-    from sipnav.sim.faults import BodyMotion, Fault, FaultSchedule
-
-    w = UltrasoundWorld(human1, seed=3)
-    T, t = w.sip_pose(), 0.7
-    fresh = lambda T_, t_: UltrasoundWorld(human1, seed=3).true_force(T_, t_)  # noqa: E731
-    f = w.true_force(T, t)
-    assert w.true_force(T.copy(), t) == f == fresh(T, t)
-    deeper = T.copy()
-    deeper[2, 3] -= 0.5e-3  # a different pose, the same time
-    assert w.true_force(deeper, t) == fresh(deeper, t) != f
-    assert w.true_force(deeper, t + 0.3) == fresh(deeper, t + 0.3) != w.true_force(deeper, t)
-    T_in = T.copy()
-    w.true_force(T_in, t)
-    T_in[2, 3] -= 0.5e-3  # the caller's array changed in place after the call: a new pose
-    assert w.true_force(T_in, t) == fresh(T_in, t)
-    # a body motion attached after a call: the same pose and time now give the moved body's force
-    before = w.true_force(T, 2.0)
-    w.set_motion(BodyMotion(FaultSchedule([Fault("body_push", 1.0, 1.0, 3e-3)])))
-    assert w.true_force(T, 2.0) > before + 0.5

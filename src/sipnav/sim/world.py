@@ -147,7 +147,6 @@ class UltrasoundWorld:
         self._T_chest_base = inv_T(np.asarray(self.config.T_base_chest, dtype=float))
         self._indent_cache: dict[tuple[float, float, float], float] = {}
         self._t_query = 0.0
-        self._true_force_at: tuple[float, np.ndarray, float] | None = None  # (t, T_base_probe, force) of the last call
         #: Optional body motion (patient shift, breath hold, deep breath): see :mod:`sipnav.sim.faults`.
         self.motion = None
 
@@ -155,7 +154,6 @@ class UltrasoundWorld:
         """Attach a body motion (``shift_mm(t)``, ``breathing_time(t)``, ``breathing_scale(t)``) or ``None``."""
         self.motion = motion
         self.chest.motion = motion
-        self._true_force_at = None
 
     # --- poses ----------------------------------------------------------------------------
     @property
@@ -269,16 +267,8 @@ class UltrasoundWorld:
         return self.bmode.face_indentation_mm(R, p_mm, rise)
 
     def true_force(self, T_base_probe: np.ndarray, t: float = 0.0) -> float:
-        """Noise-free contact force along the probe axis [N].
-
-        The loop asks twice per step for the same pose and time (the force sensor, then the trace): the last
-        answer is kept and given again for an equal pose and time."""
-        last = self._true_force_at
-        if last is not None and last[0] == t and np.array_equal(last[1], T_base_probe):
-            return last[2]
-        f = ForceModel.contact_force_n(self.face_indentation_mm(T_base_probe, t), self.subject.tissue_stiffness)
-        self._true_force_at = (t, np.array(T_base_probe, dtype=float), f)
-        return f
+        """Noise-free contact force along the probe axis [N]."""
+        return ForceModel.contact_force_n(self.face_indentation_mm(T_base_probe, t), self.subject.tissue_stiffness)
 
     def contact_force(self, T_base_probe: np.ndarray, t: float = 0.0) -> float:
         """Measured contact force [N]: true force + drifting bias + white noise."""
