@@ -182,22 +182,24 @@ class Segmenter:
                 raise FileNotFoundError(
                     f"ONNX file {str(path)!r} does not exist; export it with 'sipnav export-onnx' or use backend='torch'"
                 )
-            self._session = ort.InferenceSession(str(path), _session_options(threads), providers=["CPUExecutionProvider"])
-            dims = self._session.get_inputs()[0].shape[2:]
+            graphs = branch_graphs(path) if branches != "serial" and threads >= 2 else None
+            if graphs is None and branches == "parallel" and threads >= 2:
+                raise ValueError(f"branches='parallel': {str(path)!r} does not end in the two U-Nets' Concat")
+            if graphs is not None:
+                from concurrent.futures import ThreadPoolExecutor
+
+                opts = _session_options(threads // 2)
+                self._branch_sessions = tuple(
+                    ort.InferenceSession(g, opts, providers=["CPUExecutionProvider"]) for g in graphs)
+                self._pool = ThreadPoolExecutor(1, thread_name_prefix="lusnet-rs")
+                self.branches = "parallel"
+                first = self._branch_sessions[0]
+            else:  # the whole graph (a session per branch is all the parallel form needs)
+                self._session = first = ort.InferenceSession(str(path), _session_options(threads),
+                                                             providers=["CPUExecutionProvider"])
+            dims = first.get_inputs()[0].shape[2:]
             # an export with a fixed input size (before the exports had dynamic height and width) runs only there
             self.fixed_size = tuple(dims) if all(isinstance(d, int) for d in dims) else None
-            if branches != "serial" and threads >= 2:
-                graphs = branch_graphs(path)
-                if graphs is None and branches == "parallel":
-                    raise ValueError(f"branches='parallel': {str(path)!r} does not end in the two U-Nets' Concat")
-                if graphs is not None:
-                    from concurrent.futures import ThreadPoolExecutor
-
-                    opts = _session_options(threads // 2)
-                    self._branch_sessions = tuple(
-                        ort.InferenceSession(g, opts, providers=["CPUExecutionProvider"]) for g in graphs)
-                    self._pool = ThreadPoolExecutor(1, thread_name_prefix="lusnet-rs")
-                    self.branches = "parallel"
         else:
             import torch
 

@@ -17,7 +17,7 @@ from .data import SegmentationDataset, read_manifest
 from .loss import lusnet_loss
 from .metrics import dice
 from .model import CLASSES, LUSNet, LUSNetConfig
-from .weights import save_lusnet
+from .weights import load_lusnet, save_lusnet
 
 __all__ = ["TrainConfig", "evaluate", "leave_one_subject_out", "train"]
 
@@ -160,8 +160,6 @@ def train(
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     if init is not None:
-        from .weights import load_lusnet
-
         if model_config is not None:
             raise ValueError("train: give init weights or a model_config, not both (the weights fix the architecture)")
         model, _ = load_lusnet(init)
@@ -172,8 +170,6 @@ def train(
         raise ValueError(f"train: distill={distill!r} must lie in [0, 1]")
     tutor = None
     if teacher is not None:
-        from .weights import load_lusnet
-
         tutor, _ = load_lusnet(teacher)
         tutor.eval()
         log.info("distilling %s into %s (weight %.2f)", teacher, model.config.features, distill)
@@ -281,8 +277,6 @@ def leave_one_subject_out(
 
     if len(subjects) < 2:
         raise ValueError(f"leave_one_subject_out: subjects={subjects!r} needs at least two subjects")
-    from .weights import load_lusnet
-
     cfg = config or TrainConfig()
     out_dir = Path(out_dir)
     rows = []

@@ -193,8 +193,6 @@ class ServoController:
         return _command(dq, tw, laws or {})
 
 
-
-
 def _bounded(values: list[float]) -> bool:
     """Whether every value is at most 1e300 in magnitude (so any sum of a few of them is finite; NaN fails)."""
     for x in values:
