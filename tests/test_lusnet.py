@@ -125,7 +125,7 @@ def test_distillation_pulls_a_narrower_student_towards_its_teacher(tiny_dataset,
         with torch.inference_mode():
             return float((torch.sigmoid(a.eval()(x)) - torch.sigmoid(load_lusnet(teacher)[0].eval()(x))).abs().mean())
 
-    plain = train(tiny_dataset, tmp_path / "plain", config=cfg, model_config=student_cfg, progress=False)
+    train(tiny_dataset, tmp_path / "plain", config=cfg, model_config=student_cfg, progress=False)
     taught = train(tiny_dataset, tmp_path / "taught", config=cfg, model_config=student_cfg, teacher=teacher,
                    distill=1.0, progress=False)
     assert taught["teacher"] == {"weights": str(teacher), "distill": 1.0}
@@ -222,6 +222,27 @@ def test_onnx_branches_side_by_side_give_the_one_graph_logits(tmp_path):
     for bad in ({"branches": "both"}, {"threads": 0}):
         with pytest.raises(ValueError, match=next(iter(bad))):
             Segmenter(w, **bad)
+
+
+def test_onnx_layouts_agree_and_auto_picks_by_the_first_width(tmp_path):
+    """ONNX Runtime's blocked (NCHWc) and plain layouts compute the same network (to rounding); "auto" takes the
+    plain one for a network whose first level is narrower than 8 channels, the blocked one otherwise."""
+    x = np.random.default_rng(2).random((1, 1, 64, 64), dtype=np.float32)
+    for first, expected in ((4, "plain"), (8, "nchwc")):
+        torch.manual_seed(first)
+        model = LUSNet(LUSNetConfig(features=(first, 16), dilations=(1, 2), input_size=(64, 64))).eval()
+        w = save_lusnet(model, tmp_path / f"m{first}.safetensors")
+        export_onnx(model, tmp_path / f"m{first}.onnx")
+        auto = Segmenter(w, threads=1)
+        assert auto.layout == expected
+        ref = Segmenter(w, backend="torch", threads=1).logits(x)
+        for layout in ("plain", "nchwc"):
+            seg = Segmenter(w, threads=1, layout=layout)
+            assert seg.layout == layout
+            np.testing.assert_allclose(seg.logits(x), ref, atol=1e-4)
+        np.testing.assert_array_equal(Segmenter(w, threads=2, layout=auto.layout).logits(x), auto.logits(x))
+    with pytest.raises(ValueError, match="layout='blocked'"):
+        Segmenter(w, layout="blocked")
 
 
 def test_working_resolution_logits_upsample_to_the_full_ones():

@@ -124,7 +124,8 @@ def bench_seg(n_frames: int = 100, weights: str | None = None, widths: tuple[int
 
     ONNX Runtime on two threads runs the two U-Nets side by side, one thread each (``onnx_2_threads_ms``, the
     Segmenter's default), and, for comparison, the whole graph with both threads on each operator
-    (``onnx_2_threads_serial_ms``).
+    (``onnx_2_threads_serial_ms``). ``onnx_layout`` is the convolutions' layout the Segmenter chose for the
+    network (:class:`~sipnav.lusnet.infer.Segmenter`, ``layout``); the other layout is timed on one thread too.
 
     Frames are simulated B-mode images; timing covers the network call on a
     prepared (1, 1, 256, 256) batch (the logits at the frame's size). ``ms_per_frame`` is the faster backend on
@@ -157,13 +158,18 @@ def bench_seg(n_frames: int = 100, weights: str | None = None, widths: tuple[int
             export_onnx(model, Path(weights).with_suffix(".onnx"))
             out["widths"] = list(widths)
             out["parameters_m"] = round(sum(p.numel() for p in model.parameters()) / 1e6, 3)
-        for backend, threads, branches in (("torch", 2, "auto"), ("onnx", 2, "auto"), ("onnx", 2, "serial"),
-                                           ("onnx", 1, "auto")):
-            seg = Segmenter(weights, backend=backend, threads=threads, branches=branches)
-            key = f"{backend}_{threads}_thread{'s' if threads > 1 else ''}{'_serial' if branches == 'serial' else ''}_ms"
+        runs = [("torch_2_threads_ms", {"backend": "torch", "threads": 2}),
+                ("onnx_2_threads_ms", {"threads": 2}),
+                ("onnx_2_threads_serial_ms", {"threads": 2, "branches": "serial"}),
+                ("onnx_1_thread_ms", {"threads": 1})]
+        for key, kwargs in runs:
+            seg = Segmenter(weights, **kwargs)
             out[key] = round(seg.median_ms(batch, n_frames), 2)
-            if backend == "onnx" and threads == 2 and branches == "auto":
+            if key == "onnx_2_threads_ms":
                 out["onnx_2_threads_branches"] = seg.branches
+        out["onnx_layout"] = seg.layout  # the default's choice; the other layout on one thread, for comparison
+        other = "nchwc" if seg.layout == "plain" else "plain"
+        out[f"onnx_1_thread_{other}_ms"] = round(Segmenter(weights, threads=1, layout=other).median_ms(batch, n_frames), 2)
     out["backend"] = min(("torch", "onnx"), key=lambda b: out[f"{b}_2_threads_ms"])
     out["ms_per_frame"] = out[f"{out['backend']}_2_threads_ms"]
     return out

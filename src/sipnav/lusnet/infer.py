@@ -143,7 +143,15 @@ class Segmenter:
         with every thread on each operator (``"serial"``). The U-Nets share nothing, and one operator's
         threads get little from a 128 x 128 level: ``sipnav bench seg`` measures both. On one thread per branch
         the logits are bit-identical to a one-thread run.
+    layout: ONNX Runtime's memory layout for the convolutions: ``"nchwc"`` (its blocked layout, channels padded to
+        the CPU's vector width: 16 floats with AVX-512), ``"plain"`` (NCHW, the blocked-layout rewrite off) or
+        ``"auto"`` (default): plain for a network whose first level has fewer than 8 channels, whose padding to
+        a block costs more than the blocked kernels win. Measured with ``sipnav bench seg`` on a 2-core AVX-512
+        Xeon, one thread: the shipped (4, 8, 16, 24) network 5.3 ms plain against 5.8 ms blocked, the full
+        (8, 16, 32, 48) one 12.6 against 10.4 ms. The two layouts' logits differ by rounding (about 1e-5).
     """
+
+    LAYOUTS = ("auto", "nchwc", "plain")
 
     def __init__(
         self,
@@ -153,6 +161,7 @@ class Segmenter:
         threads: int = 2,
         threshold: float = 0.5,
         branches: str = "auto",
+        layout: str = "auto",
     ) -> None:
         from .weights import load_lusnet
 
@@ -160,6 +169,8 @@ class Segmenter:
             raise ValueError(f"backend={backend!r}, expected 'onnx' or 'torch'")
         if branches not in ("auto", "parallel", "serial"):
             raise ValueError(f"branches={branches!r}, expected 'auto', 'parallel' or 'serial'")
+        if layout not in self.LAYOUTS:
+            raise ValueError(f"layout={layout!r}, expected one of {self.LAYOUTS}")
         if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
             raise ValueError(f"threads={threads!r} must be an integer >= 1")
         if not 0.0 < threshold < 1.0:
@@ -169,6 +180,9 @@ class Segmenter:
         self.size = tuple(self.model.config.input_size)
         self.backend = backend
         self.threshold = threshold
+        if layout == "auto":
+            layout = "plain" if self.model.config.features[0] < 8 else "nchwc"
+        self.layout = layout
         self.fixed_size: tuple[int, int] | None = None
         self.branches = "serial"
         self._branch_sessions: tuple | None = None
@@ -189,14 +203,13 @@ class Segmenter:
                 from concurrent.futures import ThreadPoolExecutor
 
                 opts = _session_options(threads // 2)
-                self._branch_sessions = tuple(
-                    ort.InferenceSession(g, opts, providers=["CPUExecutionProvider"]) for g in graphs)
+                self._branch_sessions = tuple(ort.InferenceSession(g, opts, **self._session_kwargs()) for g in graphs)
                 self._pool = ThreadPoolExecutor(1, thread_name_prefix="lusnet-rs")
                 self.branches = "parallel"
                 first = self._branch_sessions[0]
             else:  # the whole graph (a session per branch is all the parallel form needs)
                 self._session = first = ort.InferenceSession(str(path), _session_options(threads),
-                                                             providers=["CPUExecutionProvider"])
+                                                             **self._session_kwargs())
             dims = first.get_inputs()[0].shape[2:]
             # an export with a fixed input size (before the exports had dynamic height and width) runs only there
             self.fixed_size = tuple(dims) if all(isinstance(d, int) for d in dims) else None
@@ -204,6 +217,12 @@ class Segmenter:
             import torch
 
             torch.set_num_threads(threads)
+
+    def _session_kwargs(self) -> dict:
+        kwargs = {"providers": ["CPUExecutionProvider"]}
+        if self.layout == "plain":
+            kwargs["disabled_optimizers"] = ["NchwcTransformer"]
+        return kwargs
 
     def _check(self, image: np.ndarray) -> np.ndarray:
         image = np.asarray(image)
@@ -267,7 +286,10 @@ class Segmenter:
 
     def _probabilities(self, x: np.ndarray) -> np.ndarray:
         """``(C, h, w)`` class probabilities of one prepared frame ``x (1, 1, h, w)``."""
-        return 1.0 / (1.0 + np.exp(-self.logits(x)[0]))
+        z = np.negative(self.logits(x)[0])  # the logistic function, in place (a new array of float32)
+        np.exp(z, out=z)
+        z += 1.0
+        return np.divide(1.0, z, out=z)
 
     def _segmentation(self, prob: np.ndarray) -> Segmentation:
         return Segmentation(pl=prob[0] > self.threshold, rs=prob[1] > self.threshold, prob=prob)
