@@ -89,7 +89,7 @@ class PandaKinematics:
     def check_q(self, q: np.ndarray) -> np.ndarray:
         """Validate a joint vector ``(7,)`` [rad]."""
         q = np.asarray(q, dtype=float)
-        if q.shape != (self.nq,) or not np.all(np.isfinite(q)):
+        if q.shape != (self.nq,) or not np.isfinite(q).all():
             raise ValueError(f"q must be a finite ({self.nq},) joint vector [rad], got {q!r}")
         return q
 

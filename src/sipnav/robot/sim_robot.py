@@ -66,7 +66,7 @@ class SimulatedRobot(Robot):
 
     def command_joint_velocity(self, dq: np.ndarray) -> None:
         dq = np.asarray(dq, dtype=float)
-        if dq.shape != (self.kin.nq,) or not np.all(np.isfinite(dq)):
+        if dq.shape != (self.kin.nq,) or not np.isfinite(dq).all():
             raise ValueError(f"command_joint_velocity: dq must be a finite ({self.kin.nq},) vector [rad/s], got {dq!r}")
         if self._stopped:
             return

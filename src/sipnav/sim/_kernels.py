@@ -146,6 +146,8 @@ def tissue_echo(pts, R, p, rise, slide, delta, seen, ranges, near, diffuse_gain,
     du = np.empty(S)
     z_echo = np.empty(S, np.complex64)
     z_haze = np.empty(S, np.complex64)
+    s_lung = np.empty(S)
+    s_wall = np.empty(S)
     d_pl, wall = an.pleura_depth, an.wall_mm
     fat_end = 1.5 + an.fat_fraction * (wall - 1.5)
     fascia_depth = (fat_end, fat_end + 0.45 * (wall - fat_end), wall - 1.2)
@@ -172,6 +174,11 @@ def tissue_echo(pts, R, p, rise, slide, delta, seen, ranges, near, diffuse_gain,
                         ^ (np.int64(math.floor(d[j] * (1 / 0.2))) * 0xC2B2AE3D))
             z_echo[j] = table[cell & _MASK20]
             z_haze[j] = table[(cell + 524287) & _MASK20]
+        # the speckle of the wall's streaks and of the lung, for every sample (used where they apply), in a loop of
+        # their own too: in the main loop below, behind its branches, each load waited for the last
+        for j in range(S):
+            s_lung[j] = _speckle(spk_values, spk_inv_spacing, lv, ld, mu, mv, md, u[j] - slide, v[j] + 16.0, d[j])
+            s_wall[j] = _speckle(spk_values, spk_inv_spacing, lv, ld, mu, mv, md, u[j] * 0.12, v[j] + 9.0, d[j] * 0.9)
         # ... then the first sample inside a rib, in the wall's middle and at the pleura
         first_rib, k_wall, first_pl = -1, -1, -1
         for j in range(S):
@@ -225,7 +232,7 @@ def tissue_echo(pts, R, p, rise, slide, delta, seen, ranges, near, diffuse_gain,
                 if dd < 1.5:
                     diffuse = 1.5
                 else:
-                    streak = _speckle(spk_values, spk_inv_spacing, lv, ld, mu, mv, md, uu * 0.12, vv + 9.0, dd * 0.9)
+                    streak = s_wall[j]
                     diffuse = 0.35 * (0.6 + 0.8 * streak) if dd < fat_end else 0.85 * (0.45 + 0.55 * streak * streak)
                 diffuse *= an.soft_echo
                 for n in range(3):
@@ -238,7 +245,7 @@ def tissue_echo(pts, R, p, rise, slide, delta, seen, ranges, near, diffuse_gain,
             else:
                 if dd > d_line + 0.6:  # the lung: haze, A-lines, B-lines, comet tails
                     depth_below = dd - d_pl
-                    spk_lung = _speckle(spk_values, spk_inv_spacing, lv, ld, mu, mv, md, uu - slide, vv + 16.0, dd)
+                    spk_lung = s_lung[j]
                     diffuse = an.lung_echo * math.exp(-depth_below / 45.0) * (1 - 0.7 * b) * (0.6 + 0.4 * spk_lung)
                     alines = 0.0
                     r = ranges[j]

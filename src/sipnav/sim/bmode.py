@@ -101,7 +101,11 @@ class PolarScan:
 
 @functools.lru_cache(maxsize=4)
 def _scatter_table(seed: int) -> np.ndarray:
-    """2^20 complex Gaussian scatterers (8 MiB) for a seed, indexed by a hash of the tissue cell."""
+    """2^20 complex Gaussian scatterers (8 MiB) for a seed, indexed by a hash of the tissue cell.
+
+    A 2^16 table (512 KiB, in a core's L2 cache) made a frame 0.5 ms faster in a navigation, but the hash's low
+    16 bits repeat scatterers often enough to move the photometric baseline's end point (0.25-0.5 deg from a
+    3 mm offset on three seeds, against 0.01-0.15 deg with this table): measured and not taken."""
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0x5CA77]))
     table = (rng.standard_normal(1 << 20) + 1j * rng.standard_normal(1 << 20)) / np.sqrt(2)
     table = table.astype(np.complex64)

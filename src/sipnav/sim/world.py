@@ -164,7 +164,7 @@ class UltrasoundWorld:
         """Probe rotation ``(3, 3)`` and tip position ``(3,)`` [mm] in the chest frame at time ``t``."""
         self._t_query = t
         T = np.asarray(T_base_probe, dtype=float)
-        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        if T.shape != (4, 4) or not np.isfinite(T).all():
             raise ValueError(f"T_base_probe must be a finite (4, 4) matrix, got shape {T.shape}")
         T_cp = self._T_chest_base @ T
         p_mm = T_cp[:3, 3] * 1000.0
