@@ -217,6 +217,22 @@ def test_blank_frames_are_not_segmented_into_a_giant_shadow():
         near_field_level(np.zeros(5, np.uint8))
 
 
+def test_near_field_level_is_numpys_percentile():
+    """The gate's histogram form of the 95th percentile must be np.percentile's, to the bit, on frames of any
+    size and content (ties, constant frames, one row), and other dtypes go to np.percentile itself."""
+    from sipnav.perception.quality import near_field_level
+
+    rng = np.random.default_rng(7)
+    for _ in range(400):
+        H, W = (int(v) for v in rng.integers(3, 200, 2))
+        image = rng.integers(0, int(rng.integers(1, 257)), (H, W)).astype(np.uint8)
+        if rng.random() < 0.2:
+            image[:] = rng.integers(0, 256)
+        assert near_field_level(image) == float(np.percentile(image[: H // 3], 95)), (H, W)
+    f = rng.random((30, 20))
+    assert near_field_level(f) == float(np.percentile(f[:10], 95))
+
+
 REAL_CLIPS = Path(__file__).resolve().parents[2] / "shared" / "data" / "lus-real-cc-by" / "clips"
 
 
