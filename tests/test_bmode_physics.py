@@ -4,7 +4,6 @@ edges, the pleural line is thin; domain randomisation keeps the masks exact."""
 from dataclasses import replace
 
 import numpy as np
-import pytest
 
 from sipnav.sim import UltrasoundWorld, get_subject
 from sipnav.sim.bmode import BModeSettings

@@ -387,7 +387,7 @@ def test_workspace_bound_blocks_outward_motion(setup):
     f.step()  # start pose = T
     # the probe is now 2.5 mm along +x and IBVS pushes further that way (error +x -> v_x > 0)
     f.q_now = kin.inverse_kinematics(T @ make_T(p=np.array([0.0025, 0.0, 0.0])), q0=q)
-    cmd = f.step()
+    f.step()
     assert f.sup.state == State.HOLD and "workspace" in f.sup.reason
     speeds = [np.abs(f.step().dq).max() for _ in range(40)]  # the command decelerates to rest within the limits
     assert speeds[-1] < 1e-6 and all(b <= a + 1e-7 for a, b in zip(speeds, speeds[1:]))  # (the force loop runs on)
