@@ -118,6 +118,45 @@ def test_face_indentation_and_force_match_numpy():
     assert hertz_force(np.array([-1.0, 4.0]), 2.0) == pytest.approx(8.0)  # lifted points count, with 0
 
 
+def _ray_skin_distance_numpy(chest, origins, directions, rise_mm):
+    """The NumPy form the kernel replaced (smallest positive root of the ray's quadratic, inf on a miss)."""
+    u0, v0, z0 = origins.T
+    du, dv, dz = directions.T
+    au, av, k = chest._a_u, chest._a_v, chest._k_uv
+    a = -au * du * du - av * dv * dv + k * du * dv
+    b = -2 * au * u0 * du - 2 * av * v0 * dv + k * (u0 * dv + v0 * du) - dz
+    c = chest.skin_height_mm(u0, v0) + rise_mm - z0
+    with np.errstate(invalid="ignore", divide="ignore"):
+        lin = np.abs(a) < 1e-12
+        s_lin = -c / b
+        disc = b * b - 4 * a * c
+        sq = np.sqrt(np.maximum(disc, 0.0))
+        r1 = (-b - sq) / (2 * a)
+        r2 = (-b + sq) / (2 * a)
+    cand = np.stack([np.where(lin, s_lin, r1), np.where(lin, np.inf, r2)], axis=1)
+    cand[~lin & (disc < 0)] = np.inf
+    cand[~np.isfinite(cand) | (cand <= 0)] = np.inf
+    return cand.min(axis=1)
+
+
+def test_laser_rays_hit_the_skin_where_numpy_says_to_the_bit():
+    """Rays from above, from below, grazing, parallel to a flat skin (the linear case) and pointing away: the
+    kernel's distances are the NumPy form's, bit for bit, misses included."""
+    rng = np.random.default_rng(5)
+    for name in ("human1", "phantom"):
+        chest = Chest(get_subject(name))
+        n = 400
+        origins = np.column_stack([rng.uniform(-60, 60, n), rng.uniform(-40, 40, n), rng.uniform(-30, 80, n)])
+        dirs = rng.normal(size=(n, 3))
+        dirs[: n // 4] = [0.0, 0.0, -1.0]  # straight down (a = 0: linear)
+        dirs[n // 4: n // 2, 2] = 0.0  # horizontal: grazing or missing
+        dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+        got = chest.ray_skin_distance_mm(origins, dirs, 1.3)
+        ref = _ray_skin_distance_numpy(chest, origins, dirs, 1.3)
+        np.testing.assert_array_equal(got, ref)
+        assert np.isinf(got).any() and np.isfinite(got).sum() > n // 4
+
+
 GOLDEN = Path(__file__).parent / "data" / "renderer_49de544.npz"
 
 

@@ -21,8 +21,8 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
-__all__ = ["Anatomy", "CUT", "face_indentation", "hertz_force", "lateral_blur", "normal_coordinates", "scan_labels",
-           "skin_height", "tissue_echo", "undeform_depth"]
+__all__ = ["Anatomy", "CUT", "face_indentation", "hertz_force", "lateral_blur", "normal_coordinates",
+           "ray_skin_distance", "scan_labels", "skin_height", "tissue_echo", "undeform_depth"]
 
 #: Gaussian terms are skipped where their exponent is below ``-CUT`` (relative level ``exp(-CUT)`` ~ 1e-16).
 CUT = 36.0
@@ -96,6 +96,34 @@ def face_indentation(face, R, p, rise, a_u, a_v, k_uv):
         cy = R[1, 0] * x + R[1, 1] * y + R[1, 2] * z + p[1]
         cz = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z + p[2]
         out[n] = skin_height(cx, cy, a_u, a_v, k_uv) + rise - cz
+    return out
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def ray_skin_distance(origins, directions, rise, a_u, a_v, k_uv):
+    """Distance along rays ``(N, 3)`` (unit directions) to the risen skin, ``inf`` where a ray misses: the
+    smallest positive root of ``h(u0 + s du, v0 + s dv) + rise - (z0 + s dz) = a s^2 + b s + c``
+    (:meth:`~sipnav.sim.chest.Chest.ray_skin_distance_mm`; the same operations in the same order as its NumPy
+    form, so the same bits)."""
+    out = np.empty(origins.shape[0])
+    for n in range(origins.shape[0]):
+        u0, v0, z0 = origins[n, 0], origins[n, 1], origins[n, 2]
+        du, dv, dz = directions[n, 0], directions[n, 1], directions[n, 2]
+        a = -a_u * du * du - a_v * dv * dv + k_uv * du * dv
+        b = -2 * a_u * u0 * du - 2 * a_v * v0 * dv + k_uv * (u0 * dv + v0 * du) - dz
+        c = skin_height(u0, v0, a_u, a_v, k_uv) + rise - z0
+        if abs(a) < 1e-12:  # linear
+            r1, r2 = -c / b, np.inf
+        else:
+            disc = b * b - 4 * a * c
+            if disc < 0:
+                r1, r2 = np.inf, np.inf
+            else:
+                sq = math.sqrt(disc)
+                r1, r2 = (-b - sq) / (2 * a), (-b + sq) / (2 * a)
+        r1 = r1 if np.isfinite(r1) and r1 > 0 else np.inf
+        r2 = r2 if np.isfinite(r2) and r2 > 0 else np.inf
+        out[n] = min(r1, r2)
     return out
 
 

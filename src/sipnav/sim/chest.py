@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
+from ._kernels import ray_skin_distance
 from .subject import Subject
 
 __all__ = ["Chest", "SpeckleField", "speckle_field"]
@@ -91,26 +92,8 @@ class Chest:
         The skin is quadratic, so the hit is the smallest positive root of a
         quadratic in the ray parameter.
         """
-        u0, v0, z0 = origins.T
-        du, dv, dz = directions.T
-        au, av, k = self._a_u, self._a_v, self._k_uv
-        # g(s) = h(u0 + s du, v0 + s dv) + rise - (z0 + s dz) = a s^2 + b s + c
-        a = -au * du * du - av * dv * dv + k * du * dv
-        b = -2 * au * u0 * du - 2 * av * v0 * dv + k * (u0 * dv + v0 * du) - dz
-        c = self.skin_height_mm(u0, v0) + rise_mm - z0
-        out = np.full(len(origins), np.inf)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            lin = np.abs(a) < 1e-12
-            s_lin = -c / b
-            disc = b * b - 4 * a * c
-            sq = np.sqrt(np.maximum(disc, 0.0))
-            r1 = (-b - sq) / (2 * a)
-            r2 = (-b + sq) / (2 * a)
-        cand = np.stack([np.where(lin, s_lin, r1), np.where(lin, np.inf, r2)], axis=1)
-        cand[~lin & (disc < 0)] = np.inf
-        cand[~np.isfinite(cand) | (cand <= 0)] = np.inf
-        out = cand.min(axis=1)
-        return out
+        return ray_skin_distance(np.ascontiguousarray(origins, dtype=float), np.ascontiguousarray(directions, dtype=float),
+                                 float(rise_mm), self._a_u, self._a_v, self._k_uv)
 
     # --- breathing ------------------------------------------------------------------------
     def breathing(self, t: float) -> tuple[float, float]:
