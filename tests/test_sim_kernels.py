@@ -116,6 +116,13 @@ def test_face_indentation_and_force_match_numpy():
     k = w.subject.tissue_stiffness
     assert w.true_force(T, 0.2) == pytest.approx(k * np.mean(np.maximum(ref, 0) ** 1.5), rel=1e-12)
     assert hertz_force(np.array([-1.0, 4.0]), 2.0) == pytest.approx(8.0)  # lifted points count, with 0
+    # the force sensor's fused kernel: the indentations' Hertz force, to the bit, pressed, tilted and lifted off
+    from sipnav.sim.sensors import ForceModel
+
+    for u, delta, tilt, t in ((0.0, 2.0, 0.0, 0.0), (3.0, 2.5, 0.1, 0.2), (-8.0, 0.5, -0.2, 1.1), (5.0, -3.0, 0.0, 0.4)):
+        T = w.surface_pose(u, 1.0, delta, t, tilt_y_rad=tilt)
+        assert w.true_force(T, t) == ForceModel.contact_force_n(w.face_indentation_mm(T, t), k)
+    assert w.true_force(w.surface_pose(5.0, 1.0, -3.0, 0.4), 0.4) == 0.0  # off the skin
 
 
 def _ray_skin_distance_numpy(chest, origins, directions, rise_mm):

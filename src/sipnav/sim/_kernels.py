@@ -21,7 +21,7 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
-__all__ = ["Anatomy", "CUT", "face_indentation", "hertz_force", "lateral_blur", "normal_coordinates",
+__all__ = ["Anatomy", "CUT", "face_force", "face_indentation", "hertz_force", "lateral_blur", "normal_coordinates",
            "ray_skin_distance", "scan_labels", "skin_height", "tissue_echo", "undeform_depth"]
 
 #: Gaussian terms are skipped where their exponent is below ``-CUT`` (relative level ``exp(-CUT)`` ~ 1e-16).
@@ -97,6 +97,22 @@ def face_indentation(face, R, p, rise, a_u, a_v, k_uv):
         cz = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z + p[2]
         out[n] = skin_height(cx, cy, a_u, a_v, k_uv) + rise - cz
     return out
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def face_force(face, R, p, rise, a_u, a_v, k_uv, stiffness):
+    """:func:`hertz_force` of :func:`face_indentation` in one pass, without the array (the force sensor's
+    1 kHz path; the same operations in the same order, so the same bits)."""
+    acc = 0.0
+    for n in range(face.shape[0]):
+        x, y, z = face[n, 0], face[n, 1], face[n, 2]
+        cx = R[0, 0] * x + R[0, 1] * y + R[0, 2] * z + p[0]
+        cy = R[1, 0] * x + R[1, 1] * y + R[1, 2] * z + p[1]
+        cz = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z + p[2]
+        d = skin_height(cx, cy, a_u, a_v, k_uv) + rise - cz
+        if d > 0:
+            acc += d * math.sqrt(d)
+    return stiffness * acc / max(face.shape[0], 1)
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")

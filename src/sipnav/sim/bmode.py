@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from ._kernels import Anatomy, face_indentation, lateral_blur, scan_labels, tissue_echo
+from ._kernels import Anatomy, face_force, face_indentation, lateral_blur, scan_labels, tissue_echo
 from .chest import Chest, SpeckleField
 from .probe import ConvexProbe, ImageGeometry, ScanConverter
 
@@ -235,6 +235,13 @@ class BModeSimulator:
         an = self._anatomy
         return face_indentation(self._face, np.ascontiguousarray(R, float), np.ascontiguousarray(p_mm, float),
                                 float(rise_mm), an.a_u, an.a_v, an.k_uv).reshape(self.probe.n_lines, self._n_elev)
+
+    def face_force_n(self, R: np.ndarray, p_mm: np.ndarray, rise_mm: float, stiffness: float) -> float:
+        """Hertz-like axial force [N] of the face's indentation (:meth:`face_indentation_mm` into
+        :meth:`~sipnav.sim.sensors.ForceModel.contact_force_n`, in one kernel)."""
+        an = self._anatomy
+        return float(face_force(self._face, np.ascontiguousarray(R, float), np.ascontiguousarray(p_mm, float),
+                                float(rise_mm), an.a_u, an.a_v, an.k_uv, float(stiffness)))
 
     def polar(self, R: np.ndarray, p_mm: np.ndarray, t: float, noise_rng: np.random.Generator) -> PolarScan:
         """Render one frame on the scan-line grid.

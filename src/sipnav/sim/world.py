@@ -268,7 +268,9 @@ class UltrasoundWorld:
 
     def true_force(self, T_base_probe: np.ndarray, t: float = 0.0) -> float:
         """Noise-free contact force along the probe axis [N]."""
-        return ForceModel.contact_force_n(self.face_indentation_mm(T_base_probe, t), self.subject.tissue_stiffness)
+        R, p_mm = self.probe_in_chest(T_base_probe, t)
+        rise, _ = self.chest.breathing(t)
+        return self.bmode.face_force_n(R, p_mm, rise, self.subject.tissue_stiffness)
 
     def contact_force(self, T_base_probe: np.ndarray, t: float = 0.0) -> float:
         """Measured contact force [N]: true force + drifting bias + white noise."""
