@@ -134,6 +134,9 @@ def test_force_hard_limit_aborts_and_abort_is_latched(setup):
     f.force_value = 3.5
     cmd = f.step(10)
     assert f.sup.state == State.ABORT and is_retreat(cmd, f.sup)  # nothing leaves abort
+    f.sup.reset()  # not even a reset (it restarts the laws and the limiter only)
+    cmd = f.step()
+    assert f.sup.state == State.ABORT and "hard limit" in f.sup.reason and is_retreat(cmd, f.sup)
 
 
 def test_implausible_force_jump_pauses_a_real_new_level_is_accepted_noise_aborts(setup):

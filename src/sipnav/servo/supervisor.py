@@ -569,6 +569,10 @@ class Supervisor:
 
     # --- the step ----------------------------------------------------------------------
     def reset(self) -> None:
+        """Reset the wrapped controller's laws and the jerk limiter (the next command starts from rest). The
+        supervisor's own state stays: its mode, a latched abort included (an abort is cleared by a new
+        ``Supervisor``, i.e. an operator restarting the navigation, never by a reset), and its watchdogs'
+        history."""
         self.controller.reset()
         self.limiter.reset()
 
