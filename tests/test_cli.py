@@ -46,6 +46,7 @@ def test_bench_seg_times_the_shipped_network_or_an_architecture(capsys):
     r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert r["onnx_1_thread_ms"] > 0 and r["onnx_2_threads_ms"] > 0 and r["torch_2_threads_ms"] > 0
     assert r["ms_per_frame"] == r[f"{r['backend']}_2_threads_ms"]
+    assert r["onnx_layout"] == "plain" and r["onnx_1_thread_nchwc_ms"] > 0  # the shipped net; the other layout too
     assert main(["bench", "seg", "--frames", "10", "--widths", "2,4"]) == 0
     r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert r["widths"] == [2, 4] and 0 < r["parameters_m"] < 0.01 and r["onnx_1_thread_ms"] > 0

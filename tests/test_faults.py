@@ -218,11 +218,19 @@ def test_blank_frames_are_not_segmented_into_a_giant_shadow():
 
 
 def test_near_field_level_is_numpys_percentile():
-    """The gate's histogram form of the 95th percentile must be np.percentile's, to the bit, on frames of any
-    size and content (ties, constant frames, one row), and other dtypes go to np.percentile itself."""
+    """The gate's histogram form of the 95th percentile must be np.percentile's, to the bit, on frames of many
+    sizes and contents (ties, constant frames, one row); every top third of 1-60 pixels, where the interpolation's
+    two branches and the last-pixel clamp decide; other dtypes go to np.percentile itself; no column is refused."""
     from sipnav.perception.quality import near_field_level
 
     rng = np.random.default_rng(7)
+    for H in (3, 4, 5, 6):
+        for W in range(1, 31):
+            for levels in (2, 256):
+                image = rng.integers(0, levels, (H, W)).astype(np.uint8)
+                assert near_field_level(image) == float(np.percentile(image[: H // 3], 95)), (H, W)
+    with pytest.raises(ValueError, match="W >= 1"):
+        near_field_level(np.zeros((9, 0), np.uint8))
     for _ in range(400):
         H, W = (int(v) for v in rng.integers(3, 200, 2))
         image = rng.integers(0, int(rng.integers(1, 257)), (H, W)).astype(np.uint8)

@@ -234,13 +234,23 @@ def test_onnx_layouts_agree_and_auto_picks_by_the_first_width(tmp_path):
         w = save_lusnet(model, tmp_path / f"m{first}.safetensors")
         export_onnx(model, tmp_path / f"m{first}.onnx")
         auto = Segmenter(w, threads=1)
-        assert auto.layout == expected
+        assert auto.layout == expected and Segmenter(w, backend="torch").layout is None
         ref = Segmenter(w, backend="torch", threads=1).logits(x)
         for layout in ("plain", "nchwc"):
             seg = Segmenter(w, threads=1, layout=layout)
             assert seg.layout == layout
             np.testing.assert_allclose(seg.logits(x), ref, atol=1e-4)
         np.testing.assert_array_equal(Segmenter(w, threads=2, layout=auto.layout).logits(x), auto.logits(x))
+    # the layouts are what ONNX Runtime runs (it takes an unknown optimiser name to disable without a word)
+    import onnx
+    import onnxruntime as ort
+
+    for layout in ("plain", "nchwc"):
+        so = ort.SessionOptions()
+        so.optimized_model_filepath = str(tmp_path / f"optimised_{layout}.onnx")
+        ort.InferenceSession(str(tmp_path / "m8.onnx"), so, **Segmenter(w, threads=1, layout=layout)._session_kwargs())
+        domains = {n.domain for n in onnx.load(so.optimized_model_filepath).graph.node}
+        assert ("com.microsoft.nchwc" in domains) == (layout == "nchwc"), (layout, domains)
     with pytest.raises(ValueError, match="layout='blocked'"):
         Segmenter(w, layout="blocked")
 

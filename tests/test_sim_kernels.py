@@ -123,6 +123,11 @@ def test_face_indentation_and_force_match_numpy():
         T = w.surface_pose(u, 1.0, delta, t, tilt_y_rad=tilt)
         assert w.true_force(T, t) == ForceModel.contact_force_n(w.face_indentation_mm(T, t), k)
     assert w.true_force(w.surface_pose(5.0, 1.0, -3.0, 0.4), 0.4) == 0.0  # off the skin
+    for bad in ((np.eye(4), p), (R, p[:2])):
+        with pytest.raises(ValueError, match=r"R must be \(3, 3\) and p_mm \(3,\)"):
+            w.bmode.face_force_n(*bad, 0.0, k)
+        with pytest.raises(ValueError, match=r"R must be \(3, 3\)"):
+            w.bmode.face_indentation_mm(*bad, 0.0)
 
 
 def _ray_skin_distance_numpy(chest, origins, directions, rise_mm):
@@ -147,8 +152,9 @@ def _ray_skin_distance_numpy(chest, origins, directions, rise_mm):
 
 
 def test_laser_rays_hit_the_skin_where_numpy_says_to_the_bit():
-    """Rays from above, from below, grazing, parallel to a flat skin (the linear case) and pointing away: the
-    kernel's distances are the NumPy form's, bit for bit, misses included."""
+    """Rays from above, from below, vertical (no quadratic term: the linear case), horizontal (grazing or missing)
+    and pointing away: the kernel's distances are the NumPy form's, bit for bit, misses included; rays of another
+    shape are refused (the kernel does not check them)."""
     rng = np.random.default_rng(5)
     for name in ("human1", "phantom"):
         chest = Chest(get_subject(name))
@@ -162,6 +168,9 @@ def test_laser_rays_hit_the_skin_where_numpy_says_to_the_bit():
         ref = _ray_skin_distance_numpy(chest, origins, dirs, 1.3)
         np.testing.assert_array_equal(got, ref)
         assert np.isinf(got).any() and np.isfinite(got).sum() > n // 4
+    for o, d in ((np.zeros((3, 2)), np.zeros((3, 2))), (np.zeros((3, 3)), np.zeros((1, 3))), (np.zeros(3), np.zeros(3))):
+        with pytest.raises(ValueError, match=r"origins and directions must both be \(N, 3\)"):
+            chest.ray_skin_distance_mm(o, d, 0.0)
 
 
 GOLDEN = Path(__file__).parent / "data" / "renderer_49de544.npz"

@@ -119,8 +119,9 @@ def bench_control(n_steps: int = 20000, seed: int = 0) -> dict[str, float]:
 
 
 def bench_seg(n_frames: int = 100, weights: str | None = None, widths: tuple[int, ...] | None = None
-              ) -> dict[str, float]:
-    """LUS-Net milliseconds per 256x256 frame: ONNX Runtime on one and on two threads, PyTorch on two.
+              ) -> dict[str, float | str | list]:
+    """LUS-Net milliseconds per 256x256 frame: ONNX Runtime on one and on two threads (and on one in the layout
+    the Segmenter did not choose), PyTorch on two.
 
     ONNX Runtime on two threads runs the two U-Nets side by side, one thread each (``onnx_2_threads_ms``, the
     Segmenter's default), and, for comparison, the whole graph with both threads on each operator

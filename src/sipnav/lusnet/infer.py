@@ -145,8 +145,9 @@ class Segmenter:
         the logits are bit-identical to a one-thread run.
     layout: ONNX Runtime's memory layout for the convolutions: ``"nchwc"`` (its blocked layout, channels padded to
         the CPU's vector width: 16 floats with AVX-512), ``"plain"`` (NCHW, the blocked-layout rewrite off) or
-        ``"auto"`` (default): plain for a network whose first level has fewer than 8 channels, whose padding to
-        a block costs more than the blocked kernels win. Measured with ``sipnav bench seg`` on a 2-core AVX-512
+        ``"auto"`` (default): plain for a network whose first level has fewer than 8 channels (in the weights'
+        config), whose padding to a block costs more than the blocked kernels win (``self.layout`` is the
+        choice; ``None`` with the torch backend). Measured with ``sipnav bench seg`` on a 2-core AVX-512
         Xeon, one thread: the shipped (4, 8, 16, 24) network 5.3 ms plain against 5.8 ms blocked, the full
         (8, 16, 32, 48) one 12.6 against 10.4 ms. The two layouts' logits differ by rounding (about 1e-5).
     """
@@ -180,9 +181,9 @@ class Segmenter:
         self.size = tuple(self.model.config.input_size)
         self.backend = backend
         self.threshold = threshold
-        if layout == "auto":
+        if layout == "auto":  # the widths of the weights' config (the ONNX file is their export)
             layout = "plain" if self.model.config.features[0] < 8 else "nchwc"
-        self.layout = layout
+        self.layout = layout if backend == "onnx" else None
         self.fixed_size: tuple[int, int] | None = None
         self.branches = "serial"
         self._branch_sessions: tuple | None = None

@@ -25,8 +25,8 @@ COUPLING_THRESHOLD = 40.0
 def near_field_level(image: np.ndarray) -> float:
     """95th percentile grey level of the top third of an ``(H, W)`` uint8 image."""
     image = np.asarray(image)
-    if image.ndim != 2 or image.shape[0] < 3:
-        raise ValueError(f"image must be (H, W) with H >= 3, got shape {image.shape}")
+    if image.ndim != 2 or image.shape[0] < 3 or image.shape[1] < 1:
+        raise ValueError(f"image must be (H, W) with H >= 3 and W >= 1, got shape {image.shape}")
     top = image[: image.shape[0] // 3]
     if top.dtype != np.uint8:
         return float(np.percentile(top, 95))

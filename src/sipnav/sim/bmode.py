@@ -230,18 +230,27 @@ class BModeSimulator:
         return table[start:start + L * S].reshape(L, S)
 
     # ------------------------------------------------------------------------------------
+    @staticmethod
+    def _pose(R: np.ndarray, p_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``R (3, 3)``, ``p_mm (3,)`` as contiguous float64 for the kernels (which do not check shapes)."""
+        R, p_mm = np.ascontiguousarray(R, float), np.ascontiguousarray(p_mm, float)
+        if R.shape != (3, 3) or p_mm.shape != (3,):
+            raise ValueError(f"R must be (3, 3) and p_mm (3,), got shapes {R.shape} and {p_mm.shape}")
+        return R, p_mm
+
     def face_indentation_mm(self, R: np.ndarray, p_mm: np.ndarray, rise_mm: float) -> np.ndarray:
         """Indentation of the face points below the skin ``(n_lines, n_elev)`` [mm] (< 0: gap)."""
         an = self._anatomy
-        return face_indentation(self._face, np.ascontiguousarray(R, float), np.ascontiguousarray(p_mm, float),
-                                float(rise_mm), an.a_u, an.a_v, an.k_uv).reshape(self.probe.n_lines, self._n_elev)
+        R, p_mm = self._pose(R, p_mm)
+        return face_indentation(self._face, R, p_mm, float(rise_mm), an.a_u, an.a_v,
+                                an.k_uv).reshape(self.probe.n_lines, self._n_elev)
 
     def face_force_n(self, R: np.ndarray, p_mm: np.ndarray, rise_mm: float, stiffness: float) -> float:
         """Hertz-like axial force [N] of the face's indentation (:meth:`face_indentation_mm` into
         :meth:`~sipnav.sim.sensors.ForceModel.contact_force_n`, in one kernel)."""
         an = self._anatomy
-        return float(face_force(self._face, np.ascontiguousarray(R, float), np.ascontiguousarray(p_mm, float),
-                                float(rise_mm), an.a_u, an.a_v, an.k_uv, float(stiffness)))
+        R, p_mm = self._pose(R, p_mm)
+        return float(face_force(self._face, R, p_mm, float(rise_mm), an.a_u, an.a_v, an.k_uv, float(stiffness)))
 
     def polar(self, R: np.ndarray, p_mm: np.ndarray, t: float, noise_rng: np.random.Generator) -> PolarScan:
         """Render one frame on the scan-line grid.

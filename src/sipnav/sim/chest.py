@@ -92,8 +92,12 @@ class Chest:
         The skin is quadratic, so the hit is the smallest positive root of a
         quadratic in the ray parameter.
         """
-        return ray_skin_distance(np.ascontiguousarray(origins, dtype=float), np.ascontiguousarray(directions, dtype=float),
-                                 float(rise_mm), self._a_u, self._a_v, self._k_uv)
+        origins = np.ascontiguousarray(origins, dtype=float)
+        directions = np.ascontiguousarray(directions, dtype=float)
+        if origins.ndim != 2 or origins.shape[1] != 3 or directions.shape != origins.shape:
+            raise ValueError(f"origins and directions must both be (N, 3), got shapes {origins.shape} and "
+                             f"{directions.shape}")
+        return ray_skin_distance(origins, directions, float(rise_mm), self._a_u, self._a_v, self._k_uv)
 
     # --- breathing ------------------------------------------------------------------------
     def breathing(self, t: float) -> tuple[float, float]:
