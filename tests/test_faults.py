@@ -220,7 +220,7 @@ def test_blank_frames_are_not_segmented_into_a_giant_shadow():
 def test_near_field_level_is_numpys_percentile():
     """The gate's histogram form of the 95th percentile must be np.percentile's, to the bit, on frames of many
     sizes and contents (ties, constant frames, one row); every top third of 1-60 pixels, where the interpolation's
-    two branches and the last-pixel clamp decide; other dtypes go to np.percentile itself; no column is refused."""
+    two branches decide; other dtypes go to np.percentile itself; no column is refused."""
     from sipnav.perception.quality import near_field_level
 
     rng = np.random.default_rng(7)

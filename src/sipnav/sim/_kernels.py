@@ -86,16 +86,22 @@ def undeform_depth(d_obs, delta, wall, c):
     return shallow if shallow <= wall else d_obs - c * delta
 
 
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _point_indentation(face, n, R, p, rise, a_u, a_v, k_uv):
+    """Indentation [mm] below the risen skin of the probe-frame point ``face[n]`` at the pose ``R, p``."""
+    x, y, z = face[n, 0], face[n, 1], face[n, 2]
+    cx = R[0, 0] * x + R[0, 1] * y + R[0, 2] * z + p[0]
+    cy = R[1, 0] * x + R[1, 1] * y + R[1, 2] * z + p[1]
+    cz = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z + p[2]
+    return skin_height(cx, cy, a_u, a_v, k_uv) + rise - cz
+
+
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def face_indentation(face, R, p, rise, a_u, a_v, k_uv):
     """Indentation [mm] below the risen skin of probe-frame points ``face (N, 3)`` at the pose ``R, p`` (< 0: gap)."""
     out = np.empty(face.shape[0])
     for n in range(face.shape[0]):
-        x, y, z = face[n, 0], face[n, 1], face[n, 2]
-        cx = R[0, 0] * x + R[0, 1] * y + R[0, 2] * z + p[0]
-        cy = R[1, 0] * x + R[1, 1] * y + R[1, 2] * z + p[1]
-        cz = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z + p[2]
-        out[n] = skin_height(cx, cy, a_u, a_v, k_uv) + rise - cz
+        out[n] = _point_indentation(face, n, R, p, rise, a_u, a_v, k_uv)
     return out
 
 
@@ -105,11 +111,7 @@ def face_force(face, R, p, rise, a_u, a_v, k_uv, stiffness):
     1 kHz path; the same operations in the same order, so the same bits)."""
     acc = 0.0
     for n in range(face.shape[0]):
-        x, y, z = face[n, 0], face[n, 1], face[n, 2]
-        cx = R[0, 0] * x + R[0, 1] * y + R[0, 2] * z + p[0]
-        cy = R[1, 0] * x + R[1, 1] * y + R[1, 2] * z + p[1]
-        cz = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z + p[2]
-        d = skin_height(cx, cy, a_u, a_v, k_uv) + rise - cz
+        d = _point_indentation(face, n, R, p, rise, a_u, a_v, k_uv)
         if d > 0:
             acc += d * math.sqrt(d)
     return stiffness * acc / max(face.shape[0], 1)
