@@ -200,6 +200,19 @@ def cmd_pseudo_label(args: argparse.Namespace) -> int:
     return 0
 
 
+def _shadow_rule(args: argparse.Namespace):
+    """The Segmenter's rib-shadow rule of ``--shadow-rule on|off``."""
+    from .lusnet.infer import DEFAULT_SHADOW_RULE
+
+    return DEFAULT_SHADOW_RULE if args.shadow_rule == "on" else None
+
+
+def _add_shadow_rule(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--shadow-rule", choices=("on", "off"), default="on",
+                   help="on: drop rib-shadow components that begin well below the pleural line or are a few mm^2 "
+                        "small (sipnav.perception.plausibility); off: the network's masks as they are")
+
+
 def cmd_evaluate_real(args: argparse.Namespace) -> int:
     from .lusnet.data import DatasetError
     from .lusnet.evaluate_real import evaluate_real
@@ -214,7 +227,8 @@ def cmd_evaluate_real(args: argparse.Namespace) -> int:
             if not name or not path or not Path(path).is_file():
                 raise CliError(f"--compare {item!r}: expected NAME=WEIGHTS with an existing weights file")
             try:
-                r = evaluate_real(Segmenter(path, backend="torch", threads=args.threads), Path(args.data), args.split,
+                r = evaluate_real(Segmenter(path, backend="torch", threads=args.threads, shadow_rule=_shadow_rule(args)),
+                                  Path(args.data), args.split,
                                   args.prior_split or None, args.geometry, subjects=people)
             except (FanError, DatasetError) as exc:
                 raise CliError(str(exc)) from exc
@@ -231,7 +245,8 @@ def cmd_evaluate_real(args: argparse.Namespace) -> int:
             Path(args.out).parent.mkdir(parents=True, exist_ok=True)
             Path(args.out).write_text(text)
         return 0
-    seg = Segmenter(args.weights, backend="torch" if args.weights else "onnx", threads=args.threads)
+    seg = Segmenter(args.weights, backend="torch" if args.weights else "onnx", threads=args.threads,
+                    shadow_rule=_shadow_rule(args))
     try:
         result = evaluate_real(seg, Path(args.data), args.split, args.prior_split or None, args.geometry, subjects=people)
     except (FanError, DatasetError) as exc:
@@ -284,7 +299,7 @@ def cmd_segment(args: argparse.Namespace) -> int:
 
     from .perception.fan import FanError
 
-    seg = Segmenter(args.weights, backend=args.backend, onnx_path=args.onnx)
+    seg = Segmenter(args.weights, backend=args.backend, onnx_path=args.onnx, shadow_rule=_shadow_rule(args))
     try:
         n = segment_paths([Path(p) for p in args.paths], Path(args.out), seg, every=args.every, geometry=args.geometry,
                           depth_mm=args.depth_mm, radius_mm=args.radius_mm)
@@ -875,6 +890,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--compare", action="append", default=None,
                    help="NAME=WEIGHTS (repeatable): a markdown table of these models and the prior")
     p.add_argument("--subjects", default=None, help="only these people's frames of the split (comma-separated)")
+    _add_shadow_rule(p)
     p.set_defaults(func=cmd_evaluate_real)
 
     p = sub.add_parser("realism", help="statistics of simulated vs real frames and a sim-vs-real classifier")
@@ -906,6 +922,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="physical: find the fan, resample it to the network's mm grid; bbox: squash its bounding box")
     p.add_argument("--depth-mm", type=float, default=None, help="imaging depth of the frames, if known")
     p.add_argument("--radius-mm", type=float, default=None, help="probe face radius (default 50 mm) when the depth is not known")
+    _add_shadow_rule(p)
     p.set_defaults(func=cmd_segment)
 
     p = sub.add_parser("capacity", help="width, depth and internal resolution against Dice on real frames "

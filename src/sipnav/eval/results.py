@@ -104,8 +104,17 @@ JOBS: tuple[Job, ...] = (
     Job("lusnet_real", (("label", "build", "--splits", REAL_SPLITS, "--out", "results/real_labels"),
                         ("evaluate-real", "--data", "results/real_labels", "--split", "test",
                          "--out", "results/real_eval/test.json"),
+                        ("evaluate-real", "--data", "results/real_labels", "--split", "test", "--shadow-rule", "off",
+                         "--out", "results/real_eval/test_no_shadow_rule.json"),
+                        ("evaluate-real", "--data", "results/real_labels", "--split", "validation", "--prior-split", "",
+                         "--out", "results/real_eval/validation.json"),
+                        ("evaluate-real", "--data", "results/real_labels", "--split", "validation", "--prior-split", "",
+                         "--shadow-rule", "off", "--out", "results/real_eval/validation_no_shadow_rule.json"),
                         ("evaluate-real", "--data", "results/real_labels", "--split", "test", "--geometry", "bbox")),
-        {"results/real_eval/test.json": "docs/results/lusnet_real_test.json"},
+        {"results/real_eval/test.json": "docs/results/lusnet_real_test.json",
+         "results/real_eval/test_no_shadow_rule.json": "docs/results/lusnet_real_test_no_shadow_rule.json",
+         "results/real_eval/validation.json": "docs/results/lusnet_real_validation.json",
+         "results/real_eval/validation_no_shadow_rule.json": "docs/results/lusnet_real_validation_no_shadow_rule.json"},
         stdout_json="docs/results/lusnet_real_test_bbox.json"),
     Job("lusnet_real_compare", (
         # the shipped model's recipe (README, LUS-Net); every training resumes a finished run instead of repeating it

@@ -16,7 +16,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..perception.plausibility import ShadowRule, filter_rib_shadows
 from .model import CLASSES
+
+#: The rib-shadow rule a :class:`Segmenter` applies by default.
+DEFAULT_SHADOW_RULE = ShadowRule()
 
 __all__ = ["Segmenter", "Segmentation", "default_weights_path", "default_onnx_path", "export_onnx", "fan_bbox"]
 
@@ -163,6 +167,7 @@ class Segmenter:
         threshold: float = 0.5,
         branches: str = "auto",
         layout: str = "auto",
+        shadow_rule: "ShadowRule | None" = DEFAULT_SHADOW_RULE,
     ) -> None:
         from .weights import load_lusnet
 
@@ -176,6 +181,9 @@ class Segmenter:
             raise ValueError(f"threads={threads!r} must be an integer >= 1")
         if not 0.0 < threshold < 1.0:
             raise ValueError(f"threshold={threshold!r} must lie in (0, 1)")
+        if shadow_rule is not None and not isinstance(shadow_rule, ShadowRule):
+            raise ValueError(f"shadow_rule={shadow_rule!r}, expected a ShadowRule or None")
+        self.shadow_rule = shadow_rule
         self.weights = Path(weights) if weights is not None else default_weights_path()
         self.model, self.meta = load_lusnet(self.weights)
         self.size = tuple(self.model.config.input_size)
@@ -267,6 +275,8 @@ class Segmenter:
         h, w = self.size
         x = cv2.resize(crop, (w, h), interpolation=cv2.INTER_AREA).astype(np.float32)[None, None] / 255.0
         prob_small = self._probabilities(x)
+        if not crop_fan and (H, W) == (h, w):  # a frame on the network's own grid: its millimetres are known
+            prob_small = self._plausible(prob_small, self.network_geometry())
         prob = np.zeros((len(CLASSES), H, W), np.float32)
         for c in range(len(CLASSES)):
             prob[c, y0:y1, x0:x1] = cv2.resize(prob_small[c], (x1 - x0, y1 - y0), interpolation=cv2.INTER_LINEAR)
@@ -291,6 +301,15 @@ class Segmenter:
         np.exp(z, out=z)
         z += 1.0
         return np.divide(1.0, z, out=z)
+
+    def _plausible(self, prob: np.ndarray, geometry) -> np.ndarray:
+        """``prob (C, h, w)`` on ``geometry``'s grid with the implausible rib-shadow components' probabilities
+        set to 0 (``self.shadow_rule``; in place, returned)."""
+        if self.shadow_rule is not None:
+            rs = prob[1] > self.threshold
+            drop = rs & ~filter_rib_shadows(prob[0] > self.threshold, rs, geometry, self.shadow_rule)
+            prob[1][drop] = 0.0
+        return prob
 
     def _segmentation(self, prob: np.ndarray) -> Segmentation:
         return Segmentation(pl=prob[0] > self.threshold, rs=prob[1] > self.threshold, prob=prob)
@@ -320,7 +339,7 @@ class Segmenter:
         src = cv2.GaussianBlur(image, (0, 0), 0.45 * shrink) if shrink > 1.2 else image
         grid = cv2.warpAffine(src, to_frame, (net.width, net.height), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                               borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        prob_grid = self._probabilities(grid.astype(np.float32)[None, None] / 255.0).astype(np.float32)
+        prob_grid = self._plausible(self._probabilities(grid.astype(np.float32)[None, None] / 255.0), net)
         H, W = image.shape
         prob = np.stack([cv2.warpAffine(prob_grid[c], to_frame, (W, H), flags=cv2.INTER_LINEAR,
                                         borderMode=cv2.BORDER_CONSTANT, borderValue=0.0) for c in range(len(CLASSES))])
@@ -350,4 +369,5 @@ class Segmenter:
         prob_grid = self._probabilities(x)
         if flip:  # the grid is symmetric about the beam axis (x = 0)
             prob_grid = 0.5 * (prob_grid + self._probabilities(x[..., ::-1].copy())[..., ::-1])
+        prob_grid = self._plausible(prob_grid, geometry)
         return self._segmentation(np.stack([mapping.to_source(prob_grid[c]) for c in range(len(CLASSES))]))

@@ -1,0 +1,141 @@
+"""The rib-shadow rule: a shadow begins at a rib, at the pleura or above it, and is not a speck."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from sipnav.lusnet.data import network_grid
+from sipnav.lusnet.infer import DEFAULT_SHADOW_RULE, Segmenter
+from sipnav.lusnet.model import LUSNet, LUSNetConfig
+from sipnav.lusnet.weights import save_lusnet
+from sipnav.perception.plausibility import ShadowRule, filter_rib_shadows
+
+G = network_grid()
+
+
+def _rows(z0_mm, z1_mm):
+    return slice(int(round((z0_mm - G.z_min_mm) / G.dz_mm)), int(round((z1_mm - G.z_min_mm) / G.dz_mm)))
+
+
+def _cols(x0_mm, x1_mm):
+    return slice(int(round((x0_mm - G.x_min_mm) / G.dx_mm)), int(round((x1_mm - G.x_min_mm) / G.dx_mm)))
+
+
+def _scene():
+    """A pleural line at 20 mm between two rib shadows that begin at 14 mm (ribs), a dark column that begins
+    at 60 mm (far field) and a 3 x 3 mm speck at 15 mm."""
+    pl = np.zeros((G.height, G.width), bool)
+    rs = np.zeros_like(pl)
+    pl[_rows(19, 21), _cols(-12, 12)] = True
+    rib_left, rib_right = (_rows(14, 95), _cols(-30, -14)), (_rows(14, 95), _cols(14, 30))
+    far, speck = (_rows(60, 95), _cols(-8, 8)), (_rows(15, 18), _cols(-3, 0))
+    for r, c in (rib_left, rib_right, far, speck):
+        rs[r, c] = True
+    return pl, rs, rib_left, rib_right, far, speck
+
+
+def test_shadows_that_begin_below_the_pleura_and_specks_are_dropped_rib_shadows_kept():
+    pl, rs, rib_left, rib_right, far, speck = _scene()
+    before = rs.copy()
+    out = filter_rib_shadows(pl, rs, G)
+    assert out.dtype == bool and np.array_equal(rs, before)  # a new mask, the input untouched
+    assert out[rib_left].all() and out[rib_right].all()
+    assert not out[far].any() and not out[speck].any()
+    # each rule can fail on its own: off, the component it judges stays
+    assert filter_rib_shadows(pl, rs, G, ShadowRule(max_start_below_pl_mm=1e6))[far].all()
+    assert filter_rib_shadows(pl, rs, G, ShadowRule(min_area_mm2=0.0))[speck].all()
+    # the depth test has its margin: a shadow beginning 4 mm below the line stays, 6 mm below goes
+    for start, kept in ((24.0, True), (26.0, False)):
+        rs2 = np.zeros_like(rs)
+        rs2[_rows(start, 95), _cols(-8, 8)] = True
+        assert filter_rib_shadows(pl, rs2, G)[_rows(start, 95), _cols(-8, 8)].all() == kept
+
+
+def test_without_a_pleural_line_only_the_area_rule_applies():
+    pl, rs, rib_left, _, far, speck = _scene()
+    out = filter_rib_shadows(np.zeros_like(pl), rs, G)
+    assert out[rib_left].all() and out[far].all() and not out[speck].any()
+
+
+def test_a_shallow_false_piece_of_line_beside_a_true_shadow_does_not_condemn_it():
+    pl, rs, rib_left, *_ = _scene()
+    pl[:] = False
+    pl[_rows(29, 32), _cols(-12, 50)] = True  # the pleura at 30 mm, long
+    pl[_rows(4, 7), _cols(-45, -14)] = True  # a fascia at 5 mm above the left rib: most of the line beside it
+    rs[:] = False
+    rs[_rows(26, 95), _cols(-30, -14)] = True  # the left rib at 26 mm, above the pleura
+    assert filter_rib_shadows(pl, rs, G)[_rows(26, 95), _cols(-30, -14)].all()
+
+
+def test_bad_arguments_are_named():
+    pl, rs, *_ = _scene()
+    with pytest.raises(ValueError, match=r"pl \(10, 10\).*grid"):
+        filter_rib_shadows(np.zeros((10, 10), bool), rs, G)
+    for kw in ({"max_start_below_pl_mm": -1.0}, {"min_area_mm2": float("nan")}, {"window_mm": True}):
+        with pytest.raises(ValueError, match=next(iter(kw))):
+            ShadowRule(**kw)
+
+
+@pytest.fixture(scope="module")
+def segmenter_pair(tmp_path_factory):
+    torch.manual_seed(0)
+    model = LUSNet(LUSNetConfig(features=(4, 8, 16), dilations=(1, 2, 2))).eval()
+    path = save_lusnet(model, tmp_path_factory.mktemp("w") / "m.safetensors")
+    return Segmenter(path, backend="torch", threads=1), Segmenter(path, backend="torch", threads=1, shadow_rule=None)
+
+
+def test_the_segmenter_drops_implausible_shadows_with_their_probabilities(segmenter_pair, monkeypatch):
+    with_rule, without = segmenter_pair
+    assert with_rule.shadow_rule == DEFAULT_SHADOW_RULE and without.shadow_rule is None
+    pl, rs, rib_left, _, far, speck = _scene()
+    prob = np.stack([np.where(pl, 0.9, 0.1), np.where(rs, 0.8, 0.1)]).astype(np.float32)
+    for seg in segmenter_pair:  # the network's output replaced by the scene (logits of its probabilities)
+        monkeypatch.setattr(seg, "_probabilities", lambda x, p=prob: p.copy())
+    frame = np.full((G.height, G.width), 90, np.uint8)  # a frame on the network's own grid: its mm are known
+    a, b = with_rule.predict(frame, crop_fan=False), without.predict(frame, crop_fan=False)
+    assert np.array_equal(b.rs, rs) and np.array_equal(a.pl, b.pl)
+    assert a.rs[rib_left].all() and not a.rs[far].any() and not a.rs[speck].any()
+    assert np.array_equal(a.rs, a.prob[1] > with_rule.threshold)  # masks and probabilities agree
+    assert (a.prob[1][far] == 0).all() and np.array_equal(a.prob[1][rib_left], b.prob[1][rib_left])
+    # a squashed bounding box has no millimetres: the rule does not guess them
+    c = with_rule.predict(frame, crop_fan=True)
+    assert np.array_equal(c.rs, b.rs)
+    with pytest.raises(ValueError, match="shadow_rule"):
+        Segmenter(with_rule.weights, backend="torch", shadow_rule="on")
+
+
+REAL_CLIPS = Path(__file__).resolve().parents[2] / "shared" / "data" / "lus-real-cc-by" / "clips"
+
+
+@pytest.mark.skipif(not REAL_CLIPS.is_dir(), reason="the real CC BY clips are not on this machine")
+def test_on_real_validation_frames_the_rule_only_removes_false_shadows(tmp_path):
+    """The shipped network on the labelled real validation frames (never the test frames): the rule lifts the
+    rib-shadow Dice of the views without ribs and costs no frame with ribs anything."""
+    from sipnav.eval.results import REAL_SPLITS
+    from sipnav.lusnet.evaluate_real import evaluate_real
+    from sipnav.lusnet.labels import build_real_set
+
+    splits = dict(item.split("=") for item in REAL_SPLITS.split(","))
+    data = tmp_path / "real"
+    build_real_set(Path(__file__).resolve().parents[1] / "data" / "lus_real_labels" / "annotations", REAL_CLIPS, data,
+                   splits)
+    on, off = (evaluate_real(Segmenter(threads=1, shadow_rule=rule), data, "validation", None, clips_dir=REAL_CLIPS)
+               for rule in (DEFAULT_SHADOW_RULE, None))
+    assert on["net"]["dice_pl"] == off["net"]["dice_pl"]
+    assert on["net"]["dice_rs"] > off["net"]["dice_rs"] + 0.05, (on["net"], off["net"])
+    for a, b in zip(on["rows"], off["rows"]):
+        if b["label_rs"]:
+            assert a["net"]["dice_rs"] >= b["net"]["dice_rs"] - 0.005, a["id"]
+
+
+def test_a_piece_broken_off_the_bottom_of_a_rib_shadow_stays():
+    pl, rs, rib_left, *_ = _scene()
+    rs[_rows(80, 95), _cols(-30, -14)] = False  # the left rib's shadow broken at 80 mm ...
+    piece = (_rows(82, 95), _cols(-28, -16))  # ... its bottom a piece of its own
+    rs[piece] = True
+    lone = (_rows(82, 95), _cols(-8, 4))  # a dark patch as deep, beneath no rib
+    rs[lone] = True
+    out = filter_rib_shadows(pl, rs, G)
+    assert out[piece].all() and not out[lone].any()
