@@ -57,8 +57,8 @@ def filter_rib_shadows(pl: np.ndarray, rs: np.ndarray, geometry: ImageGeometry,
     """``rs`` (``(H, W)`` bool, on ``geometry``'s grid) without the components that cannot be a rib's shadow
     under ``rule``: those smaller than ``rule.min_area_mm2`` and, where ``pl`` (the pleural line's mask on the
     same grid) is not empty, those whose top lies more than ``rule.max_start_below_pl_mm`` below the pleural
-    line's depth beside them, unless at least half their width lies beneath a shadow that passes (a piece broken
-    off the bottom of a rib's shadow). Returns a new bool mask; ``rs`` is not changed."""
+    line's depth beside them, unless they lie beneath a shadow that passes (half the narrower of the two in the
+    other's columns: a piece broken off the bottom of a rib's shadow). Returns a new bool mask; ``rs`` is not changed."""
     pl, rs = np.asarray(pl), np.asarray(rs)
     shape = (geometry.height, geometry.width)
     if pl.shape != shape or rs.shape != shape:
@@ -81,7 +81,9 @@ def filter_rib_shadows(pl: np.ndarray, rs: np.ndarray, geometry: ImageGeometry,
             pl_row = max(np.median(pl_rows[near]), overall) if near.any() else overall
             deep[i] = (stats[i, cv2.CC_STAT_TOP] - pl_row) * geometry.dz_mm > rule.max_start_below_pl_mm
         ribs = np.flatnonzero(keep & ~deep)
-        for i in np.flatnonzero(deep):  # a piece broken off the bottom of a rib's shadow still belongs to it
+        width = stats[:, cv2.CC_STAT_WIDTH]
+        for i in np.flatnonzero(deep):  # a piece broken off the bottom of a rib's shadow still belongs to it:
+            # half the narrower of the two lies above / below the other
             overlap = np.minimum(right[i], right[ribs]) - np.maximum(left[i], left[ribs]) + 1
-            keep[i] = bool(np.any(overlap >= 0.5 * stats[i, cv2.CC_STAT_WIDTH]))
+            keep[i] = bool(np.any(overlap >= 0.5 * np.minimum(width[i], width[ribs])))
     return keep[lab]
