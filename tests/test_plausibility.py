@@ -139,3 +139,19 @@ def test_a_piece_broken_off_the_bottom_of_a_rib_shadow_stays():
     rs[lone] = True
     out = filter_rib_shadows(pl, rs, G)
     assert out[piece].all() and not out[lone].any()
+
+
+def test_many_components_are_judged_alike_on_either_lookup_path():
+    """Up to 255 components the kept labels are looked up in an 8-bit table, beyond it by indexing: a rib shadow
+    among 20 or 600 specks comes out the same."""
+    pl, _, *_ = _scene()
+    for specks in (20, 600):
+        rs = np.zeros_like(pl)
+        rib = (_rows(14, 95), _cols(-30, -14))
+        rs[rib] = True
+        rng = np.random.default_rng(specks)
+        r = rng.integers(0, G.height // 2, specks) * 2
+        c = rng.integers(G.width // 2 + 10, G.width // 2 + 60, specks) * 2 - G.width // 2
+        rs[r, c] = True  # single pixels two apart: each its own component
+        out = filter_rib_shadows(pl, rs, G)
+        assert out[rib].all() and out.sum() == rs[rib].sum(), specks

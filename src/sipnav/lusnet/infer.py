@@ -266,7 +266,10 @@ class Segmenter:
         """Segment one frame; masks come back at the frame's size.
 
         ``crop_fan`` crops the fan's bounding box first (for scanner frames with
-        borders); the simulator's frames are already framed that way.
+        borders); the simulator's frames are already framed that way. A frame given uncropped at the
+        network's input size goes in as it is, so the network reads it at its own grid's millimetres; the
+        rib-shadow rule (``shadow_rule``) then uses that grid. A squashed bounding box has no known scale:
+        no rule.
         """
         image = self._check(image)
         H, W = image.shape
@@ -307,8 +310,9 @@ class Segmenter:
         set to 0 (``self.shadow_rule``; in place, returned)."""
         if self.shadow_rule is not None:
             rs = prob[1] > self.threshold
-            drop = rs & ~filter_rib_shadows(prob[0] > self.threshold, rs, geometry, self.shadow_rule)
-            prob[1][drop] = 0.0
+            kept = filter_rib_shadows(prob[0] > self.threshold, rs, geometry, self.shadow_rule)
+            if np.count_nonzero(kept) != np.count_nonzero(rs):  # kept is a subset of rs
+                prob[1][rs & ~kept] = 0.0
         return prob
 
     def _segmentation(self, prob: np.ndarray) -> Segmentation:
