@@ -171,6 +171,38 @@ def test_evaluate_real_scores_the_network_and_a_location_prior(tmp_path):
         evaluate_real(seg, tmp_path / "real", "nope")
 
 
+def test_evaluate_real_scores_an_imported_set_without_split_or_scale_columns(tmp_path, capsys):
+    """Your own labelled scans, imported (no split, no mm per pixel): every frame is scored, the scale of
+    the line distance read off each frame's fan as the network's resampling reads it."""
+    from sipnav.cli import main
+    from sipnav.lusnet.evaluate_real import evaluate_real
+    from sipnav.lusnet.infer import Segmenter
+
+    write_real_set(tmp_path / "real")
+    assert main(["dataset", "import", "--images", str(tmp_path / "real" / "images"), "--pl-masks",
+                 str(tmp_path / "real" / "masks"), "--rs-masks", str(tmp_path / "real" / "masks"), "--pl-suffix=_pl",
+                 "--rs-suffix=_rs", "--out", str(tmp_path / "imp")]) == 0
+    seg = Segmenter(threads=1)
+    res = evaluate_real(seg, tmp_path / "imp", None, None)
+    ref = evaluate_real(seg, tmp_path / "real", None, None)  # the same frames with the manifest's scale
+    assert res["frames"] == 4 and {r["mm_per_px_from"] for r in res["rows"]} == {"fan"}
+    assert {r["mm_per_px_from"] for r in ref["rows"]} == {"manifest"}
+    assert res["net"]["dice_pl"] == pytest.approx(ref["net"]["dice_pl"])
+    assert res["net"]["pl_line_mm"] == pytest.approx(ref["net"]["pl_line_mm"], rel=0.02)
+    deeper = evaluate_real(seg, tmp_path / "imp", None, None, depth_mm=200.0)
+    img = cv2.imread(str(tmp_path / "imp" / "images" / f"{deeper['rows'][0]['id']}.png"), cv2.IMREAD_GRAYSCALE)
+    assert deeper["rows"][0]["mm_per_px"] == pytest.approx(200.0 / detect_fan(img).depth_px)
+    capsys.readouterr()
+    assert main(["evaluate-real", "--data", str(tmp_path / "imp"), "--split", "all", "--prior-split", "",
+                 "--threads", "1"]) == 0
+    assert '"frames": 4' in capsys.readouterr().out
+    assert main(["evaluate-real", "--data", str(tmp_path / "imp"), "--threads", "1"]) == 2
+    assert "--split all" in capsys.readouterr().err
+    assert main(["evaluate-real", "--data", str(tmp_path / "imp"), "--split", "all", "--prior-split", "",
+                 "--depth-mm", "-3"]) == 2
+    assert "depth_mm=-3" in capsys.readouterr().err
+
+
 def test_line_distance_is_the_offset_of_two_lines_in_mm():
     from sipnav.lusnet.metrics import line_distance_mm
 

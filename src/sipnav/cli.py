@@ -220,6 +220,8 @@ def cmd_evaluate_real(args: argparse.Namespace) -> int:
     from .perception.fan import FanError
 
     people = _names(args.subjects) if args.subjects else None
+    split = None if args.split in ("all", "") else args.split
+    scale = {"depth_mm": args.depth_mm, "face_radius_mm": args.radius_mm}
     if args.compare:
         rows = []
         for item in args.compare:
@@ -228,8 +230,8 @@ def cmd_evaluate_real(args: argparse.Namespace) -> int:
                 raise CliError(f"--compare {item!r}: expected NAME=WEIGHTS with an existing weights file")
             try:
                 r = evaluate_real(Segmenter(path, backend="torch", threads=args.threads, shadow_rule=_shadow_rule(args)),
-                                  Path(args.data), args.split,
-                                  args.prior_split or None, args.geometry, subjects=people)
+                                  Path(args.data), split, args.prior_split or None, args.geometry, subjects=people,
+                                  **scale)
             except (FanError, DatasetError) as exc:
                 raise CliError(str(exc)) from exc
             rows.append((name, r["net"]))
@@ -248,7 +250,8 @@ def cmd_evaluate_real(args: argparse.Namespace) -> int:
     seg = Segmenter(args.weights, backend="torch" if args.weights else "onnx", threads=args.threads,
                     shadow_rule=_shadow_rule(args))
     try:
-        result = evaluate_real(seg, Path(args.data), args.split, args.prior_split or None, args.geometry, subjects=people)
+        result = evaluate_real(seg, Path(args.data), split, args.prior_split or None, args.geometry, subjects=people,
+                               **scale)
     except (FanError, DatasetError) as exc:
         raise CliError(str(exc)) from exc
     for key in ("net", "prior"):
@@ -880,8 +883,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("evaluate-real", help="LUS-Net and a location prior on labelled real frames (Dice, PL line mm)")
     p.add_argument("--data", default="results/real_labels", help="labelled real set (sipnav label build)")
-    p.add_argument("--split", default="test")
+    p.add_argument("--split", default="test", help="the frames of this split ('all': every frame, e.g. of a set "
+                                                  "made by 'sipnav dataset import', which has no split column)")
     p.add_argument("--prior-split", default="validation", help="frames the location prior is made of ('' = none)")
+    p.add_argument("--depth-mm", type=float, default=None, help="imaging depth of the frames, if known")
+    p.add_argument("--radius-mm", type=float, default=None,
+                   help="probe face radius (default 50 mm) when the depth is not known")
     p.add_argument("--weights", default=None, help="safetensors weights (default: the shipped model, ONNX)")
     p.add_argument("--geometry", choices=("physical", "bbox"), default="physical",
                    help="physical: the fan resampled to the network's mm grid; bbox: its bounding box squashed")

@@ -1,7 +1,9 @@
 """LUS-Net on labelled real frames: Dice at the frames' own resolution, the PL as a line, and a prior.
 
-The data set is the project's layout with ``mm_per_px`` and ``split`` columns (what
-``sipnav label build`` writes). Each frame is segmented at the network's physical scale
+The data set is the project's layout (what ``sipnav label build`` or ``sipnav dataset import`` writes).
+A ``split`` column chooses the frames (``split=None``: all of them, e.g. an imported set); an
+``mm_per_px`` column gives each frame's scale, else it comes from the frame's fan (``depth_mm``, else
+``face_radius_mm``, as the network's resampling takes it). Each frame is segmented at the network's physical scale
 (:meth:`~sipnav.lusnet.infer.Segmenter.predict_physical`) or, for comparison, with its
 fan's bounding box squashed to the input size (``geometry="bbox"``, the old way).
 
@@ -18,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..perception.fan import Fan, FanError, detect_fan, resample_to_grid
+from ..perception.fan import Fan, FanError, detect_fan, mm_per_px, resample_to_grid
 from .data import DatasetError, load_sample, read_manifest
 from .metrics import dice, line_distance_mm
 
@@ -29,7 +31,8 @@ def _split(samples, split: str | None, root) -> list:
     if split is None:
         return samples
     if any("split" not in s.meta for s in samples):
-        raise DatasetError(f"data set {str(root)!r}: no 'split' column (build it with 'sipnav label build')")
+        raise DatasetError(f"data set {str(root)!r}: no 'split' column to choose split {split!r} from (write one, "
+                           "or score all frames: split=None, --split all; no prior: --prior-split '')")
     out = [s for s in samples if s.meta["split"] == split]
     if not out:
         raise DatasetError(f"data set {str(root)!r}: no samples in split {split!r} "
@@ -91,13 +94,33 @@ def _summary(rows: list[dict], key: str) -> dict:
             "pl_line_mm": float(np.mean(line)) if line else float("nan"), "pl_missed": missed}
 
 
+def _scale_of(sample, img, depth_mm, face_radius_mm) -> tuple[float, str]:
+    """A frame's mm per pixel and where it came from: its manifest's ``mm_per_px``, else its fan."""
+    raw = sample.meta.get("mm_per_px", "")
+    if raw not in ("", None):
+        try:
+            s_mm = float(raw)
+        except ValueError as exc:
+            raise DatasetError(f"{sample.id}: mm_per_px={raw!r} is not a number") from exc
+        if not (math.isfinite(s_mm) and s_mm > 0):
+            raise DatasetError(f"{sample.id}: mm_per_px={raw!r}, expected a positive number")
+        return s_mm, "manifest"
+    try:
+        return mm_per_px(detect_fan(img), depth_mm, face_radius_mm), "fan"
+    except FanError as exc:
+        raise DatasetError(f"{sample.id}: no mm_per_px column and {exc}") from exc
+
+
 def evaluate_real(segmenter, data: str | Path, split: str | None = "test", prior_split: str | None = "validation",
                   geometry: str = "physical", clips_dir: str | Path | None = "../shared/data/lus-real-cc-by/clips",
-                  subjects: list[str] | None = None) -> dict:
+                  subjects: list[str] | None = None, depth_mm: float | None = None,
+                  face_radius_mm: float | None = None) -> dict:
     """Scores of ``segmenter`` (a :class:`~sipnav.lusnet.infer.Segmenter`) and of the location prior on
     the ``split`` frames (None: all; ``subjects``: only these people's) of a labelled real data set: per
     frame and mean (Dice per class at the frames' resolution; the PL line distance in mm over frames where
-    both lines exist, and how many frames with a labelled PL got none)."""
+    both lines exist, and how many frames with a labelled PL got none). ``depth_mm`` / ``face_radius_mm``:
+    the frames' imaging depth or probe radius where known (the network's resampling and, without an
+    ``mm_per_px`` column, the scale of the line distance)."""
     if geometry not in ("physical", "bbox"):
         raise ValueError(f"geometry={geometry!r}: expected 'physical' or 'bbox'")
     root = Path(data)
@@ -112,18 +135,16 @@ def evaluate_real(segmenter, data: str | Path, split: str | None = "test", prior
     rows = []
     for s in test:
         img, masks = load_sample(s)
-        try:
-            s_mm = float(s.meta.get("mm_per_px", "nan"))
-        except ValueError as exc:
-            raise DatasetError(f"{s.id}: mm_per_px={s.meta.get('mm_per_px')!r} is not a number") from exc
-        if not (math.isfinite(s_mm) and s_mm > 0):
-            raise DatasetError(f"{s.id}: needs a positive mm_per_px column, got {s.meta.get('mm_per_px')!r}")
-        seg = segmenter.predict_physical(img) if geometry == "physical" else segmenter.predict(img, crop_fan=True)
+        s_mm, scale_from = _scale_of(s, img, depth_mm, face_radius_mm)
+        if geometry == "physical":
+            seg = segmenter.predict_physical(img, depth_mm=depth_mm, face_radius_mm=face_radius_mm)
+        else:
+            seg = segmenter.predict(img, crop_fan=True)
         row = {"id": s.id, "subject": s.subject, "label_pl": bool(masks[0].any()), "label_rs": bool(masks[1].any()),
-               "net": _scores(seg.pl, seg.rs, masks, s_mm)}
+               "mm_per_px": s_mm, "mm_per_px_from": scale_from, "net": _scores(seg.pl, seg.rs, masks, s_mm)}
         if prior is not None:
             fan = _fan_of(s, img, clips_dir)
-            _, mapping = resample_to_grid(img, fan, grid)
+            _, mapping = resample_to_grid(img, fan, grid, depth_mm, face_radius_mm)
             row["prior"] = _scores(mapping.to_source(prior[0]), mapping.to_source(prior[1]), masks, s_mm)
         rows.append(row)
     out = {"split": split, "frames": len(rows), "clips": len({r["id"].rsplit("_f", 1)[0] for r in rows}),
