@@ -187,7 +187,8 @@ def test_evaluate_real_scores_an_imported_set_without_split_or_scale_columns(tmp
     ref = evaluate_real(seg, tmp_path / "real", None, None)  # the same frames with the manifest's scale
     assert res["frames"] == 4 and {r["mm_per_px_from"] for r in res["rows"]} == {"fan"}
     assert {r["mm_per_px_from"] for r in ref["rows"]} == {"manifest"}
-    assert res["net"]["dice_pl"] == pytest.approx(ref["net"]["dice_pl"])
+    for a, b in zip(res["rows"], ref["rows"]):  # the fan's scale is the one the labels were drawn at
+        assert a["mm_per_px"] == pytest.approx(b["mm_per_px"], rel=0.02)
     assert res["net"]["pl_line_mm"] == pytest.approx(ref["net"]["pl_line_mm"], rel=0.02)
     deeper = evaluate_real(seg, tmp_path / "imp", None, None, depth_mm=200.0)
     img = cv2.imread(str(tmp_path / "imp" / "images" / f"{deeper['rows'][0]['id']}.png"), cv2.IMREAD_GRAYSCALE)

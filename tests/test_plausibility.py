@@ -53,6 +53,32 @@ def test_shadows_that_begin_below_the_pleura_and_specks_are_dropped_rib_shadows_
         assert filter_rib_shadows(pl, rs2, G)[_rows(start, 95), _cols(-8, 8)].all() == kept
 
 
+def test_the_area_is_in_mm2_of_the_grid_s_pixels():
+    """The grid's pixels are not square (0.65 x 0.42 mm): a 5 x 9 mm patch (45 mm^2) is too small, 6 x 10 mm
+    (60 mm^2) is not."""
+    assert G.dx_mm / G.dz_mm > 1.3
+    pl = np.zeros((G.height, G.width), bool)
+    for (w, h), kept in (((5.0, 9.0), False), ((6.0, 10.0), True)):
+        rs = np.zeros_like(pl)
+        rs[_rows(15, 15 + h), _cols(-3, -3 + w)] = True
+        area = rs.sum() * G.dx_mm * G.dz_mm
+        assert abs(area - w * h) < 0.2 * w * h
+        assert filter_rib_shadows(pl, rs, G).any() == kept, (w, h, area)
+
+
+def test_the_pleural_line_s_depth_is_read_beside_the_shadow():
+    """A pleural line at 40 mm beside a shadow that begins at 43 mm keeps it, though most of the line lies at
+    10 mm elsewhere; the same piece 20 mm to the side (beyond the 15 mm window) does not."""
+    rs = np.zeros((G.height, G.width), bool)
+    shadow = (_rows(43, 95), _cols(-40, -30))
+    rs[shadow] = True
+    for x0, kept in ((-28.0, True), (-10.0, False)):
+        pl = np.zeros_like(rs)
+        pl[_rows(39, 41), _cols(x0, x0 + 8)] = True  # the line beside the shadow, at 40 mm
+        pl[_rows(9, 11), _cols(20, 80)] = True  # most of the line, at 10 mm, far away
+        assert filter_rib_shadows(pl, rs, G)[shadow].all() == kept, x0
+
+
 def test_without_a_pleural_line_only_the_area_rule_applies():
     pl, rs, rib_left, _, far, speck = _scene()
     out = filter_rib_shadows(np.zeros_like(pl), rs, G)
@@ -135,10 +161,31 @@ def test_a_piece_broken_off_the_bottom_of_a_rib_shadow_stays():
     rs[_rows(80, 95), _cols(-30, -14)] = False  # the left rib's shadow broken at 80 mm ...
     piece = (_rows(82, 95), _cols(-28, -16))  # ... its bottom a piece of its own
     rs[piece] = True
-    lone = (_rows(82, 95), _cols(-8, 4))  # a dark patch as deep, beneath no rib
+    lone = (_rows(82, 95), _cols(33, 45))  # a dark patch as deep, beneath no rib (its own component)
     rs[lone] = True
     out = filter_rib_shadows(pl, rs, G)
     assert out[piece].all() and not out[lone].any()
+    # a narrow rib shadow ending above a wide dark region that goes on below it: the region continues it
+    rs = np.zeros_like(pl)
+    rs[_rows(14, 40), _cols(-30, -22)] = True
+    wide = (_rows(42, 95), _cols(-45, -5))
+    rs[wide] = True
+    assert filter_rib_shadows(pl, rs, G)[wide].all()
+    # a rib shadow slanting outwards (a convex fan) does not claim a patch beside its lower part
+    rs = np.zeros_like(pl)
+    for z in np.arange(14, 95, G.dz_mm / 2):
+        shift = -30 * (z - 14) / 81
+        rs[_rows(z, z + G.dz_mm), _cols(-30 + shift, -14 + shift)] = True
+    beside = (_rows(75, 95), _cols(-30, -10))
+    rs[beside] = True
+    out = filter_rib_shadows(pl, rs, G)
+    assert out[_rows(14, 20), _cols(-30, -14)].any() and not out[beside].any()
+    # nor does a shadow whose bottom spans a patch that begins far above that bottom (inside a U)
+    rs = np.zeros_like(pl)
+    rs[_rows(14, 95), _cols(-40, -34)] = rs[_rows(14, 95), _cols(-16, -10)] = rs[_rows(85, 95), _cols(-40, -10)] = True
+    inside = (_rows(50, 75), _cols(-28, -22))
+    rs[inside] = True
+    assert not filter_rib_shadows(pl, rs, G)[inside].any()
 
 
 def test_many_components_are_judged_alike_on_either_lookup_path():

@@ -60,15 +60,17 @@ def _fan_of(sample, img, clips_dir):
         raise DatasetError(f"{sample.id}: {exc}") from exc
 
 
-def location_prior(samples, geometry, clips_dir=None) -> np.ndarray:
+def location_prior(samples, geometry, clips_dir=None, depth_mm: float | None = None,
+                   face_radius_mm: float | None = None) -> np.ndarray:
     """``(2, h, w)`` bool: the most frequent places of PL and RS on the network's grid in these frames,
-    as large as their mean labelled area (a thin PL is rarely at one place in half the frames)."""
+    as large as their mean labelled area (a thin PL is rarely at one place in half the frames); each frame
+    laid on the grid at the scale of ``depth_mm`` / ``face_radius_mm`` (as the frames it is mapped into)."""
     acc = np.zeros((2, geometry.height, geometry.width))
     for s in samples:
         img, masks = load_sample(s)
         fan = _fan_of(s, img, clips_dir)
         for c in range(2):
-            grid, _ = resample_to_grid(masks[c] * 255, fan, geometry)
+            grid, _ = resample_to_grid(masks[c] * 255, fan, geometry, depth_mm, face_radius_mm)
             acc[c] += grid > 127
     freq = acc / len(samples)
     out = np.zeros(freq.shape, bool)
@@ -131,7 +133,8 @@ def evaluate_real(segmenter, data: str | Path, split: str | None = "test", prior
         if not test:
             raise DatasetError(f"data set {str(root)!r}: no frames of {subjects} in split {split!r}")
     grid = segmenter.network_geometry()
-    prior = location_prior(_split(samples, prior_split, root), grid, clips_dir) if prior_split else None
+    prior = (location_prior(_split(samples, prior_split, root), grid, clips_dir, depth_mm, face_radius_mm)
+             if prior_split else None)
     rows = []
     for s in test:
         img, masks = load_sample(s)

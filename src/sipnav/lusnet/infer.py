@@ -154,6 +154,12 @@ class Segmenter:
         choice; ``None`` with the torch backend). Measured with ``sipnav bench seg`` on a 2-core AVX-512
         Xeon, one thread: the shipped (4, 8, 16, 24) network 5.3 ms plain against 5.8 ms blocked, the full
         (8, 16, 32, 48) one 12.6 against 10.4 ms. The two layouts' logits differ by rounding (about 1e-5).
+    shadow_rule: a :class:`~sipnav.perception.plausibility.ShadowRule` (default: its defaults) or None. Where
+        the frame's millimetres are known (:meth:`predict_physical`, :meth:`predict_on_geometry`, and
+        :meth:`predict` of an uncropped frame at the network's input size, which the network reads at its own
+        grid's millimetres: ``crop_fan=False``), rib-shadow components that cannot be a rib's shadow (beginning
+        well below the pleural line, or a few mm^2 small) are removed, their probabilities set to 0
+        (:func:`~sipnav.perception.plausibility.filter_rib_shadows`). None: the network's masks as they are.
     """
 
     LAYOUTS = ("auto", "nchwc", "plain")

@@ -7,8 +7,8 @@ patch between B-lines, attenuation. So is a speck a few square millimetres large
 its shadow reaches the bottom of the scan, hundreds of square millimetres in any view.
 
 :func:`filter_rib_shadows` removes the shadow components (8-connected) of a frame on a probe-frame grid in
-millimetres that break either rule; a piece broken off the bottom of a rib's shadow (beneath one that passes)
-stays. Measured on the real validation frames with the shipped network (``data/lus_real_labels``, 44 frames of
+millimetres that break either rule; a piece broken off the bottom of a rib's shadow (it begins near the bottom
+of one that passes, under the columns that one fills there) stays. Measured on the real validation frames with the shipped network (``data/lus_real_labels``, 44 frames of
 5 people, before the rule was chosen): the predicted shadows of 50 mm^2 or more that lie mostly inside a
 labelled one began at most 3.2 mm below the pleural line beside them (but for one such broken-off piece); the
 false ones of the views without ribs began 8-80 mm below it or were smaller than 45 mm^2. The defaults (5 mm,
@@ -39,17 +39,39 @@ class ShadowRule:
         deeper (a shallow false piece of line beside a true shadow cannot condemn it).
     min_area_mm2: its area must be at least this.
     window_mm: how far to either side of the component the pleural line's depth is read.
+    beneath_mm: a component that fails the depth test still counts as part of a passing shadow (broken off its
+        bottom) when it begins at most this far above that shadow's bottom and shares half the columns that the
+        shadow fills in its lowest ``beneath_mm`` (half of the narrower of the two).
     """
 
     max_start_below_pl_mm: float = 5.0
     min_area_mm2: float = 50.0
     window_mm: float = 15.0
+    beneath_mm: float = 10.0
 
     def __post_init__(self) -> None:
-        for name in ("max_start_below_pl_mm", "min_area_mm2", "window_mm"):
+        for name in ("max_start_below_pl_mm", "min_area_mm2", "window_mm", "beneath_mm"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v < 0:
                 raise ValueError(f"ShadowRule: {name}={v!r}, expected a finite number >= 0")
+
+
+def _beneath(i: int, j: int, lab: np.ndarray, stats: np.ndarray, band: int, bottoms: dict) -> bool:
+    """Component ``i`` continues component ``j`` downwards: it begins no higher than ``band`` rows above ``j``'s
+    bottom, and half the narrower of ``i``'s columns and the columns ``j`` fills in its lowest ``band`` rows are
+    shared (a slanted shadow's wide box does not claim a patch beside its lower part)."""
+    top_i = stats[i, cv2.CC_STAT_TOP]
+    bottom_j = stats[j, cv2.CC_STAT_TOP] + stats[j, cv2.CC_STAT_HEIGHT]  # one past its last row
+    if top_i < bottom_j - band:
+        return False
+    if j not in bottoms:
+        c0 = stats[j, cv2.CC_STAT_LEFT]
+        rows = slice(max(bottom_j - band, stats[j, cv2.CC_STAT_TOP]), bottom_j)
+        bottoms[j] = c0 + np.flatnonzero((lab[rows, c0:c0 + stats[j, cv2.CC_STAT_WIDTH]] == j).any(axis=0))
+    cols_j = bottoms[j]
+    left_i, width_i = stats[i, cv2.CC_STAT_LEFT], stats[i, cv2.CC_STAT_WIDTH]
+    shared = np.count_nonzero((cols_j >= left_i) & (cols_j < left_i + width_i))
+    return shared >= 0.5 * min(width_i, cols_j.size)
 
 
 def filter_rib_shadows(pl: np.ndarray, rs: np.ndarray, geometry: ImageGeometry,
@@ -57,8 +79,8 @@ def filter_rib_shadows(pl: np.ndarray, rs: np.ndarray, geometry: ImageGeometry,
     """``rs`` (``(H, W)`` bool, on ``geometry``'s grid) without the components that cannot be a rib's shadow
     under ``rule``: those smaller than ``rule.min_area_mm2`` and, where ``pl`` (the pleural line's mask on the
     same grid) is not empty, those whose top lies more than ``rule.max_start_below_pl_mm`` below the pleural
-    line's depth beside them, unless they lie beneath a shadow that passes (half the narrower of the two in the
-    other's columns: a piece broken off the bottom of a rib's shadow). Returns a new bool mask; ``rs`` is not changed."""
+    line's depth beside them, unless they continue a shadow that passes downwards (a piece broken off its bottom:
+    ``rule.beneath_mm``). Returns a new bool mask; ``rs`` is not changed."""
     pl, rs = np.asarray(pl), np.asarray(rs)
     shape = (geometry.height, geometry.width)
     if pl.shape != shape or rs.shape != shape:
@@ -81,11 +103,10 @@ def filter_rib_shadows(pl: np.ndarray, rs: np.ndarray, geometry: ImageGeometry,
             pl_row = max(np.median(pl_rows[near]), overall) if near.any() else overall
             deep[i] = (stats[i, cv2.CC_STAT_TOP] - pl_row) * geometry.dz_mm > rule.max_start_below_pl_mm
         ribs = np.flatnonzero(keep & ~deep)
-        width = stats[:, cv2.CC_STAT_WIDTH]
-        for i in np.flatnonzero(deep):  # a piece broken off the bottom of a rib's shadow still belongs to it:
-            # half the narrower of the two lies above / below the other
-            overlap = np.minimum(right[i], right[ribs]) - np.maximum(left[i], left[ribs]) + 1
-            keep[i] = bool(np.any(overlap >= 0.5 * np.minimum(width[i], width[ribs])))
+        band = max(int(round(rule.beneath_mm / geometry.dz_mm)), 1)
+        bottoms: dict[int, np.ndarray] = {}
+        for i in np.flatnonzero(deep):  # a piece broken off the bottom of a rib's shadow still belongs to it
+            keep[i] = any(_beneath(i, j, lab, stats, band, bottoms) for j in ribs)
     if keep[1:].all():
         return rs.astype(bool, copy=True)
     if n <= 256:  # a table lookup on 8-bit labels (4x faster than indexing with the int32 ones)
