@@ -202,3 +202,27 @@ def test_many_components_are_judged_alike_on_either_lookup_path():
         rs[r, c] = True  # single pixels two apart: each its own component
         out = filter_rib_shadows(pl, rs, G)
         assert out[rib].all() and out.sum() == rs[rib].sum(), specks
+
+
+def test_in_a_convex_fan_depth_and_beneath_follow_the_beam():
+    """A rib shadow near the sector's edge runs along a ray from the fan's apex, slanting outwards: a piece
+    broken off its bottom lies further out than the shadow's lowest columns, but on the same beam angles."""
+    from sipnav.lusnet.infer import NETWORK_APEX_MM
+    from sipnav.sim.probe import ConvexProbe
+
+    assert NETWORK_APEX_MM == -ConvexProbe().radius_mm
+    x, z = G.pixel_to_mm(*np.meshgrid(np.arange(G.width), np.arange(G.height)))
+    theta, rho = np.degrees(np.arctan2(x, z - NETWORK_APEX_MM)), np.hypot(x, z - NETWORK_APEX_MM)
+    pl = (np.abs(theta) < 20) & (np.abs(rho - 62.0) < 1.2)  # the pleura parallel to the face, 17 mm deep
+    ray = (theta > -33) & (theta < -27)
+    upper, lower = ray & (rho > 60) & (rho < 80), ray & (rho > 95) & (rho < 140)
+    rs = upper | lower
+    out = filter_rib_shadows(pl, rs, G, apex_mm=NETWORK_APEX_MM)
+    assert out[upper].all() and out[lower].all()
+    # read as a linear grid, the piece lies beside the shadow's lowest columns: dropped
+    assert not filter_rib_shadows(pl, rs, G)[lower].any()
+    # a dark patch as deep on other beams is still dropped
+    other = (theta > -12) & (theta < -4) & (rho > 100) & (rho < 140)
+    assert not filter_rib_shadows(pl, rs | other, G, apex_mm=NETWORK_APEX_MM)[other].any()
+    with pytest.raises(ValueError, match="apex_mm"):
+        filter_rib_shadows(pl, rs, G, apex_mm=0.0)

@@ -17,10 +17,15 @@ import cv2
 import numpy as np
 
 from ..perception.plausibility import ShadowRule, filter_rib_shadows
+from ..sim.probe import ConvexProbe
 from .model import CLASSES
 
 #: The rib-shadow rule a :class:`Segmenter` applies by default.
 DEFAULT_SHADOW_RULE = ShadowRule()
+
+#: z [mm] of the network grid's fan apex: the simulator's default probe's face centre of curvature, its face
+#: centre at z = 0 (the grid is that probe's fan, :func:`~sipnav.lusnet.data.network_grid`).
+NETWORK_APEX_MM = -ConvexProbe().radius_mm
 
 __all__ = ["Segmenter", "Segmentation", "default_weights_path", "default_onnx_path", "export_onnx", "fan_bbox"]
 
@@ -285,7 +290,7 @@ class Segmenter:
         x = cv2.resize(crop, (w, h), interpolation=cv2.INTER_AREA).astype(np.float32)[None, None] / 255.0
         prob_small = self._probabilities(x)
         if not crop_fan and (H, W) == (h, w):  # a frame on the network's own grid: its millimetres are known
-            prob_small = self._plausible(prob_small, self.network_geometry())
+            prob_small = self._plausible(prob_small, self.network_geometry(), NETWORK_APEX_MM)
         prob = np.zeros((len(CLASSES), H, W), np.float32)
         for c in range(len(CLASSES)):
             prob[c, y0:y1, x0:x1] = cv2.resize(prob_small[c], (x1 - x0, y1 - y0), interpolation=cv2.INTER_LINEAR)
@@ -311,12 +316,12 @@ class Segmenter:
         z += 1.0
         return np.divide(1.0, z, out=z)
 
-    def _plausible(self, prob: np.ndarray, geometry) -> np.ndarray:
+    def _plausible(self, prob: np.ndarray, geometry, apex_mm: float | None) -> np.ndarray:
         """``prob (C, h, w)`` on ``geometry``'s grid with the implausible rib-shadow components' probabilities
         set to 0 (``self.shadow_rule``; in place, returned)."""
         if self.shadow_rule is not None:
             rs = prob[1] > self.threshold
-            kept = filter_rib_shadows(prob[0] > self.threshold, rs, geometry, self.shadow_rule)
+            kept = filter_rib_shadows(prob[0] > self.threshold, rs, geometry, self.shadow_rule, apex_mm)
             if np.count_nonzero(kept) != np.count_nonzero(rs):  # kept is a subset of rs
                 prob[1][rs & ~kept] = 0.0
         return prob
@@ -330,11 +335,13 @@ class Segmenter:
 
         return network_grid(tuple(self.size))
 
-    def predict_on_geometry(self, image: np.ndarray, geometry) -> Segmentation:
+    def predict_on_geometry(self, image: np.ndarray, geometry, apex_mm: float | None = NETWORK_APEX_MM) -> Segmentation:
         """Segment a frame whose pixel <-> probe-frame mm mapping is known (``geometry``, an
         :class:`~sipnav.sim.probe.ImageGeometry`: a calibrated or streamed scanner frame): it is resampled onto
         the network's grid in mm (anti-aliased when it is finer), segmented, and the probabilities mapped back
-        to the frame's pixels. Parts of the grid outside the frame are black."""
+        to the frame's pixels. Parts of the grid outside the frame are black. ``apex_mm``: z of the probe's fan
+        apex in its probe frame (minus its face radius; default the network grid's probe), for the rib-shadow
+        rule's beam directions; None for a linear probe."""
         image = self._check(image)
         net = self.network_geometry()
         if (geometry.height, geometry.width) != image.shape:
@@ -349,7 +356,7 @@ class Segmenter:
         src = cv2.GaussianBlur(image, (0, 0), 0.45 * shrink) if shrink > 1.2 else image
         grid = cv2.warpAffine(src, to_frame, (net.width, net.height), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                               borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        prob_grid = self._plausible(self._probabilities(grid.astype(np.float32)[None, None] / 255.0), net)
+        prob_grid = self._plausible(self._probabilities(grid.astype(np.float32)[None, None] / 255.0), net, apex_mm)
         H, W = image.shape
         prob = np.stack([cv2.warpAffine(prob_grid[c], to_frame, (W, H), flags=cv2.INTER_LINEAR,
                                         borderMode=cv2.BORDER_CONSTANT, borderValue=0.0) for c in range(len(CLASSES))])
@@ -379,5 +386,5 @@ class Segmenter:
         prob_grid = self._probabilities(x)
         if flip:  # the grid is symmetric about the beam axis (x = 0)
             prob_grid = 0.5 * (prob_grid + self._probabilities(x[..., ::-1].copy())[..., ::-1])
-        prob_grid = self._plausible(prob_grid, geometry)
+        prob_grid = self._plausible(prob_grid, geometry, -mapping.fan.r_inner * mapping.mm_per_px)
         return self._segmentation(np.stack([mapping.to_source(prob_grid[c]) for c in range(len(CLASSES))]))

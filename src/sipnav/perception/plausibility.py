@@ -18,6 +18,8 @@ compare with).
 
 from __future__ import annotations
 
+import functools
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -56,59 +58,89 @@ class ShadowRule:
                 raise ValueError(f"ShadowRule: {name}={v!r}, expected a finite number >= 0")
 
 
-def _beneath(i: int, j: int, lab: np.ndarray, stats: np.ndarray, band: int, bottoms: dict) -> bool:
-    """Component ``i`` continues component ``j`` downwards: it begins no higher than ``band`` rows above ``j``'s
-    bottom, and half the narrower of ``i``'s columns and the columns ``j`` fills in its lowest ``band`` rows are
-    shared (a slanted shadow's wide box does not claim a patch beside its lower part)."""
-    top_i = stats[i, cv2.CC_STAT_TOP]
-    bottom_j = stats[j, cv2.CC_STAT_TOP] + stats[j, cv2.CC_STAT_HEIGHT]  # one past its last row
-    if top_i < bottom_j - band:
-        return False
-    if j not in bottoms:
-        c0 = stats[j, cv2.CC_STAT_LEFT]
-        rows = slice(max(bottom_j - band, stats[j, cv2.CC_STAT_TOP]), bottom_j)
-        bottoms[j] = c0 + np.flatnonzero((lab[rows, c0:c0 + stats[j, cv2.CC_STAT_WIDTH]] == j).any(axis=0))
-    cols_j = bottoms[j]
-    left_i, width_i = stats[i, cv2.CC_STAT_LEFT], stats[i, cv2.CC_STAT_WIDTH]
-    shared = np.count_nonzero((cols_j >= left_i) & (cols_j < left_i + width_i))
-    return shared >= 0.5 * min(width_i, cols_j.size)
+@functools.lru_cache(maxsize=16)
+def _beam_coordinates(geometry: ImageGeometry, apex_mm: float | None) -> tuple[np.ndarray, np.ndarray]:
+    """``(u, v)`` of every grid pixel, flattened: across and along the beam. A convex fan (``apex_mm``: the z of
+    its apex, the face's centre of curvature): ``u`` the beam's angle [rad], ``v`` the distance from the apex
+    [mm]. A linear grid (None): ``u = x``, ``v = z`` [mm]."""
+    cols = geometry.x_min_mm + (np.arange(geometry.width) + 0.5) * geometry.dx_mm
+    rows = geometry.z_min_mm + (np.arange(geometry.height) + 0.5) * geometry.dz_mm
+    x, z = np.meshgrid(cols, rows)
+    if apex_mm is None:
+        u, v = x, z
+    else:
+        u, v = np.arctan2(x, z - apex_mm), np.hypot(x, z - apex_mm)
+    u, v = u.ravel(), v.ravel()
+    u.flags.writeable = v.flags.writeable = False
+    return u, v
 
 
 def filter_rib_shadows(pl: np.ndarray, rs: np.ndarray, geometry: ImageGeometry,
-                       rule: ShadowRule = ShadowRule()) -> np.ndarray:
+                       rule: ShadowRule = ShadowRule(), apex_mm: float | None = None) -> np.ndarray:
     """``rs`` (``(H, W)`` bool, on ``geometry``'s grid) without the components that cannot be a rib's shadow
     under ``rule``: those smaller than ``rule.min_area_mm2`` and, where ``pl`` (the pleural line's mask on the
     same grid) is not empty, those whose top lies more than ``rule.max_start_below_pl_mm`` below the pleural
     line's depth beside them, unless they continue a shadow that passes downwards (a piece broken off its bottom:
-    ``rule.beneath_mm``). Returns a new bool mask; ``rs`` is not changed."""
+    ``rule.beneath_mm``). Returns a new bool mask; ``rs`` is not changed.
+
+    Depths are the grid's z (the pleural line of a convex scan lies across the image, not along the face's
+    arc: measured on the real validation frames, depth along the beam made a lateral rib's shadow begin 6 mm
+    below a flat line), "beside" is within ``rule.window_mm`` in x. "Beneath" follows the beam: ``apex_mm`` is
+    the z [mm] of a convex fan's apex in the grid's probe frame (minus the face's radius of curvature);
+    shadows run along rays from it, slanting outwards near the sector's edges, so a broken-off piece is
+    compared by beam angle and distance from the apex. None: a linear grid (columns and rows)."""
     pl, rs = np.asarray(pl), np.asarray(rs)
     shape = (geometry.height, geometry.width)
     if pl.shape != shape or rs.shape != shape:
         raise ValueError(f"filter_rib_shadows: pl {pl.shape} and rs {rs.shape} must both be the grid's {shape}")
+    if apex_mm is not None and not (math.isfinite(apex_mm) and apex_mm < geometry.z_min_mm):
+        raise ValueError(f"filter_rib_shadows: apex_mm={apex_mm!r}, expected a finite z above the grid "
+                         f"(< z_min_mm = {geometry.z_min_mm:.1f})")
     rs8 = np.ascontiguousarray(rs, dtype=bool).view(np.uint8)
     n, lab, stats, _ = cv2.connectedComponentsWithStats(rs8, connectivity=8)
-    px_mm2 = geometry.dx_mm * geometry.dz_mm
-    keep = stats[:, cv2.CC_STAT_AREA] * px_mm2 >= rule.min_area_mm2
+    keep = stats[:, cv2.CC_STAT_AREA] * (geometry.dx_mm * geometry.dz_mm) >= rule.min_area_mm2
     keep[0] = False
     pl_at = np.flatnonzero(np.ascontiguousarray(pl, dtype=bool))  # (np.nonzero of a 2-D mask is 20x slower)
     if pl_at.size and keep.any():
-        pl_rows, pl_cols = np.divmod(pl_at, shape[1])
-        left = stats[:, cv2.CC_STAT_LEFT]
-        right = left + stats[:, cv2.CC_STAT_WIDTH] - 1
-        win = rule.window_mm / geometry.dx_mm
-        overall = np.median(pl_rows)
-        deep = np.zeros_like(keep)
+        x, z = _beam_coordinates(geometry, None)
+        pl_x, pl_z = x[pl_at], z[pl_at]
+        overall = np.median(pl_z)
+        deep = []
         for i in np.flatnonzero(keep):
-            near = (pl_cols >= left[i] - win) & (pl_cols <= right[i] + win)
-            pl_row = max(np.median(pl_rows[near]), overall) if near.any() else overall
-            deep[i] = (stats[i, cv2.CC_STAT_TOP] - pl_row) * geometry.dz_mm > rule.max_start_below_pl_mm
-        ribs = np.flatnonzero(keep & ~deep)
-        band = max(int(round(rule.beneath_mm / geometry.dz_mm)), 1)
-        bottoms: dict[int, np.ndarray] = {}
-        for i in np.flatnonzero(deep):  # a piece broken off the bottom of a rib's shadow still belongs to it
-            keep[i] = any(_beneath(i, j, lab, stats, band, bottoms) for j in ribs)
+            x0, w = stats[i, cv2.CC_STAT_LEFT], stats[i, cv2.CC_STAT_WIDTH]
+            xl, xr = geometry.x_min_mm + (x0 + 0.5) * geometry.dx_mm, geometry.x_min_mm + (x0 + w - 0.5) * geometry.dx_mm
+            near = (pl_x >= xl - rule.window_mm) & (pl_x <= xr + rule.window_mm)
+            pl_depth = max(np.median(pl_z[near]), overall) if near.any() else overall
+            top = geometry.z_min_mm + (stats[i, cv2.CC_STAT_TOP] + 0.5) * geometry.dz_mm
+            if top - pl_depth > rule.max_start_below_pl_mm:
+                deep.append(i)
+        if deep:
+            u, v = _beam_coordinates(geometry, None if apex_mm is None else float(apex_mm))
+
+            def beam(i):  # (u, v) of component i's pixels
+                x0, y0, w, h = stats[i, :4]
+                rr, cc = np.divmod(np.flatnonzero(lab[y0:y0 + h, x0:x0 + w] == i), w)
+                flat = (rr + y0) * shape[1] + cc + x0
+                return u[flat], v[flat]
+
+            ribs = [beam(j) for j in np.flatnonzero(keep) if j not in deep]
+            for i in deep:  # a piece broken off the bottom of a rib's shadow still belongs to it
+                keep[i] = any(_beneath(beam(i), rib, rule.beneath_mm) for rib in ribs)
     if keep[1:].all():
         return rs.astype(bool, copy=True)
     if n <= 256:  # a table lookup on 8-bit labels (4x faster than indexing with the int32 ones)
         return cv2.LUT(lab.astype(np.uint8), np.resize(keep.astype(np.uint8), 256)).view(bool)
     return keep[lab]
+
+
+def _beneath(piece: tuple[np.ndarray, np.ndarray], rib: tuple[np.ndarray, np.ndarray], band_mm: float) -> bool:
+    """``piece`` continues ``rib`` down the beam (each ``(u, v)`` of its pixels): it begins no less deep than
+    ``band_mm`` above the rib's bottom, and half the narrower of its beam range and the range the rib fills in
+    its lowest ``band_mm`` is shared (a patch beside a shadow's lower part, or inside a U, is not claimed)."""
+    (pu, pv), (ru, rv) = piece, rib
+    bottom = rv.max()
+    if pv.min() < bottom - band_mm:
+        return False
+    low = ru[rv >= bottom - band_mm]
+    shared = min(pu.max(), low.max()) - max(pu.min(), low.min())
+    return bool(shared >= 0.5 * min(pu.max() - pu.min(), low.max() - low.min()))
