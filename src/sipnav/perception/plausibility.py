@@ -8,7 +8,7 @@ its shadow reaches the bottom of the scan, hundreds of square millimetres in any
 
 :func:`filter_rib_shadows` removes the shadow components (8-connected) of a frame on a probe-frame grid in
 millimetres that break either rule; a piece broken off the bottom of a rib's shadow (it begins near the bottom
-of one that passes, under the columns that one fills there) stays. Measured on the real validation frames with the shipped network (``data/lus_real_labels``, 44 frames of
+of one that passes, on the beams that one fills there) stays. Measured on the real validation frames with the shipped network (``data/lus_real_labels``, 44 frames of
 5 people, before the rule was chosen): the predicted shadows of 50 mm^2 or more that lie mostly inside a
 labelled one began at most 3.2 mm below the pleural line beside them (but for one such broken-off piece); the
 false ones of the views without ribs began 8-80 mm below it or were smaller than 45 mm^2. The defaults (5 mm,
@@ -42,8 +42,9 @@ class ShadowRule:
     min_area_mm2: its area must be at least this.
     window_mm: how far to either side of the component the pleural line's depth is read.
     beneath_mm: a component that fails the depth test still counts as part of a passing shadow (broken off its
-        bottom) when it begins at most this far above that shadow's bottom and shares half the columns that the
-        shadow fills in its lowest ``beneath_mm`` (half of the narrower of the two).
+        bottom) when it begins at most this far above that shadow's bottom (along the beam) and shares half the
+        beam angles that the shadow fills in its lowest ``beneath_mm`` (half of the narrower of the two ranges;
+        columns on a linear grid).
     """
 
     max_start_below_pl_mm: float = 5.0
