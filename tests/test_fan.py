@@ -128,8 +128,9 @@ def test_rasterise_draws_a_band_of_the_protocol_thickness_inside_the_fan():
     assert rs.any() and not (rs.astype(bool) & ~fan).any()  # clipped to the fan
 
 
-def write_real_set(root, n=4):
-    """A tiny labelled 'real' set on synthetic fans: a bright PL band and a shadow, splits by subject."""
+def write_real_set(root, n=4, no_shadow=()):
+    """A tiny labelled 'real' set on synthetic fans: a bright PL band and a shadow (none in the frames
+    ``no_shadow``), splits by subject."""
     import csv
 
     (root / "images").mkdir(parents=True)
@@ -139,7 +140,7 @@ def write_real_set(root, n=4):
         fan = Fan(190.0 + 3 * k, -150.0, math.radians(-30), math.radians(30), 155.0, 515.0, (380, 380))
         frame = synthetic_frame(fan, seed=k, ui=False)
         ann = Annotation("x.mpeg", k, pl=[np.array([[150.0, 60.0 + 2 * k], [260.0, 60.0 + 2 * k]])],
-                         rs=[np.array([[60.0, 40.0], [120.0, 40.0], [120.0, 600.0], [-50.0, 600.0]])])
+                         rs=[] if k in no_shadow else [np.array([[60.0, 40.0], [120.0, 40.0], [120.0, 600.0], [-50.0, 600.0]])])
         pl, rs, s = rasterise(ann, frame)
         frame[pl.astype(bool)] = 250
         frame[rs.astype(bool)] //= 6
@@ -169,6 +170,14 @@ def test_evaluate_real_scores_the_network_and_a_location_prior(tmp_path):
     assert res["prior"]["dice_rs"] > 0.8 and res["prior"]["pl_line_mm"] < 2.0
     with pytest.raises(DatasetError, match="no samples in split 'nope'"):
         evaluate_real(seg, tmp_path / "real", "nope")
+    assert "net_by_view" not in res  # every test frame has a shadow: nothing to tell apart
+    write_real_set(tmp_path / "mixed", no_shadow=(1,))
+    res = evaluate_real(seg, tmp_path / "mixed", None, None)
+    views = res["net_by_view"]
+    assert views["with_ribs"]["frames"] == 3 and views["without_ribs"]["frames"] == 1
+    rows = {r["label_rs"]: r["net"]["dice_rs"] for r in res["rows"] if not r["label_rs"]}
+    assert views["without_ribs"]["dice_rs"] == pytest.approx(rows[False])
+    assert 4 * res["net"]["dice_rs"] == pytest.approx(3 * views["with_ribs"]["dice_rs"] + views["without_ribs"]["dice_rs"])
 
 
 def test_evaluate_real_scores_an_imported_set_without_split_or_scale_columns(tmp_path, capsys):

@@ -259,6 +259,9 @@ def cmd_evaluate_real(args: argparse.Namespace) -> int:
             r = result[key]
             print(f"{key:6s} Dice PL {r['dice_pl']:.3f}  RS {r['dice_rs']:.3f}  PL line {r['pl_line_mm']:.2f} mm "
                   f"(PL missed in {r['pl_missed']} frames)")
+    for name, r in result.get("net_by_view", {}).items():
+        print(f"  {name.replace('_', ' '):13s} ({r['frames']} frames) Dice PL {r['dice_pl']:.3f}  RS {r['dice_rs']:.3f}  "
+              f"PL line {r['pl_line_mm']:.2f} mm")
     print(f"on {result['frames']} frames of {result['clips']} clips, split {result['split']!r}, geometry {result['geometry']}")
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)

@@ -153,6 +153,9 @@ def evaluate_real(segmenter, data: str | Path, split: str | None = "test", prior
     out = {"split": split, "frames": len(rows), "clips": len({r["id"].rsplit("_f", 1)[0] for r in rows}),
            "subjects": sorted({r["subject"] for r in rows}), "geometry": geometry,
            "net": _summary(rows, "net"), "rows": rows}
+    by_view = {name: [r for r in rows if r["label_rs"] == has] for name, has in (("with_ribs", True), ("without_ribs", False))}
+    if all(by_view.values()):  # frames with a labelled rib shadow apart from those without (transverse views)
+        out["net_by_view"] = {name: _summary(part, "net") | {"frames": len(part)} for name, part in by_view.items()}
     if prior is not None:
         out["prior"] = _summary(rows, "prior")
         out["prior_from"] = prior_split
