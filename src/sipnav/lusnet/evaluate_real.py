@@ -96,8 +96,9 @@ def _summary(rows: list[dict], key: str) -> dict:
             "pl_line_mm": float(np.mean(line)) if line else float("nan"), "pl_missed": missed}
 
 
-def _scale_of(sample, img, depth_mm, face_radius_mm) -> tuple[float, str]:
-    """A frame's mm per pixel and where it came from: its manifest's ``mm_per_px``, else its fan."""
+def _scale_of(sample, fan: Fan | None, depth_mm, face_radius_mm) -> tuple[float, str]:
+    """A frame's mm per pixel and where it came from: its manifest's ``mm_per_px``, else its ``fan`` (the
+    frame's own, detected by the caller)."""
     raw = sample.meta.get("mm_per_px", "")
     if raw not in ("", None):
         try:
@@ -108,7 +109,7 @@ def _scale_of(sample, img, depth_mm, face_radius_mm) -> tuple[float, str]:
             raise DatasetError(f"{sample.id}: mm_per_px={raw!r}, expected a positive number")
         return s_mm, "manifest"
     try:
-        return mm_per_px(detect_fan(img), depth_mm, face_radius_mm), "fan"
+        return mm_per_px(fan, depth_mm, face_radius_mm), "fan"
     except FanError as exc:
         raise DatasetError(f"{sample.id}: no mm_per_px column and {exc}") from exc
 
@@ -138,9 +139,17 @@ def evaluate_real(segmenter, data: str | Path, split: str | None = "test", prior
     rows = []
     for s in test:
         img, masks = load_sample(s)
-        s_mm, scale_from = _scale_of(s, img, depth_mm, face_radius_mm)
+        own_fan, no_scale = None, s.meta.get("mm_per_px", "") in ("", None)
+        if geometry == "physical" or no_scale:  # the frame's own fan, found once for the resampling and the scale
+            try:
+                own_fan = detect_fan(img)
+            except FanError as exc:
+                if no_scale:
+                    raise DatasetError(f"{s.id}: no mm_per_px column and {exc}") from exc
+                raise
+        s_mm, scale_from = _scale_of(s, own_fan, depth_mm, face_radius_mm)
         if geometry == "physical":
-            seg = segmenter.predict_physical(img, depth_mm=depth_mm, face_radius_mm=face_radius_mm)
+            seg = segmenter.predict_physical(img, fan=own_fan, depth_mm=depth_mm, face_radius_mm=face_radius_mm)
         else:
             seg = segmenter.predict(img, crop_fan=True)
         row = {"id": s.id, "subject": s.subject, "label_pl": bool(masks[0].any()), "label_rs": bool(masks[1].any()),

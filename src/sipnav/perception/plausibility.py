@@ -64,9 +64,7 @@ def _beam_coordinates(geometry: ImageGeometry, apex_mm: float | None) -> tuple[n
     """``(u, v)`` of every grid pixel, flattened: across and along the beam. A convex fan (``apex_mm``: the z of
     its apex, the face's centre of curvature): ``u`` the beam's angle [rad], ``v`` the distance from the apex
     [mm]. A linear grid (None): ``u = x``, ``v = z`` [mm]."""
-    cols = geometry.x_min_mm + (np.arange(geometry.width) + 0.5) * geometry.dx_mm
-    rows = geometry.z_min_mm + (np.arange(geometry.height) + 0.5) * geometry.dz_mm
-    x, z = np.meshgrid(cols, rows)
+    x, z = geometry.pixel_to_mm(*np.meshgrid(np.arange(geometry.width), np.arange(geometry.height)))
     if apex_mm is None:
         u, v = x, z
     else:
@@ -108,11 +106,10 @@ def filter_rib_shadows(pl: np.ndarray, rs: np.ndarray, geometry: ImageGeometry,
         overall = np.median(pl_z)
         deep = []
         for i in np.flatnonzero(keep):
-            x0, w = stats[i, cv2.CC_STAT_LEFT], stats[i, cv2.CC_STAT_WIDTH]
-            xl, xr = geometry.x_min_mm + (x0 + 0.5) * geometry.dx_mm, geometry.x_min_mm + (x0 + w - 0.5) * geometry.dx_mm
+            x0, y0, w = stats[i, :3]
+            (xl, xr), (top, _) = geometry.pixel_to_mm(np.array([x0, x0 + w - 1]), np.array([y0, y0]))
             near = (pl_x >= xl - rule.window_mm) & (pl_x <= xr + rule.window_mm)
             pl_depth = max(np.median(pl_z[near]), overall) if near.any() else overall
-            top = geometry.z_min_mm + (stats[i, cv2.CC_STAT_TOP] + 0.5) * geometry.dz_mm
             if top - pl_depth > rule.max_start_below_pl_mm:
                 deep.append(i)
         if deep:
@@ -126,7 +123,8 @@ def filter_rib_shadows(pl: np.ndarray, rs: np.ndarray, geometry: ImageGeometry,
 
             ribs = [beam(j) for j in np.flatnonzero(keep) if j not in deep]
             for i in deep:  # a piece broken off the bottom of a rib's shadow still belongs to it
-                keep[i] = any(_beneath(beam(i), rib, rule.beneath_mm) for rib in ribs)
+                piece = beam(i)
+                keep[i] = any(_beneath(piece, rib, rule.beneath_mm) for rib in ribs)
     if keep[1:].all():
         return rs.astype(bool, copy=True)
     if n <= 256:  # a table lookup on 8-bit labels (4x faster than indexing with the int32 ones)
