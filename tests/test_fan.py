@@ -57,6 +57,27 @@ def test_detect_fan_on_the_simulator_gives_its_probe():
     assert abs(fan.depth_px * s - probe.depth_mm) / probe.depth_mm < 0.07
 
 
+def test_detect_fan_in_a_zoomed_export_whose_edges_leave_the_image_near_the_top():
+    """Exports zoomed onto the pleura (the CC BY volpicelli clips v2-v4): the near field is cut flat at
+    the top row and the fan's edges run into the image's sides at a fifth of its height."""
+    zoomed = Fan(apex_x=200.0, apex_y=-230.0, theta_left=math.radians(-32), theta_right=math.radians(32),
+                 r_inner=230.0, r_outer=650.0, shape=(400, 400))
+    img = synthetic_frame(zoomed, ui=False)
+    inside = [y for y in range(400) if img[y, 0] == 0 and img[y, -1] == 0]
+    assert 60 < len(inside) <= 100  # the middle of the height (rows 100-300) has no edge to fit
+    fan = detect_fan(img)
+    assert abs(fan.apex_x - zoomed.apex_x) < 3 and abs(fan.apex_y - zoomed.apex_y) < 8
+    # fitted over 90 rows instead of 200: the angles to 1.5 deg, the scale (from the face) to 3 %
+    assert abs(fan.theta_left - zoomed.theta_left) < math.radians(1.5)
+    assert abs(fan.theta_right - zoomed.theta_right) < math.radians(1.5)
+    assert abs(fan.r_inner / zoomed.r_inner - 1) < 0.03
+    # zoomed further, the edges are inside the image on too few rows to fit: still a clear error
+    deeper = Fan(apex_x=200.0, apex_y=-120.0, theta_left=math.radians(-55), theta_right=math.radians(55),
+                 r_inner=120.0, r_outer=560.0, shape=(400, 400))
+    with pytest.raises(FanError, match="cut by the image border"):
+        detect_fan(synthetic_frame(deeper, ui=False))
+
+
 @pytest.mark.parametrize("case,match", [
     ("black", "no fan"), ("linear", "parallel"), ("cropped", "symmetric|cut by the image border"),
     ("tiny", "at least 16"), ("nan", "NaN"),

@@ -170,7 +170,8 @@ def detect_fan(image: np.ndarray, min_area_frac: float = 0.1, min_sector_deg: fl
     """Find the convex fan of a frame (grey or colour; any size; margins, UI and text around it).
 
     The fan's left and right edges are fitted as straight lines over the middle of its
-    height (points on the image border are left out: a crop can cut the fan), the apex
+    height (points on the image border are left out: a crop can cut the fan; where the
+    crop cuts them on nearly all those rows, over the rows above where they are inside the image), the apex
     is where they meet, and the radii are the medians of the top and bottom boundary's
     distances from it. Where the frame is cropped through the near field (the top is the
     image's top row), the top row is taken as the face. Raises :class:`FanError` when no fan is there: too little bright
@@ -191,7 +192,16 @@ def detect_fan(image: np.ndarray, min_area_frac: float = 0.1, min_sector_deg: fl
     right = np.array([w - 1 - np.argmax(region[y, ::-1]) for y in ys], dtype=float)
     keep_l, keep_r = left > 0, right < w - 1  # a border-cut edge is the crop, not the fan
     if keep_l.sum() < 5 or keep_r.sum() < 5:
-        raise FanError("image: the fan's edges are cut by the image border on most rows; give the geometry instead")
+        # A zoomed export: the edges leave the image above the middle. Fit them where they are in it,
+        # below the top few rows (the face's corners) and above three quarters of the height.
+        ys = np.arange(top + max(2, int(0.02 * (bottom - top))), top + int(0.75 * (bottom - top)) + 1)
+        left = np.array([np.argmax(region[y]) for y in ys], dtype=float)
+        right = np.array([w - 1 - np.argmax(region[y, ::-1]) for y in ys], dtype=float)
+        keep_l, keep_r = left > 0, right < w - 1
+        need = max(5, int(0.1 * (bottom - top)))
+        if keep_l.sum() < need or keep_r.sum() < need:
+            raise FanError(f"image: the fan's edges are cut by the image border on all but {min(keep_l.sum(), keep_r.sum())} "
+                           f"rows (expected >= {need} rows inside the image); give the geometry instead")
     a_l, b_l = _fit_edge(ys[keep_l], left[keep_l])
     a_r, b_r = _fit_edge(ys[keep_r], right[keep_r])
     if abs(a_r - a_l) < math.tan(math.radians(min_sector_deg)) / 2:
