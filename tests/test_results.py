@@ -47,3 +47,25 @@ def test_every_docs_result_has_a_job():
     docs = Path(__file__).resolve().parents[1] / "docs" / "results"
     kept = {Path(d).name for j in JOBS for d in [*j.files.values(), j.stdout_json] if d and d.startswith("docs/results")}
     assert {p.name for p in docs.iterdir()} - {"MANIFEST.json"} <= kept, "a file in docs/results that no job writes"
+
+
+def test_every_labelled_person_has_a_split_and_the_recipes_name_the_jobs_people():
+    """The labels' people, the splits the jobs use and the README's training recipe agree: a person labelled
+    without a split would stop `label build`, and a README recipe naming other people would not make the
+    weights it claims to."""
+    import re
+    from pathlib import Path
+
+    from sipnav.eval.results import LATER_PEOPLE, REAL_SPLITS, REAL_TEST, REAL_VALIDATION, REAL_VALIDATION_0
+    from sipnav.lusnet.labels import load_annotation, subject_of_clip
+
+    root = Path(__file__).resolve().parents[1]
+    splits = dict(item.split("=") for item in REAL_SPLITS.split(","))
+    people = {subject_of_clip(load_annotation(f).clip) for f in (root / "data/lus_real_labels/annotations").glob("*.json")}
+    assert people == set(splits), "labelled people and REAL_SPLITS differ"
+    assert set(REAL_VALIDATION.split(",")).isdisjoint(REAL_TEST.split(","))
+    assert set(LATER_PEOPLE.split(",")) <= set(REAL_VALIDATION.split(","))
+    assert set(REAL_VALIDATION_0.split(",")) == set(REAL_VALIDATION.split(",")) - set(LATER_PEOPLE.split(","))
+    readme = (root / "README.md").read_text()
+    recipes = dict(re.findall(r"^(VAL\w*)=(\S+)$", readme, flags=re.M))
+    assert recipes.get("VAL") == REAL_VALIDATION_0, recipes

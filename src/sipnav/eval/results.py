@@ -28,10 +28,16 @@ __all__ = ["JOBS", "Job", "run_results", "stamp"]
 HUMANS = "human1,human2,human3,human4,human5"
 #: The labelled real set's split by person (data/lus_real_labels/README.md): test is held out.
 REAL_SPLITS = ("neuruppin_pat1=validation,neuruppin_pat2=validation,neuruppin_pat4=validation,volpicelli_v1=validation,"
-               "Cov_recommendations_lightbeam_mov6=validation,neuruppin_pat3=test,volpicelli_v5=test")
+               "Cov_recommendations_lightbeam_mov6=validation,volpicelli_v2=validation,volpicelli_v3=validation,"
+               "volpicelli_v4=validation,neuruppin_pat3=test,volpicelli_v5=test")
 REAL_VALIDATION = ",".join(s for s, split in (item.split("=") for item in REAL_SPLITS.split(",")) if split == "validation")
 REAL_TEST = ",".join(s for s, split in (item.split("=") for item in REAL_SPLITS.split(",")) if split == "test")
 REAL_PEOPLE = REAL_VALIDATION + "," + REAL_TEST
+#: People labelled later (their zoomed clips had no fan until 7e48bf9): the jobs that made the full model, the
+#: first four distillation stages and the self-training study never saw their clips, and keep them out so that
+#: they regenerate what they made.
+LATER_PEOPLE = "volpicelli_v2,volpicelli_v3,volpicelli_v4"
+REAL_VALIDATION_0 = ",".join(p for p in REAL_VALIDATION.split(",") if p not in LATER_PEOPLE.split(","))
 #: Self-training judged without the test people: labelled group A teaches, group B (validation) judges.
 SELFTRAIN_A = "neuruppin_pat1,neuruppin_pat2,volpicelli_v1"
 SELFTRAIN_B = "neuruppin_pat4,Cov_recommendations_lightbeam_mov6"
@@ -123,14 +129,14 @@ JOBS: tuple[Job, ...] = (
         ("train", "--data", "results/dataset_dr2", "--out", "runs/lusnet_dr2", "--epochs", "16", "--seed", "0",
          "--threads", "1", "--resume"),
         ("train", "--data", "results/dataset_dr2", "--init", "runs/lusnet_dr2/model.safetensors", "--mix",
-         "results/real_labels", "--mix-subjects", REAL_VALIDATION, "--mix-repeat", "8", "--epochs", "6", "--lr", "1e-4",
+         "results/real_labels", "--mix-subjects", REAL_VALIDATION_0, "--mix-repeat", "8", "--epochs", "6", "--lr", "1e-4",
          "--seed", "0", "--threads", "1", "--out", "runs/mix2", "--resume"),
-        ("pseudo-label", "--weights", "runs/mix2/model.safetensors", "--every", "5", "--exclude-people", REAL_TEST,
-         "--out", "results/pseudo_final", "--force"),
+        ("pseudo-label", "--weights", "runs/mix2/model.safetensors", "--every", "5", "--exclude-people",
+         REAL_TEST + "," + LATER_PEOPLE, "--out", "results/pseudo_final", "--force"),
         ("train", "--data", "results/dataset_dr2", "--init", "runs/lusnet_dr2/model.safetensors", "--mix",
-         "results/real_labels", "--mix-subjects", REAL_VALIDATION, "--mix-repeat", "8", "--pseudo", "results/pseudo_final",
+         "results/real_labels", "--mix-subjects", REAL_VALIDATION_0, "--mix-repeat", "8", "--pseudo", "results/pseudo_final",
          "--epochs", "6", "--lr", "1e-4", "--seed", "0", "--threads", "1", "--out", "runs/student_final", "--resume"),
-        ("train", "--data", "results/real_labels", "--subjects", REAL_VALIDATION, "--init",
+        ("train", "--data", "results/real_labels", "--subjects", REAL_VALIDATION_0, "--init",
          "src/sipnav/data/lusnet_full.safetensors",
          "--physical", "--epochs", "40", "--lr", "1e-4", "--seed", "0", "--threads", "1", "--out", "runs/ft_val"),
         ("evaluate-real", "--data", "results/real_labels", "--split", "test", "--threads", "1",
@@ -148,7 +154,7 @@ JOBS: tuple[Job, ...] = (
         # lusnet_real_compare (results/dataset_dr2, results/pseudo_final)
         ("label", "build", "--splits", REAL_SPLITS, "--out", "results/real_labels"),
         *(("train", "--data", "results/dataset_dr2", *start, "--teacher", "src/sipnav/data/lusnet_full.safetensors",
-           "--distill", distill, "--mix", "results/real_labels", "--mix-subjects", REAL_VALIDATION, "--mix-repeat", "8",
+           "--distill", distill, "--mix", "results/real_labels", "--mix-subjects", REAL_VALIDATION_0, "--mix-repeat", "8",
            "--pseudo", "results/pseudo_final", "--epochs", epochs, "--lr", lr, "--seed", seed, "--threads", "2",
            "--out", out, "--resume")
           for start, distill, epochs, lr, seed, out in (
@@ -192,7 +198,7 @@ JOBS: tuple[Job, ...] = (
          "results/real_labels", "--mix-subjects", SELFTRAIN_A, "--mix-repeat", "8", "--epochs", "6", "--lr", "1e-4",
          "--seed", "0", "--threads", "1", "--out", "runs/e2_teacher", "--resume"),
         ("pseudo-label", "--weights", "runs/e2_teacher/model.safetensors", "--every", "5",
-         "--exclude-people", REAL_TEST + "," + SELFTRAIN_B, "--out", "results/pseudo_e2", "--force"),
+         "--exclude-people", REAL_TEST + "," + SELFTRAIN_B + "," + LATER_PEOPLE, "--out", "results/pseudo_e2", "--force"),
         ("train", "--data", "results/dataset_dr", "--init", "src/sipnav/data/lusnet_sim.safetensors", "--mix",
          "results/real_labels", "--mix-subjects", SELFTRAIN_A, "--mix-repeat", "8", "--pseudo", "results/pseudo_e2",
          "--epochs", "6", "--lr", "1e-4", "--seed", "0", "--threads", "1", "--out", "runs/e2_student", "--resume"),
