@@ -357,3 +357,20 @@ def test_shipped_model_is_small_safe_and_onnx_matches_pytorch(world):
     # and it finds the anatomy of an unseen subject at the SIP
     d = dice(np.stack([b.pl, b.rs])[None], np.stack([frame.pl_mask, frame.rs_mask])[None])[0]
     assert d[0] > 0.7 and d[1] > 0.8, d
+
+
+def test_evaluate_command_prints_and_writes_the_dice(tiny_dataset, tmp_path, capsys):
+    from sipnav.cli import main
+    from sipnav.lusnet.train import evaluate
+    from sipnav.lusnet.weights import load_lusnet as load
+
+    from pathlib import Path
+
+    weights = Path(__file__).resolve().parents[1] / "src" / "sipnav" / "data" / "lusnet.safetensors"
+    out = tmp_path / "sub" / "eval.json"
+    assert main(["evaluate", "--weights", str(weights), "--data", str(tiny_dataset), "--subjects", "train3",
+                 "--out", str(out)]) == 0
+    printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    written = json.loads(out.read_text())
+    assert written == {"weights": str(weights), **printed} and printed["images"] == 4
+    assert printed == evaluate(load(weights)[0], tiny_dataset, ["train3"])

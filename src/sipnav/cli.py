@@ -158,6 +158,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     model, _ = load_lusnet(args.weights)
     result = evaluate(model, Path(args.data), _names(args.subjects) if args.subjects else None)
     print(f"Dice PL {result['dice_pl']:.3f}  RS {result['dice_rs']:.3f}  on {result['images']} images")
+    if args.out:
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps({"weights": args.weights, **result}, indent=2) + "\n")
     print(json.dumps(result))
     return 0
 
@@ -882,6 +886,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--weights", required=True)
     p.add_argument("--data", required=True)
     p.add_argument("--subjects", default=None)
+    p.add_argument("--out", default=None, help="also write the result (JSON) to this file")
     p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("evaluate-real", help="LUS-Net and a location prior on labelled real frames (Dice, PL line mm)")

@@ -175,6 +175,40 @@ JOBS: tuple[Job, ...] = (
         {"results/real_eval/distill_validation.md": "docs/results/lusnet_distill_validation.md",
          "results/real_eval/distill_test.md": "docs/results/lusnet_distill_test.md"},
         stdout_json="docs/results/lusnet_full_eval.json", long=True),
+    Job("lusnet_stage5", (
+        # a fifth training stage once volpicelli v2-v4 were labelled, from the shipped network: the labels of all
+        # validation people and pseudo-labels made again (by the full model, with the rib-shadow rule, on the clips
+        # of every person but the test people), with and without the full model as teacher; judged by the rules the
+        # shipped network was chosen by (the validation frames, and the simulated humans within 0.01 of the full
+        # model's Dice), the test frames only reported
+        ("label", "build", "--splits", REAL_SPLITS, "--out", "results/real_labels"),
+        ("dataset", "generate", "--randomise", "--per-subject", "300", "--seed", "11", "--out", "results/dataset_dr2"),
+        ("pseudo-label", "--weights", "src/sipnav/data/lusnet_full.safetensors", "--every", "5", "--exclude-people",
+         REAL_TEST, "--threads", "1", "--out", "results/pseudo_r2", "--force"),
+        *(("train", "--data", "results/dataset_dr2", "--init", "src/sipnav/data/lusnet.safetensors", *teacher,
+           "--mix", "results/real_labels", "--mix-subjects", REAL_VALIDATION, "--mix-repeat", "8", "--pseudo",
+           "results/pseudo_r2", "--epochs", "8", "--lr", "5e-5", "--seed", "4", "--threads", "2", "--out", out, "--resume")
+          for teacher, out in (((), "runs/distill_e"),
+                               (("--teacher", "src/sipnav/data/lusnet_full.safetensors", "--distill", "0.5"),
+                                "runs/distill_e_kd"))),
+        *(("evaluate-real", "--data", "results/real_labels", "--split", split, *extra, "--threads", "1",
+           "--compare", "full model (8, 16, 32, 48)=src/sipnav/data/lusnet_full.safetensors",
+           "--compare", "shipped (4, 8, 16, 24)=src/sipnav/data/lusnet.safetensors",
+           "--compare", "+ fifth stage, labels=runs/distill_e/model.safetensors",
+           "--compare", "+ fifth stage, labels and teacher=runs/distill_e_kd/model.safetensors",
+           "--out", f"results/real_eval/stage5_{name}.md")
+          for split, extra, name in (("validation", ("--prior-split", ""), "validation"),
+                                     ("validation", ("--prior-split", "", "--subjects", LATER_PEOPLE), "later_people"),
+                                     ("test", (), "test"))),
+        ("dataset", "generate", "--subjects", HUMANS, "--per-subject", "60", "--seed", "7", "--out", "results/dataset_eval"),
+        *(("evaluate", "--weights", f"runs/{run}/model.safetensors", "--data", "results/dataset_eval",
+           "--out", f"results/real_eval/stage5_sim_{run}.json") for run in ("distill_e", "distill_e_kd"))),
+        {"results/real_eval/stage5_validation.md": "docs/results/lusnet_stage5_validation.md",
+         "results/real_eval/stage5_later_people.md": "docs/results/lusnet_stage5_later_people.md",
+         "results/real_eval/stage5_test.md": "docs/results/lusnet_stage5_test.md",
+         "results/real_eval/stage5_sim_distill_e.json": "docs/results/lusnet_stage5_sim_labels.json",
+         "results/real_eval/stage5_sim_distill_e_kd.json": "docs/results/lusnet_stage5_sim_labels_teacher.json"},
+        long=True),
     Job("lusnet_selftrain", (
         ("label", "build", "--splits", REAL_SPLITS, "--out", "results/real_labels"),
         # the simulator-only model's data (src/sipnav/data/lusnet_sim.safetensors was trained on them)
