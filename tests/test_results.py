@@ -56,7 +56,8 @@ def test_every_labelled_person_has_a_split_and_the_recipes_name_the_jobs_people(
     import re
     from pathlib import Path
 
-    from sipnav.eval.results import LATER_PEOPLE, REAL_SPLITS, REAL_TEST, REAL_VALIDATION, REAL_VALIDATION_0
+    from sipnav.eval.results import (LATER_PEOPLE, REAL_SPLITS, REAL_SPLITS_0, REAL_TEST, REAL_VALIDATION,
+                                     REAL_VALIDATION_0)
     from sipnav.lusnet.labels import load_annotation, subject_of_clip
 
     root = Path(__file__).resolve().parents[1]
@@ -66,6 +67,15 @@ def test_every_labelled_person_has_a_split_and_the_recipes_name_the_jobs_people(
     assert set(REAL_VALIDATION.split(",")).isdisjoint(REAL_TEST.split(","))
     assert set(LATER_PEOPLE.split(",")) <= set(REAL_VALIDATION.split(","))
     assert set(REAL_VALIDATION_0.split(",")) == set(REAL_VALIDATION.split(",")) - set(LATER_PEOPLE.split(","))
+    # the older jobs' labelled set keeps `validation` as it was (they score it and take the location prior from it)
+    splits_0 = dict(item.split("=") for item in REAL_SPLITS_0.split(","))
+    assert {p for p, sp in splits_0.items() if sp == "validation"} == set(REAL_VALIDATION_0.split(","))
+    assert {p for p, sp in splits_0.items() if sp == "test"} == set(REAL_TEST.split(","))
+    for job in JOBS:
+        trains_on = {c[c.index("--mix-subjects") + 1] for c in job.commands if "--mix-subjects" in c}
+        built = [c[c.index("--splits") + 1] for c in job.commands if c[:2] == ("label", "build")]
+        if REAL_VALIDATION_0 in trains_on or job.name in ("lusnet_selftrain", "lusnet_capacity"):
+            assert built == [REAL_SPLITS_0], job.name
     readme = (root / "README.md").read_text()
     recipes = dict(re.findall(r"^(VAL\w*)=(\S+)$", readme, flags=re.M))
     assert recipes.get("VAL") == REAL_VALIDATION_0, recipes

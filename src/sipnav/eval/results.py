@@ -34,10 +34,14 @@ REAL_VALIDATION = ",".join(s for s, split in (item.split("=") for item in REAL_S
 REAL_TEST = ",".join(s for s, split in (item.split("=") for item in REAL_SPLITS.split(",")) if split == "test")
 REAL_PEOPLE = REAL_VALIDATION + "," + REAL_TEST
 #: People labelled later (their zoomed clips had no fan until 7e48bf9): the jobs that made the full model, the
-#: first four distillation stages and the self-training study never saw their clips, and keep them out so that
-#: they regenerate what they made.
+#: first four distillation stages, the self-training and the capacity study never saw their clips, and keep them
+#: out so that they regenerate what they made: they train on REAL_VALIDATION_0, build the labelled set with
+#: REAL_SPLITS_0 (the later people in a split of their own, so that ``validation``, which they score and take the
+#: location prior from, is the 44 frames of the time) and leave their clips out of the pseudo-labels.
 LATER_PEOPLE = "volpicelli_v2,volpicelli_v3,volpicelli_v4"
 REAL_VALIDATION_0 = ",".join(p for p in REAL_VALIDATION.split(",") if p not in LATER_PEOPLE.split(","))
+REAL_SPLITS_0 = ",".join(f"{p}=later" if p in LATER_PEOPLE.split(",") else f"{p}={split}"
+                         for p, split in (item.split("=") for item in REAL_SPLITS.split(",")))
 #: Self-training judged without the test people: labelled group A teaches, group B (validation) judges.
 SELFTRAIN_A = "neuruppin_pat1,neuruppin_pat2,volpicelli_v1"
 SELFTRAIN_B = "neuruppin_pat4,Cov_recommendations_lightbeam_mov6"
@@ -124,7 +128,7 @@ JOBS: tuple[Job, ...] = (
         stdout_json="docs/results/lusnet_real_test_bbox.json"),
     Job("lusnet_real_compare", (
         # the shipped model's recipe (README, LUS-Net); every training resumes a finished run instead of repeating it
-        ("label", "build", "--splits", REAL_SPLITS, "--out", "results/real_labels"),
+        ("label", "build", "--splits", REAL_SPLITS_0, "--out", "results/real_labels"),
         ("dataset", "generate", "--randomise", "--per-subject", "300", "--seed", "11", "--out", "results/dataset_dr2"),
         ("train", "--data", "results/dataset_dr2", "--out", "runs/lusnet_dr2", "--epochs", "16", "--seed", "0",
          "--threads", "1", "--resume"),
@@ -152,7 +156,7 @@ JOBS: tuple[Job, ...] = (
         # the shipped (4, 8, 16, 24) network: distilled from the full model (lusnet_full) in four stages, each going on
         # from the last with a lower learning rate, the last with more weight on the teacher; the data of
         # lusnet_real_compare (results/dataset_dr2, results/pseudo_final)
-        ("label", "build", "--splits", REAL_SPLITS, "--out", "results/real_labels"),
+        ("label", "build", "--splits", REAL_SPLITS_0, "--out", "results/real_labels"),
         *(("train", "--data", "results/dataset_dr2", *start, "--teacher", "src/sipnav/data/lusnet_full.safetensors",
            "--distill", distill, "--mix", "results/real_labels", "--mix-subjects", REAL_VALIDATION_0, "--mix-repeat", "8",
            "--pseudo", "results/pseudo_final", "--epochs", epochs, "--lr", lr, "--seed", seed, "--threads", "2",
@@ -210,7 +214,7 @@ JOBS: tuple[Job, ...] = (
          "results/real_eval/stage5_sim_distill_e_kd.json": "docs/results/lusnet_stage5_sim_labels_teacher.json"},
         long=True),
     Job("lusnet_selftrain", (
-        ("label", "build", "--splits", REAL_SPLITS, "--out", "results/real_labels"),
+        ("label", "build", "--splits", REAL_SPLITS_0, "--out", "results/real_labels"),
         # the simulator-only model's data (src/sipnav/data/lusnet_sim.safetensors was trained on them)
         ("dataset", "generate", "--randomise", "--views", "paper", "--per-subject", "300", "--seed", "11",
          "--out", "results/dataset_dr"),
@@ -245,7 +249,7 @@ JOBS: tuple[Job, ...] = (
         {"results/real_eval/selftrain_sim_teacher.md": "docs/results/lusnet_selftrain_sim_teacher.md",
          "results/real_eval/selftrain_real_teacher.md": "docs/results/lusnet_selftrain_real_teacher.md"}, long=True),
     Job("lusnet_capacity", (
-        ("label", "build", "--splits", REAL_SPLITS, "--out", "results/real_labels"),
+        ("label", "build", "--splits", REAL_SPLITS_0, "--out", "results/real_labels"),
         ("dataset", "generate", "--randomise", "--per-subject", "80", "--seed", "13", "--out", "results/dataset_cap"),
         ("capacity", "--data", "results/dataset_cap", "--real", "results/real_labels", "--folds", CAPACITY_FOLDS,
          "--variants", "narrow,shipped,full-res", "--epochs", "6", "--mix-repeat", "8", "--seed", "0",
