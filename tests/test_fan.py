@@ -78,6 +78,19 @@ def test_detect_fan_in_a_zoomed_export_whose_edges_leave_the_image_near_the_top(
         detect_fan(synthetic_frame(deeper, ui=False))
 
 
+def test_a_fan_cut_flat_at_the_top_has_its_face_there_though_some_columns_start_dark():
+    """A near field dark in a few columns (a third of the middle here) starts the bright region lower there;
+    the face is still the image's top row, where most of the fan begins (the volpicelli exports: their scale
+    was 5-9 % small when the face came from those columns)."""
+    zoomed = Fan(apex_x=200.0, apex_y=-230.0, theta_left=math.radians(-32), theta_right=math.radians(32),
+                 r_inner=230.0, r_outer=650.0, shape=(400, 400))
+    img = synthetic_frame(zoomed, ui=False)
+    img[:12, 170:205] = 0  # dark near field over a third of the middle columns
+    fan = detect_fan(img)
+    assert abs(fan.r_inner / -fan.apex_y - 1) < 1e-6  # the face is the top row ...
+    assert abs(fan.r_inner / zoomed.r_inner - 1) < 0.03  # ... so the scale is right
+
+
 @pytest.mark.parametrize("case,match", [
     ("black", "no fan"), ("linear", "parallel"), ("cropped", "symmetric|cut by the image border"),
     ("tiny", "at least 16"), ("nan", "NaN"),

@@ -180,7 +180,8 @@ JOBS: tuple[Job, ...] = (
          "results/real_eval/distill_test.md": "docs/results/lusnet_distill_test.md"},
         stdout_json="docs/results/lusnet_full_eval.json", long=True),
     Job("lusnet_stage5", (
-        # a fifth training stage once volpicelli v2-v4 were labelled, from the shipped network: the labels of all
+        # a fifth training stage once volpicelli v2-v4 were labelled, from the shipped network (trained again after
+        # the face fix of detect_fan, which moved v2's scale by 6 %): the labels of all
         # validation people and pseudo-labels made again (by the full model, with the rib-shadow rule, on the clips
         # of every person but the test people), with and without the full model as teacher; judged by the rules the
         # shipped network was chosen by (the validation frames, and the simulated humans within 0.01 of the full

@@ -230,9 +230,14 @@ def detect_fan(image: np.ndarray, min_area_frac: float = 0.1, min_sector_deg: fl
     r_bot, a_bot = np.hypot(cols - apex_x, last - apex_y), np.arctan2(cols - apex_x, last - apex_y)
     inner = 0.8 * theta_l, 0.8 * theta_r
     centre = 0.5 * theta_l, 0.5 * theta_r  # the face's arc is clearest in the middle of the sector
-    sel_top = has & (a_top > centre[0]) & (a_top < centre[1]) & (first > 0)
+    in_centre = has & (a_top > centre[0]) & (a_top < centre[1])
+    sel_top = in_centre & (first > 0)
     sel_bot = has & (a_bot > inner[0]) & (a_bot < inner[1]) & (last < h - 1)
-    r_inner = float(np.median(r_top[sel_top])) if sel_top.any() else max(0.0, float(top - apex_y))
+    # Cropped flat through the near field: most of the middle starts at the image's top row, which is then the
+    # face (the few columns whose dark near field starts lower would put the face too deep: 5-9 % of the scale
+    # on the volpicelli exports).
+    cut_flat = not sel_top.any() or sel_top.sum() < 0.5 * in_centre.sum()
+    r_inner = max(0.0, float(top - apex_y)) if cut_flat else float(np.median(r_top[sel_top]))
     r_outer = float(np.median(r_bot[sel_bot])) if sel_bot.any() else float(np.hypot(w / 2 - apex_x, h - 1 - apex_y))
     return Fan(apex_x, apex_y, theta_l, theta_r, max(r_inner, 0.0), r_outer, (h, w))
 
