@@ -30,8 +30,9 @@ HUMANS = "human1,human2,human3,human4,human5"
 REAL_SPLITS = ("neuruppin_pat1=validation,neuruppin_pat2=validation,neuruppin_pat4=validation,volpicelli_v1=validation,"
                "Cov_recommendations_lightbeam_mov6=validation,volpicelli_v2=validation,volpicelli_v3=validation,"
                "volpicelli_v4=validation,neuruppin_pat3=test,volpicelli_v5=test")
-REAL_VALIDATION = ",".join(s for s, split in (item.split("=") for item in REAL_SPLITS.split(",")) if split == "validation")
-REAL_TEST = ",".join(s for s, split in (item.split("=") for item in REAL_SPLITS.split(",")) if split == "test")
+_SPLIT_OF = dict(item.split("=") for item in REAL_SPLITS.split(","))
+REAL_VALIDATION = ",".join(s for s, split in _SPLIT_OF.items() if split == "validation")
+REAL_TEST = ",".join(s for s, split in _SPLIT_OF.items() if split == "test")
 REAL_PEOPLE = REAL_VALIDATION + "," + REAL_TEST
 #: People labelled later (their zoomed clips had no fan until 7e48bf9): the jobs that made the full model, the
 #: first four distillation stages, the self-training and the capacity study never saw their clips, and keep them
@@ -40,8 +41,7 @@ REAL_PEOPLE = REAL_VALIDATION + "," + REAL_TEST
 #: location prior from, is the 44 frames of the time) and leave their clips out of the pseudo-labels.
 LATER_PEOPLE = "volpicelli_v2,volpicelli_v3,volpicelli_v4"
 REAL_VALIDATION_0 = ",".join(p for p in REAL_VALIDATION.split(",") if p not in LATER_PEOPLE.split(","))
-REAL_SPLITS_0 = ",".join(f"{p}=later" if p in LATER_PEOPLE.split(",") else f"{p}={split}"
-                         for p, split in (item.split("=") for item in REAL_SPLITS.split(",")))
+REAL_SPLITS_0 = ",".join(f"{p}={'later' if p in LATER_PEOPLE.split(',') else split}" for p, split in _SPLIT_OF.items())
 #: Self-training judged without the test people: labelled group A teaches, group B (validation) judges.
 SELFTRAIN_A = "neuruppin_pat1,neuruppin_pat2,volpicelli_v1"
 SELFTRAIN_B = "neuruppin_pat4,Cov_recommendations_lightbeam_mov6"

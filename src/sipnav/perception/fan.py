@@ -187,17 +187,19 @@ def detect_fan(image: np.ndarray, min_area_frac: float = 0.1, min_sector_deg: fl
         raise FanError(f"image: no fan found (bright region {area:.0%} of the frame, expected >= {min_area_frac:.0%})")
     rows = np.nonzero(region.any(axis=1))[0]
     top, bottom = int(rows[0]), int(rows[-1])
+
+    def edges(ys):  # the region's left and right boundary on rows ys; a border-cut edge is the crop, not the fan
+        left = np.array([np.argmax(region[y]) for y in ys], dtype=float)
+        right = np.array([w - 1 - np.argmax(region[y, ::-1]) for y in ys], dtype=float)
+        return left, right, left > 0, right < w - 1
+
     ys = np.arange(top + int(0.25 * (bottom - top)), top + int(0.75 * (bottom - top)) + 1)
-    left = np.array([np.argmax(region[y]) for y in ys], dtype=float)
-    right = np.array([w - 1 - np.argmax(region[y, ::-1]) for y in ys], dtype=float)
-    keep_l, keep_r = left > 0, right < w - 1  # a border-cut edge is the crop, not the fan
+    left, right, keep_l, keep_r = edges(ys)
     if keep_l.sum() < 5 or keep_r.sum() < 5:
         # A zoomed export: the edges leave the image above the middle. Fit them where they are in it,
         # below the top few rows (the face's corners) and above three quarters of the height.
         ys = np.arange(top + max(2, int(0.02 * (bottom - top))), top + int(0.75 * (bottom - top)) + 1)
-        left = np.array([np.argmax(region[y]) for y in ys], dtype=float)
-        right = np.array([w - 1 - np.argmax(region[y, ::-1]) for y in ys], dtype=float)
-        keep_l, keep_r = left > 0, right < w - 1
+        left, right, keep_l, keep_r = edges(ys)
         need = max(5, int(0.1 * (bottom - top)))
         if keep_l.sum() < need or keep_r.sum() < need:
             raise FanError(f"image: the fan's edges are cut by the image border on all but {min(keep_l.sum(), keep_r.sum())} "
