@@ -46,11 +46,55 @@ def test_shadows_that_begin_below_the_pleura_and_specks_are_dropped_rib_shadows_
     # each rule can fail on its own: off, the component it judges stays
     assert filter_rib_shadows(pl, rs, G, ShadowRule(max_start_below_pl_mm=1e6))[far].all()
     assert filter_rib_shadows(pl, rs, G, ShadowRule(min_area_mm2=0.0))[speck].all()
-    # the depth test has its margin: a shadow beginning 4 mm below the line stays, 6 mm below goes
+    # the depth test has its margin: a shadow beginning 4 mm below the line stays, 6 mm below goes (judged
+    # alone: right beneath the line, the line-over-it test would drop both)
+    depth_only = ShadowRule(max_under_pl=1.0)
     for start, kept in ((24.0, True), (26.0, False)):
         rs2 = np.zeros_like(rs)
         rs2[_rows(start, 95), _cols(-8, 8)] = True
-        assert filter_rib_shadows(pl, rs2, G)[_rows(start, 95), _cols(-8, 8)].all() == kept
+        assert filter_rib_shadows(pl, rs2, G, depth_only)[_rows(start, 95), _cols(-8, 8)].all() == kept
+
+
+def test_a_dark_region_right_beneath_the_pleural_line_is_no_rib_shadow():
+    """A rib hides the pleura: where the line runs on right above a dark region (a view between the ribs, dark
+    between A-lines), that region is dropped; a rib's shadow that the line only reaches at its edges stays, and
+    so does one with a line far above it (a fascia)."""
+    pl = np.zeros((G.height, G.width), bool)
+    pl[_rows(19, 21), _cols(-60, 60)] = True  # the line across the whole view
+    rs = np.zeros_like(pl)
+    under = (_rows(23, 60), _cols(-10, 10))  # begins 3 mm below it: passes the depth test
+    rs[under] = True
+    assert not filter_rib_shadows(pl, rs, G)[under].any()
+    assert filter_rib_shadows(pl, rs, G, ShadowRule(max_under_pl=1.0))[under].all()  # the rule off: it stays
+    # the line 12 mm above it (beyond under_pl_mm = 10): not over it
+    pl2 = np.zeros_like(pl)
+    pl2[_rows(10, 12), _cols(-60, 60)] = True
+    rs2 = np.zeros_like(pl)
+    rs2[_rows(23, 60), _cols(-10, 10)] = True
+    assert filter_rib_shadows(pl2, rs2, G, ShadowRule(max_start_below_pl_mm=20.0))[_rows(23, 60), _cols(-10, 10)].all()
+    # a shadow 16 mm wide beginning 3 mm below the line, which reaches 4 mm over each of its edges: the line lies
+    # over half its beam range (8 of 16 bins), it stays; over 14 of its 16 mm, it goes
+    pl3 = np.zeros_like(pl)
+    pl3[_rows(19, 21), _cols(-40, -4)] = pl3[_rows(19, 21), _cols(4, 40)] = True
+    rs3 = np.zeros_like(pl)
+    shadow = (_rows(23, 95), _cols(-8, 8))
+    rs3[shadow] = True
+    assert filter_rib_shadows(pl3, rs3, G)[shadow].all()
+    pl3[_rows(19, 21), _cols(-8, 6)] = True
+    assert not filter_rib_shadows(pl3, rs3, G)[shadow].any()
+
+
+def test_a_piece_beneath_a_region_under_the_line_is_not_claimed_by_it():
+    """The piece-broken-off-the-bottom rule keeps only pieces of shadows that pass: a deep patch beneath a dark
+    region under the line goes with it."""
+    pl = np.zeros((G.height, G.width), bool)
+    pl[_rows(19, 21), _cols(-60, 60)] = True
+    rs = np.zeros_like(pl)
+    rs[_rows(23, 60), _cols(-10, 10)] = True
+    piece = (_rows(62, 80), _cols(-8, 8))
+    rs[piece] = True
+    assert not filter_rib_shadows(pl, rs, G).any()
+    assert filter_rib_shadows(pl, rs, G, ShadowRule(max_under_pl=1.0))[piece].all()
 
 
 def test_the_area_is_in_mm2_of_the_grid_s_pixels():
@@ -99,7 +143,8 @@ def test_bad_arguments_are_named():
     pl, rs, *_ = _scene()
     with pytest.raises(ValueError, match=r"pl \(10, 10\).*grid"):
         filter_rib_shadows(np.zeros((10, 10), bool), rs, G)
-    for kw in ({"max_start_below_pl_mm": -1.0}, {"min_area_mm2": float("nan")}, {"window_mm": True}):
+    for kw in ({"max_start_below_pl_mm": -1.0}, {"min_area_mm2": float("nan")}, {"window_mm": True},
+               {"max_under_pl": 1.5}, {"under_pl_mm": -2.0}):
         with pytest.raises(ValueError, match=next(iter(kw))):
             ShadowRule(**kw)
 
@@ -137,8 +182,9 @@ REAL_CLIPS = Path(__file__).resolve().parents[2] / "shared" / "data" / "lus-real
 
 @pytest.mark.skipif(not REAL_CLIPS.is_dir(), reason="the real CC BY clips are not on this machine")
 def test_on_real_validation_frames_the_rule_only_removes_false_shadows(tmp_path):
-    """The shipped network on the labelled real validation frames (never the test frames): the rule lifts the
-    rib-shadow Dice of the views without ribs and costs no frame with ribs anything."""
+    """The shipped network on the labelled real validation frames (never the test frames): the rule, and its
+    line-over-it test alone, lift the rib-shadow Dice of the views without ribs and cost no frame with ribs
+    anything."""
     from sipnav.eval.results import REAL_SPLITS
     from sipnav.lusnet.evaluate_real import evaluate_real
     from sipnav.lusnet.labels import build_real_set
@@ -147,13 +193,16 @@ def test_on_real_validation_frames_the_rule_only_removes_false_shadows(tmp_path)
     data = tmp_path / "real"
     build_real_set(Path(__file__).resolve().parents[1] / "data" / "lus_real_labels" / "annotations", REAL_CLIPS, data,
                    splits)
-    on, off = (evaluate_real(Segmenter(threads=1, shadow_rule=rule), data, "validation", None, clips_dir=REAL_CLIPS)
-               for rule in (DEFAULT_SHADOW_RULE, None))
+    on, no_line_test, off = (
+        evaluate_real(Segmenter(threads=1, shadow_rule=rule), data, "validation", None, clips_dir=REAL_CLIPS)
+        for rule in (DEFAULT_SHADOW_RULE, ShadowRule(max_under_pl=1.0), None))
     assert on["net"]["dice_pl"] == off["net"]["dice_pl"]
     assert on["net"]["dice_rs"] > off["net"]["dice_rs"] + 0.05, (on["net"], off["net"])
-    for a, b in zip(on["rows"], off["rows"]):
+    # the line-over-it test on its own clears views without ribs (five of them when it was chosen)
+    assert on["net"]["dice_rs"] > no_line_test["net"]["dice_rs"] + 0.05, (on["net"], no_line_test["net"])
+    for a, b, c in zip(on["rows"], off["rows"], no_line_test["rows"]):
         if b["label_rs"]:
-            assert a["net"]["dice_rs"] >= b["net"]["dice_rs"] - 0.005, a["id"]
+            assert a["net"]["dice_rs"] >= max(b["net"]["dice_rs"], c["net"]["dice_rs"]) - 0.005, a["id"]
 
 
 def test_a_piece_broken_off_the_bottom_of_a_rib_shadow_stays():

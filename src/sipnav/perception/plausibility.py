@@ -7,13 +7,24 @@ patch between B-lines, attenuation. So is a speck a few square millimetres large
 its shadow reaches the bottom of the scan, hundreds of square millimetres in any view.
 
 :func:`filter_rib_shadows` removes the shadow components (8-connected) of a frame on a probe-frame grid in
-millimetres that break either rule; a piece broken off the bottom of a rib's shadow (it begins near the bottom
+millimetres that break these rules; a piece broken off the bottom of a rib's shadow (it begins near the bottom
 of one that passes, on the beams that one fills there) stays. Measured on the real validation frames with the shipped network (``data/lus_real_labels``, 44 frames of
 5 people, before the rule was chosen): the predicted shadows of 50 mm^2 or more that lie mostly inside a
 labelled one began at most 3.2 mm below the pleural line beside them (but for one such broken-off piece); the
 false ones of the views without ribs began 8-80 mm below it or were smaller than 45 mm^2. The defaults (5 mm,
 50 mm^2) sit between. Where the frame has no pleural line at all, only the area rule applies (no depth to
 compare with).
+
+A third rule: a rib hides the pleura beneath it, so the pleural line is not seen right above a rib's
+shadow; a component with the line within 10 mm above its top on more than 80 % of its beam angles is the dark
+lung beneath the pleura (between A-lines, beside B-lines), not a rib's shadow. Measured on the 56 real
+validation frames of 8 people with the shipped network, before the test frames were scored with it: the
+shadows that lie mostly inside a labelled one had the line over at most 62 % of their beams; the five
+false ones of the views without ribs that passed the other rules, 100 % (the pieces beneath them go with
+them): RS 0.803 -> 0.893, no frame with ribs changed. On the simulator's frames at the network's
+grid (300 of the five humans, 100 of the phantom) it drops nothing that lies in a true shadow. Where the
+network paints the line on across a rib as well (seen on a few randomised simulated frames at a scale
+the rule misreads), it drops that rib's shadow: the rule trusts the line.
 """
 
 from __future__ import annotations
@@ -45,18 +56,28 @@ class ShadowRule:
         bottom) when it begins at most this far above that shadow's bottom (along the beam) and shares half the
         beam angles that the shadow fills in its lowest ``beneath_mm`` (half of the narrower of the two ranges;
         columns on a linear grid).
+    max_under_pl: a rib hides the pleura beneath it, so the pleural line is not seen just above its shadow; a
+        component with the pleural line within ``under_pl_mm`` above its top (along the beam) on more than this
+        fraction of its beam angles (16 equal bins across it) is a dark region beneath the pleura, not a rib's
+        shadow. 1: off.
+    under_pl_mm: how far above a component's top (along the beam) the pleural line counts as lying over it.
     """
 
     max_start_below_pl_mm: float = 5.0
     min_area_mm2: float = 50.0
     window_mm: float = 15.0
     beneath_mm: float = 10.0
+    max_under_pl: float = 0.8
+    under_pl_mm: float = 10.0
 
     def __post_init__(self) -> None:
-        for name in ("max_start_below_pl_mm", "min_area_mm2", "window_mm", "beneath_mm"):
+        for name in ("max_start_below_pl_mm", "min_area_mm2", "window_mm", "beneath_mm", "max_under_pl",
+                     "under_pl_mm"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v < 0:
                 raise ValueError(f"ShadowRule: {name}={v!r}, expected a finite number >= 0")
+        if self.max_under_pl > 1:
+            raise ValueError(f"ShadowRule: max_under_pl={self.max_under_pl!r}, expected a fraction in [0, 1]")
 
 
 @functools.lru_cache(maxsize=16)
@@ -80,7 +101,9 @@ def filter_rib_shadows(pl: np.ndarray, rs: np.ndarray, geometry: ImageGeometry,
     under ``rule``: those smaller than ``rule.min_area_mm2`` and, where ``pl`` (the pleural line's mask on the
     same grid) is not empty, those whose top lies more than ``rule.max_start_below_pl_mm`` below the pleural
     line's depth beside them, unless they continue a shadow that passes downwards (a piece broken off its bottom:
-    ``rule.beneath_mm``). Returns a new bool mask; ``rs`` is not changed.
+    ``rule.beneath_mm``), and those with the line right above them on most of their beams
+    (``rule.max_under_pl``, ``rule.under_pl_mm``; a piece beneath one of them is not claimed by it). Returns a
+    new bool mask; ``rs`` is not changed.
 
     Depths are the grid's z (the pleural line of a convex scan lies across the image, not along the face's
     arc: measured on the real validation frames, depth along the beam made a lateral rib's shadow begin 6 mm
@@ -112,19 +135,26 @@ def filter_rib_shadows(pl: np.ndarray, rs: np.ndarray, geometry: ImageGeometry,
             pl_depth = max(np.median(pl_z[near]), overall) if near.any() else overall
             if top - pl_depth > rule.max_start_below_pl_mm:
                 deep.append(i)
-        if deep:
-            u, v = _beam_coordinates(geometry, None if apex_mm is None else float(apex_mm))
+        u, v = _beam_coordinates(geometry, None if apex_mm is None else float(apex_mm))
 
-            def beam(i):  # (u, v) of component i's pixels
-                x0, y0, w, h = stats[i, :4]
-                rr, cc = np.divmod(np.flatnonzero(lab[y0:y0 + h, x0:x0 + w] == i), w)
-                flat = (rr + y0) * shape[1] + cc + x0
-                return u[flat], v[flat]
+        def beam(i):  # (u, v) of component i's pixels
+            x0, y0, w, h = stats[i, :4]
+            rr, cc = np.divmod(np.flatnonzero(lab[y0:y0 + h, x0:x0 + w] == i), w)
+            flat = (rr + y0) * shape[1] + cc + x0
+            return u[flat], v[flat]
 
-            ribs = [beam(j) for j in np.flatnonzero(keep) if j not in deep]
-            for i in deep:  # a piece broken off the bottom of a rib's shadow still belongs to it
-                piece = beam(i)
-                keep[i] = any(_beneath(piece, rib, rule.beneath_mm) for rib in ribs)
+        ribs = []
+        for j in np.flatnonzero(keep):
+            if j in deep:
+                continue
+            rib = beam(j)
+            if rule.max_under_pl < 1 and _under_pl(rib, u[pl_at], v[pl_at], rule.under_pl_mm) > rule.max_under_pl:
+                keep[j] = False  # the pleura seen right above it: no rib there
+            else:
+                ribs.append(rib)
+        for i in deep:  # a piece broken off the bottom of a rib's shadow still belongs to it
+            piece = beam(i)
+            keep[i] = any(_beneath(piece, rib, rule.beneath_mm) for rib in ribs)
     if keep[1:].all():
         return rs.astype(bool, copy=True)
     if n <= 256:  # a table lookup on 8-bit labels (4x faster than indexing with the int32 ones)
@@ -143,3 +173,27 @@ def _beneath(piece: tuple[np.ndarray, np.ndarray], rib: tuple[np.ndarray, np.nda
     low = ru[rv >= bottom - band_mm]
     shared = min(pu.max(), low.max()) - max(pu.min(), low.min())
     return bool(shared >= 0.5 * min(pu.max() - pu.min(), low.max() - low.min()))
+
+
+_UNDER_PL_BINS = 16
+
+
+def _under_pl(piece: tuple[np.ndarray, np.ndarray], pl_u: np.ndarray, pl_v: np.ndarray, band_mm: float) -> float:
+    """The fraction of ``piece``'s beam range (``(u, v)`` of its pixels; 16 equal bins of ``u``) where a pleural-line
+    pixel (``pl_u``, ``pl_v``) lies at most ``band_mm`` above the piece's top along the beam."""
+    pu, pv = piece
+    lo, hi = float(pu.min()), float(pu.max())
+    if not hi > lo:
+        return 0.0
+    scale = _UNDER_PL_BINS / (hi - lo)
+    b = np.minimum(((pu - lo) * scale).astype(np.intp), _UNDER_PL_BINS - 1)
+    top = np.full(_UNDER_PL_BINS, np.inf)
+    np.minimum.at(top, b, pv)
+    inside = (pl_u >= lo) & (pl_u <= hi)
+    lb = np.minimum(((pl_u[inside] - lo) * scale).astype(np.intp), _UNDER_PL_BINS - 1)
+    lv = pl_v[inside]
+    over = (lv < top[lb]) & (lv >= top[lb] - band_mm)
+    covered = np.zeros(_UNDER_PL_BINS, bool)
+    covered[lb[over]] = True
+    filled = np.isfinite(top)
+    return float(covered[filled].mean())
