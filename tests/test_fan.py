@@ -214,6 +214,50 @@ def test_evaluate_real_scores_the_network_and_a_location_prior(tmp_path):
     assert 4 * res["net"]["dice_rs"] == pytest.approx(3 * views["with_ribs"]["dice_rs"] + views["without_ribs"]["dice_rs"])
 
 
+def test_evaluate_real_falls_back_on_the_manifest_s_fan_where_a_frame_shows_none(tmp_path):
+    """A frame whose own fan cannot be found (here: darkened but for its labelled band) is resampled through its
+    manifest row's fan, and the row says so; without fan columns the error names the frame."""
+    import csv
+
+    from sipnav.lusnet.data import DatasetError
+    from sipnav.lusnet.evaluate_real import evaluate_real
+    from sipnav.lusnet.infer import Segmenter
+
+    root = tmp_path / "real"
+    write_real_set(root)
+    img_path = root / "images" / "f1.png"
+    img = cv2.imread(str(img_path), cv2.IMREAD_GRAYSCALE)
+    cv2.imwrite(str(img_path), np.where(img == 250, 250, 0).astype(np.uint8))  # no fan edges left to find
+    with pytest.raises(FanError):
+        detect_fan(cv2.imread(str(img_path), cv2.IMREAD_GRAYSCALE))
+    seg = Segmenter(threads=1)
+    with pytest.raises(DatasetError, match=r"x_f0001: .*no fan columns"):
+        evaluate_real(seg, root, "test", None)
+    with (root / "manifest.csv").open(newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    for k, row in enumerate(rows):  # the fans write_real_set drew
+        row.update(Fan(190.0 + 3 * k, -150.0, math.radians(-30), math.radians(30), 155.0, 515.0, (380, 380)).to_row())
+    with (root / "manifest.csv").open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    res = evaluate_real(seg, root, "test", None)
+    assert [r["fan_from"] for r in res["rows"]] == ["manifest", "frame"]
+    from sipnav.lusnet.metrics import dice
+
+    dark = cv2.imread(str(img_path), cv2.IMREAD_GRAYSCALE)
+    label = cv2.imread(str(root / "masks" / "f1_pl.png"), cv2.IMREAD_GRAYSCALE) > 0
+    direct = seg.predict_physical(dark, fan=Fan.from_row(rows[1], dark.shape))  # the manifest's fan, by hand
+    assert res["rows"][0]["net"]["dice_pl"] == pytest.approx(float(dice(direct.pl, label)))
+    rows[1]["fan_r_inner"] = "wide"
+    with (root / "manifest.csv").open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    with pytest.raises(DatasetError, match=r"x_f0001: .*manifest row's fan"):
+        evaluate_real(seg, root, "test", None)
+
+
 def test_evaluate_real_scores_an_imported_set_without_split_or_scale_columns(tmp_path, capsys):
     """Your own labelled scans, imported (no split, no mm per pixel): every frame is scored, the scale of
     the line distance read off each frame's fan as the network's resampling reads it."""

@@ -123,7 +123,12 @@ def evaluate_real(segmenter, data: str | Path, split: str | None = "test", prior
     frame and mean (Dice per class at the frames' resolution; the PL line distance in mm over frames where
     both lines exist, and how many frames with a labelled PL got none). ``depth_mm`` / ``face_radius_mm``:
     the frames' imaging depth or probe radius where known (the network's resampling and, without an
-    ``mm_per_px`` column, the scale of the line distance)."""
+    ``mm_per_px`` column, the scale of the line distance).
+
+    Each frame is resampled through the fan found in it; where none is found (a dark or cut frame), through
+    the fan of its manifest row (``fan_*`` columns: the clip's, which its labels were drawn in), and the row
+    says which (``fan_from``: ``"frame"`` or ``"manifest"``); without those columns such a frame is a
+    :class:`~sipnav.lusnet.data.DatasetError` that names it."""
     if geometry not in ("physical", "bbox"):
         raise ValueError(f"geometry={geometry!r}: expected 'physical' or 'bbox'")
     root = Path(data)
@@ -139,14 +144,18 @@ def evaluate_real(segmenter, data: str | Path, split: str | None = "test", prior
     rows = []
     for s in test:
         img, masks = load_sample(s)
-        own_fan, no_scale = None, s.meta.get("mm_per_px", "") in ("", None)
+        own_fan, fan_from, no_scale = None, None, s.meta.get("mm_per_px", "") in ("", None)
         if geometry == "physical" or no_scale:  # the frame's own fan, found once for the resampling and the scale
             try:
-                own_fan = detect_fan(img)
-            except FanError as exc:
-                if no_scale:
-                    raise DatasetError(f"{s.id}: no mm_per_px column and {exc}") from exc
-                raise
+                own_fan, fan_from = detect_fan(img), "frame"
+            except FanError as exc:  # a dark or cut frame: the fan its labels were drawn in, where known
+                try:
+                    own_fan, fan_from = Fan.from_row(s.meta, img.shape), "manifest"
+                except FanError as bad:
+                    raise DatasetError(f"{s.id}: {exc}; and its manifest row's fan: {bad}") from bad
+                if own_fan is None:
+                    raise DatasetError(f"{s.id}: {exc}, and its manifest row has no fan columns "
+                                       f"({', '.join(Fan.COLUMNS)}) to fall back on") from exc
         s_mm, scale_from = _scale_of(s, own_fan, depth_mm, face_radius_mm)
         if geometry == "physical":
             seg = segmenter.predict_physical(img, fan=own_fan, depth_mm=depth_mm, face_radius_mm=face_radius_mm)
@@ -154,6 +163,8 @@ def evaluate_real(segmenter, data: str | Path, split: str | None = "test", prior
             seg = segmenter.predict(img, crop_fan=True)
         row = {"id": s.id, "subject": s.subject, "label_pl": bool(masks[0].any()), "label_rs": bool(masks[1].any()),
                "mm_per_px": s_mm, "mm_per_px_from": scale_from, "net": _scores(seg.pl, seg.rs, masks, s_mm)}
+        if fan_from is not None:
+            row["fan_from"] = fan_from
         if prior is not None:
             fan = _fan_of(s, img, clips_dir)
             _, mapping = resample_to_grid(img, fan, grid, depth_mm, face_radius_mm)
