@@ -214,47 +214,61 @@ def test_evaluate_real_scores_the_network_and_a_location_prior(tmp_path):
     assert 4 * res["net"]["dice_rs"] == pytest.approx(3 * views["with_ribs"]["dice_rs"] + views["without_ribs"]["dice_rs"])
 
 
-def test_evaluate_real_falls_back_on_the_manifest_s_fan_where_a_frame_shows_none(tmp_path):
-    """A frame whose own fan cannot be found (here: darkened but for its labelled band) is resampled through its
-    manifest row's fan, and the row says so; without fan columns the error names the frame."""
+def test_evaluate_real_falls_back_on_another_fan_where_a_frame_shows_none(tmp_path):
+    """A frame whose own fan cannot be found (here: darkened but for its labelled band) is resampled through
+    its manifest row's fan, else through the fan of its person's other frames, and the row says which; with
+    neither, the error names the frame."""
     import csv
 
     from sipnav.lusnet.data import DatasetError
     from sipnav.lusnet.evaluate_real import evaluate_real
     from sipnav.lusnet.infer import Segmenter
+    from sipnav.lusnet.metrics import dice
 
     root = tmp_path / "real"
-    write_real_set(root)
-    img_path = root / "images" / "f1.png"
-    img = cv2.imread(str(img_path), cv2.IMREAD_GRAYSCALE)
-    cv2.imwrite(str(img_path), np.where(img == 250, 250, 0).astype(np.uint8))  # no fan edges left to find
+    write_real_set(root)  # test split: x_f0001 and x_f0003, both of person s1, their fans 6 px apart
+    drawn = [Fan(190.0 + 3 * k, -150.0, math.radians(-30), math.radians(30), 155.0, 515.0, (380, 380)) for k in range(4)]
+
+    def darken(k):
+        path = root / "images" / f"f{k}.png"
+        img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+        cv2.imwrite(str(path), np.where(img == 250, 250, 0).astype(np.uint8))  # no fan edges left to find
+        return cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+
+    def rewrite(rows):
+        with (root / "manifest.csv").open("w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+            w.writeheader()
+            w.writerows(rows)
+
+    dark = darken(1)
     with pytest.raises(FanError):
-        detect_fan(cv2.imread(str(img_path), cv2.IMREAD_GRAYSCALE))
+        detect_fan(dark)
+    label = cv2.imread(str(root / "masks" / "f1_pl.png"), cv2.IMREAD_GRAYSCALE) > 0
     seg = Segmenter(threads=1)
-    with pytest.raises(DatasetError, match=r"x_f0001: .*no fan columns"):
-        evaluate_real(seg, root, "test", None)
+    res = evaluate_real(seg, root, "test", None)  # no fan columns: the fan of the person's other frame
+    assert [r["fan_from"] for r in res["rows"]] == ["subject", "frame"]
+    peer = detect_fan(cv2.imread(str(root / "images" / "f3.png"), cv2.IMREAD_GRAYSCALE))
+    assert res["rows"][0]["net"]["dice_pl"] == pytest.approx(float(dice(seg.predict_physical(dark, fan=peer).pl, label)))
     with (root / "manifest.csv").open(newline="") as fh:
         rows = list(csv.DictReader(fh))
     for k, row in enumerate(rows):  # the fans write_real_set drew
-        row.update(Fan(190.0 + 3 * k, -150.0, math.radians(-30), math.radians(30), 155.0, 515.0, (380, 380)).to_row())
-    with (root / "manifest.csv").open("w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
-    res = evaluate_real(seg, root, "test", None)
+        row.update(drawn[k].to_row())
+    rewrite(rows)
+    res = evaluate_real(seg, root, "test", None)  # the manifest's fan comes first
     assert [r["fan_from"] for r in res["rows"]] == ["manifest", "frame"]
-    from sipnav.lusnet.metrics import dice
-
-    dark = cv2.imread(str(img_path), cv2.IMREAD_GRAYSCALE)
-    label = cv2.imread(str(root / "masks" / "f1_pl.png"), cv2.IMREAD_GRAYSCALE) > 0
-    direct = seg.predict_physical(dark, fan=Fan.from_row(rows[1], dark.shape))  # the manifest's fan, by hand
+    direct = seg.predict_physical(dark, fan=Fan.from_row(rows[1], dark.shape))
     assert res["rows"][0]["net"]["dice_pl"] == pytest.approx(float(dice(direct.pl, label)))
     rows[1]["fan_r_inner"] = "wide"
-    with (root / "manifest.csv").open("w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    rewrite(rows)
     with pytest.raises(DatasetError, match=r"x_f0001: .*manifest row's fan"):
+        evaluate_real(seg, root, "test", None)
+    for row in rows:  # no fan columns, and the person's other frame dark too: nothing to fall back on
+        for c in Fan.COLUMNS:
+            del row[c]
+    rewrite(rows)
+    darken(3)
+    with pytest.raises(DatasetError, match=r"x_f0001: .*no fan columns .* no other frame of its person"):
         evaluate_real(seg, root, "test", None)
 
 

@@ -114,6 +114,49 @@ def _scale_of(sample, fan: Fan | None, depth_mm, face_radius_mm) -> tuple[float,
         raise DatasetError(f"{sample.id}: no mm_per_px column and {exc}") from exc
 
 
+def _frame_fans(samples) -> dict[str, tuple[Fan, str]]:
+    """Each frame's fan and where it came from: found in the frame (``"frame"``); where none is found (a dark
+    or cut frame), its manifest row's (``"manifest"``: the clip's, which its labels were drawn in), else the
+    median of the fans found in the other frames of the same clip (``"clip"``, a ``clip`` column) or, without
+    one, of the same person (``"subject"``) at the same image size: one scanner setting. A frame with none
+    of these is a :class:`DatasetError` that names it."""
+    found, failed = {}, {}
+    for s in samples:
+        img, _ = load_sample(s)
+        try:
+            found[s.id] = (detect_fan(img), "frame")
+        except FanError as exc:
+            failed[s.id] = (s, img.shape, exc)
+    if not failed:
+        return found
+    groups: dict[tuple, list[Fan]] = {}
+    for s in samples:
+        if s.id in found:
+            fan = found[s.id][0]
+            groups.setdefault((s.meta.get("clip") or s.subject, fan.shape), []).append(fan)
+    for sid, (s, shape, exc) in failed.items():
+        try:
+            fan = Fan.from_row(s.meta, shape)
+        except FanError as bad:
+            raise DatasetError(f"{sid}: {exc}; and its manifest row's fan: {bad}") from bad
+        if fan is not None:
+            found[sid] = (fan, "manifest")
+            continue
+        peers = groups.get((s.meta.get("clip") or s.subject, tuple(shape)), [])
+        if peers:
+            vals = np.median([[f.apex_x, f.apex_y, f.theta_left, f.theta_right, f.r_inner, f.r_outer] for f in peers],
+                             axis=0)
+            try:
+                found[sid] = (Fan(*map(float, vals), shape=tuple(shape)), "clip" if s.meta.get("clip") else "subject")
+                continue
+            except FanError:
+                pass
+        raise DatasetError(f"{sid}: {exc}, its manifest row has no fan columns ({', '.join(Fan.COLUMNS)}) and no "
+                           f"other frame of its {'clip' if s.meta.get('clip') else 'person'} at {shape[1]} x "
+                           f"{shape[0]} px shows one to fall back on") from exc
+    return found
+
+
 def evaluate_real(segmenter, data: str | Path, split: str | None = "test", prior_split: str | None = "validation",
                   geometry: str = "physical", clips_dir: str | Path | None = "../shared/data/lus-real-cc-by/clips",
                   subjects: list[str] | None = None, depth_mm: float | None = None,
@@ -126,9 +169,8 @@ def evaluate_real(segmenter, data: str | Path, split: str | None = "test", prior
     ``mm_per_px`` column, the scale of the line distance).
 
     Each frame is resampled through the fan found in it; where none is found (a dark or cut frame), through
-    the fan of its manifest row (``fan_*`` columns: the clip's, which its labels were drawn in), and the row
-    says which (``fan_from``: ``"frame"`` or ``"manifest"``); without those columns such a frame is a
-    :class:`~sipnav.lusnet.data.DatasetError` that names it."""
+    its manifest row's fan or its clip's or person's (:func:`_frame_fans`), and the row says which
+    (``fan_from``)."""
     if geometry not in ("physical", "bbox"):
         raise ValueError(f"geometry={geometry!r}: expected 'physical' or 'bbox'")
     root = Path(data)
@@ -141,21 +183,14 @@ def evaluate_real(segmenter, data: str | Path, split: str | None = "test", prior
     grid = segmenter.network_geometry()
     prior = (location_prior(_split(samples, prior_split, root), grid, clips_dir, depth_mm, face_radius_mm)
              if prior_split else None)
+    need_fan = geometry == "physical" or any(s.meta.get("mm_per_px", "") in ("", None) for s in test)
+    fans = _frame_fans(test) if need_fan else {}
     rows = []
     for s in test:
         img, masks = load_sample(s)
         own_fan, fan_from, no_scale = None, None, s.meta.get("mm_per_px", "") in ("", None)
-        if geometry == "physical" or no_scale:  # the frame's own fan, found once for the resampling and the scale
-            try:
-                own_fan, fan_from = detect_fan(img), "frame"
-            except FanError as exc:  # a dark or cut frame: the fan its labels were drawn in, where known
-                try:
-                    own_fan, fan_from = Fan.from_row(s.meta, img.shape), "manifest"
-                except FanError as bad:
-                    raise DatasetError(f"{s.id}: {exc}; and its manifest row's fan: {bad}") from bad
-                if own_fan is None:
-                    raise DatasetError(f"{s.id}: {exc}, and its manifest row has no fan columns "
-                                       f"({', '.join(Fan.COLUMNS)}) to fall back on") from exc
+        if geometry == "physical" or no_scale:  # the frame's fan, found once for the resampling and the scale
+            own_fan, fan_from = fans[s.id]
         s_mm, scale_from = _scale_of(s, own_fan, depth_mm, face_radius_mm)
         if geometry == "physical":
             seg = segmenter.predict_physical(img, fan=own_fan, depth_mm=depth_mm, face_radius_mm=face_radius_mm)
