@@ -337,6 +337,18 @@ def test_segment_command_on_images_and_video(tmp_path, world):
     assert main(["segment", str(tmp_path / "black.png"), "--out", str(out), "--weights", str(w), "--backend", "torch"]) == 2
     assert main(["segment", str(tmp_path / "black.png"), "--out", str(out), "--weights", str(w), "--backend", "torch",
                  "--geometry", "bbox"]) == 0  # the old squash works on anything
+    # a recording with a frame too dark to show its fan: the video's fan (over its frames) segments it
+    dark = np.zeros_like(big)
+    dark[150:200, 200:300] = big[150:200, 200:300]
+    cv2.imwrite(str(tmp_path / "dark.png"), dark)
+    assert main(["segment", str(tmp_path / "dark.png"), "--out", str(out), "--weights", str(w), "--backend", "torch"]) == 2
+    vw = cv2.VideoWriter(str(tmp_path / "dim.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 10, (big.shape[1], big.shape[0]))
+    for f in (big, dark, big):
+        vw.write(cv2.cvtColor(f, cv2.COLOR_GRAY2BGR))
+    vw.release()
+    assert main(["segment", str(tmp_path / "dim.avi"), "--out", str(out), "--weights", str(w), "--backend", "torch"]) == 0
+    assert all(json.loads((out / f"dim_f000{k}_centroids.json").read_text())["fan_from"] == "video" for k in range(3))
+    assert json.loads((out / "scan_centroids.json").read_text())["fan_from"] == "frame"
 
 
 def test_shipped_model_is_small_safe_and_onnx_matches_pytorch(world):

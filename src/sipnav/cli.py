@@ -213,8 +213,9 @@ def _shadow_rule(args: argparse.Namespace):
 
 def _add_shadow_rule(p: argparse.ArgumentParser) -> None:
     p.add_argument("--shadow-rule", choices=("on", "off"), default="on",
-                   help="on: drop rib-shadow components that begin well below the pleural line or are a few mm^2 "
-                        "small (sipnav.perception.plausibility); off: the network's masks as they are")
+                   help="on: drop rib-shadow components that begin well below the pleural line, are a few mm^2 "
+                        "small or lie right beneath the line (a rib hides the pleura; "
+                        "sipnav.perception.plausibility); off: the network's masks as they are")
 
 
 def cmd_evaluate_real(args: argparse.Namespace) -> int:

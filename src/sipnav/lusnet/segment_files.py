@@ -58,42 +58,70 @@ def iter_frames(paths: list[Path], every: int = 1) -> Iterator[tuple[str, np.nda
             )
 
 
+def _expand(paths: list[Path]) -> Iterator[Path]:
+    """Files in the order :func:`iter_frames` reads them (a folder's images and videos, sorted)."""
+    for path in paths:
+        path = Path(path)
+        if path.is_dir():
+            yield from _expand(sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES | VIDEO_SUFFIXES))
+        else:
+            yield path
+
+
 def segment_paths(paths: list[Path], out: Path, segmenter: Segmenter, every: int = 1, progress: bool = True,
                   geometry: str = "physical", depth_mm: float | None = None, radius_mm: float | None = None) -> int:
     """Segment every frame; writes ``<stem>_pl.png``, ``<stem>_rs.png`` (0/255, input size),
-    ``<stem>_overlay.png`` and ``<stem>_centroids.json`` (pixel centroids per instance). Returns the count.
+    ``<stem>_overlay.png`` and ``<stem>_centroids.json`` (pixel centroids per instance, and ``fan_from``).
+    Returns the count.
 
-    ``geometry="physical"`` (default): each frame's fan is found and resampled to the network's grid in mm
-    (scale from ``depth_mm``, else ``radius_mm``, else the default face radius), the masks mapped back;
-    a frame without a detectable fan is a :class:`~sipnav.perception.fan.FanError` naming it.
+    ``geometry="physical"`` (default): the fan is found and resampled to the network's grid in mm (scale from
+    ``depth_mm``, else ``radius_mm``, else the default face radius), the masks mapped back. A video's frames
+    share its recording's fan (:func:`~sipnav.lusnet.labels.clip_fan`: found on the brightest value of each
+    pixel over frames spread through it, so a dark frame does not lose it; ``fan_from: "video"``); where that
+    is not found, and for images, each frame's own (``"frame"``). A frame without either is a
+    :class:`~sipnav.perception.fan.FanError` naming it (what was written before it stays).
     ``"bbox"``: the fan's bounding box squashed to the network's input (any image, no physical scale)."""
     from tqdm import tqdm
 
     from ..perception.fan import FanError
+    from .labels import LabelError, clip_fan
 
     if geometry not in ("physical", "bbox"):
         raise ValueError(f"geometry={geometry!r}: expected 'physical' or 'bbox'")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     n = 0
-    for stem, frame in tqdm(iter_frames(paths, every), desc="segment", unit="frame", disable=not progress):
-        if geometry == "physical":
+    bar = tqdm(desc="segment", unit="frame", disable=not progress)
+    for path in _expand(paths):
+        video_fan = None
+        if geometry == "physical" and path.suffix.lower() in VIDEO_SUFFIXES and path.is_file():
             try:
-                seg = segmenter.predict_physical(frame, depth_mm=depth_mm, face_radius_mm=radius_mm)
-            except FanError as exc:
-                raise FanError(f"{stem}: {exc} (or use --geometry bbox)") from exc
-        else:
-            seg = segmenter.predict(frame)
-        cv2.imwrite(str(out / f"{stem}_pl.png"), seg.pl.astype(np.uint8) * 255)
-        cv2.imwrite(str(out / f"{stem}_rs.png"), seg.rs.astype(np.uint8) * 255)
-        cv2.imwrite(str(out / f"{stem}_overlay.png"), overlay_masks(frame, seg.pl, seg.rs))
-        min_area = max(int(frame.size * 30 / 65536), 1)  # 30 px at 256 x 256
-        cents = {
-            name: [list(ins.centroid_px) for ins in instances_from_mask(mask, min_area)]
-            for name, mask in (("pl", seg.pl), ("rs", seg.rs))
-        }
-        (out / f"{stem}_centroids.json").write_text(json.dumps({"size": list(frame.shape), **cents}, indent=1))
-        n += 1
+                video_fan = clip_fan(path)
+            except LabelError:
+                video_fan = None  # each frame's own, where it shows one
+        for stem, frame in iter_frames([path], every):
+            fan_from = None
+            if geometry == "physical":
+                fan_from = "video" if video_fan is not None else "frame"
+                try:
+                    seg = segmenter.predict_physical(frame, fan=video_fan, depth_mm=depth_mm, face_radius_mm=radius_mm)
+                except FanError as exc:
+                    raise FanError(f"{stem}: {exc} (or use --geometry bbox)") from exc
+            else:
+                seg = segmenter.predict(frame)
+            cv2.imwrite(str(out / f"{stem}_pl.png"), seg.pl.astype(np.uint8) * 255)
+            cv2.imwrite(str(out / f"{stem}_rs.png"), seg.rs.astype(np.uint8) * 255)
+            cv2.imwrite(str(out / f"{stem}_overlay.png"), overlay_masks(frame, seg.pl, seg.rs))
+            min_area = max(int(frame.size * 30 / 65536), 1)  # 30 px at 256 x 256
+            cents = {
+                name: [list(ins.centroid_px) for ins in instances_from_mask(mask, min_area)]
+                for name, mask in (("pl", seg.pl), ("rs", seg.rs))
+            }
+            info = {"size": list(frame.shape), **cents} | ({"fan_from": fan_from} if fan_from else {})
+            (out / f"{stem}_centroids.json").write_text(json.dumps(info, indent=1))
+            n += 1
+            bar.update()
+    bar.close()
     if n == 0:
         raise ValueError(f"no frames found in {[str(p) for p in paths]}")
     return n
