@@ -263,8 +263,16 @@ def test_evaluate_real_falls_back_on_another_fan_where_a_frame_shows_none(tmp_pa
     rewrite(rows)
     with pytest.raises(DatasetError, match=r"x_f0001: .*manifest row's fan"):
         evaluate_real(seg, root, "test", None)
-    for row in rows:  # no fan columns, and the person's other frame dark too: nothing to fall back on
+    assert evaluate_real(seg, root, "test", None, geometry="bbox")["frames"] == 2  # bbox with a scale: no fan needed
+    for row in rows:  # a clip column: the fan of the other frames of the clip
+        row["clip"] = "c.mpeg"
         for c in Fan.COLUMNS:
+            row[c] = ""
+    rewrite(rows)
+    res = evaluate_real(seg, root, "test", None)
+    assert [r["fan_from"] for r in res["rows"]] == ["clip", "frame"]
+    for row in rows:  # no fan columns, no clip, and the person's other frame dark too: nothing to fall back on
+        for c in Fan.COLUMNS + ("clip",):
             del row[c]
     rewrite(rows)
     darken(3)

@@ -72,16 +72,35 @@ def test_a_dark_region_right_beneath_the_pleural_line_is_no_rib_shadow():
     rs2 = np.zeros_like(pl)
     rs2[_rows(23, 60), _cols(-10, 10)] = True
     assert filter_rib_shadows(pl2, rs2, G, ShadowRule(max_start_below_pl_mm=20.0))[_rows(23, 60), _cols(-10, 10)].all()
-    # a shadow 16 mm wide beginning 3 mm below the line, which reaches 4 mm over each of its edges: the line lies
-    # over half its beam range (8 of 16 bins), it stays; over 14 of its 16 mm, it goes
-    pl3 = np.zeros_like(pl)
-    pl3[_rows(19, 21), _cols(-40, -4)] = pl3[_rows(19, 21), _cols(4, 40)] = True
-    rs3 = np.zeros_like(pl)
+    # a shadow 16 mm wide beginning 3 mm below the line: with the line over 11 of its 16 mm (12 of its 16 bins:
+    # 0.75) it stays, over 14 mm (14 bins: 0.875) it goes (the 80 % threshold lies between), unless the
+    # threshold is raised above that
     shadow = (_rows(23, 95), _cols(-8, 8))
+    rs3 = np.zeros_like(pl)
     rs3[shadow] = True
-    assert filter_rib_shadows(pl3, rs3, G)[shadow].all()
-    pl3[_rows(19, 21), _cols(-8, 6)] = True
-    assert not filter_rib_shadows(pl3, rs3, G)[shadow].any()
+    for x1, kept in ((3.0, True), (6.0, False)):
+        pl3 = np.zeros_like(pl)
+        pl3[_rows(19, 21), _cols(-8, x1)] = True
+        assert filter_rib_shadows(pl3, rs3, G)[shadow].all() == kept, x1
+    assert filter_rib_shadows(pl3, rs3, G, ShadowRule(max_under_pl=0.99))[shadow].all()
+
+
+def test_in_a_convex_fan_the_line_over_a_shadow_is_read_along_the_beam():
+    """On the network's convex grid: a dark region beneath the curved pleural line goes; a rib's shadow along a
+    ray, where the line stops at the rib, stays."""
+    from sipnav.lusnet.infer import NETWORK_APEX_MM
+
+    x, z = G.pixel_to_mm(*np.meshgrid(np.arange(G.width), np.arange(G.height)))
+    theta, rho = np.degrees(np.arctan2(x, z - NETWORK_APEX_MM)), np.hypot(x, z - NETWORK_APEX_MM)
+    line = (np.abs(rho - 62.0) < 1.2)
+    pl = line & (theta > -18) & (theta < 30)  # the pleura, stopping at the rib on the left
+    under = (theta > -8) & (theta < 8) & (rho > 65) & (rho < 110)
+    rib = (theta > -27) & (theta < -19) & (rho > 64) & (rho < 140)  # begins just below the line's depth
+    out = filter_rib_shadows(pl, under | rib, G, apex_mm=NETWORK_APEX_MM)
+    assert out[rib].all() and not out[under].any()
+    # the same line run on over the rib too: the rule trusts the line, and the rib's shadow goes as well
+    out = filter_rib_shadows(line & (theta > -35) & (theta < 30), under | rib, G, apex_mm=NETWORK_APEX_MM)
+    assert not out[rib].any()
 
 
 def test_a_piece_beneath_a_region_under_the_line_is_not_claimed_by_it():
@@ -144,7 +163,7 @@ def test_bad_arguments_are_named():
     with pytest.raises(ValueError, match=r"pl \(10, 10\).*grid"):
         filter_rib_shadows(np.zeros((10, 10), bool), rs, G)
     for kw in ({"max_start_below_pl_mm": -1.0}, {"min_area_mm2": float("nan")}, {"window_mm": True},
-               {"max_under_pl": 1.5}, {"under_pl_mm": -2.0}):
+               {"max_under_pl": 1.5}, {"under_pl_mm": -2.0}, {"under_pl_mm": 0.0}):
         with pytest.raises(ValueError, match=next(iter(kw))):
             ShadowRule(**kw)
 

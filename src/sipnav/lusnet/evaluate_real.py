@@ -114,26 +114,42 @@ def _scale_of(sample, fan: Fan | None, depth_mm, face_radius_mm) -> tuple[float,
         raise DatasetError(f"{sample.id}: no mm_per_px column and {exc}") from exc
 
 
-def _frame_fans(samples) -> dict[str, tuple[Fan, str]]:
-    """Each frame's fan and where it came from: found in the frame (``"frame"``); where none is found (a dark
-    or cut frame), its manifest row's (``"manifest"``: the clip's, which its labels were drawn in), else the
-    median of the fans found in the other frames of the same clip (``"clip"``, a ``clip`` column) or, without
-    one, of the same person (``"subject"``) at the same image size: one scanner setting. A frame with none
-    of these is a :class:`DatasetError` that names it."""
-    found, failed = {}, {}
-    for s in samples:
+def _frame_fans(samples, need: set[str]) -> dict[str, tuple[Fan, str]]:
+    """The fan of each frame in ``need`` (ids of ``samples``) and where it came from: found in the frame
+    (``"frame"``); where none is found (a dark or cut frame), its manifest row's (``"manifest"``: the clip's,
+    which its labels were drawn in), else the median of the fans found in the other frames of the same clip
+    (``"clip"``, a ``clip`` column) or, without one, of the same person (``"subject"``) at the same image size:
+    one scanner setting. A frame with none of these is a :class:`DatasetError` that names it. (Each frame is
+    read here and again to be scored: the fans first, so that a frame can borrow a later frame's.)"""
+
+    def detect(s):
         img, _ = load_sample(s)
         try:
-            found[s.id] = (detect_fan(img), "frame")
+            return detect_fan(img), img.shape, None
         except FanError as exc:
-            failed[s.id] = (s, img.shape, exc)
+            return None, img.shape, exc
+
+    def group(s):
+        return s.subject, s.meta.get("clip") or ""
+
+    found, failed = {}, {}
+    for s in samples:
+        if s.id in need:
+            fan, shape, exc = detect(s)
+            if fan is not None:
+                found[s.id] = (fan, "frame")
+            else:
+                failed[s.id] = (s, tuple(shape), exc)
     if not failed:
         return found
-    groups: dict[tuple, list[Fan]] = {}
-    for s in samples:
-        if s.id in found:
-            fan = found[s.id][0]
-            groups.setdefault((s.meta.get("clip") or s.subject, fan.shape), []).append(fan)
+    want = {group(s) for s, _, _ in failed.values()}
+    peers: dict[tuple, list[Fan]] = {}
+    for s in samples:  # the fans found in the failing frames' clips or people (frames that need none as well)
+        if group(s) not in want or s.id in failed:
+            continue
+        fan = found[s.id][0] if s.id in found else detect(s)[0]
+        if fan is not None:
+            peers.setdefault((group(s), tuple(fan.shape)), []).append(fan)
     for sid, (s, shape, exc) in failed.items():
         try:
             fan = Fan.from_row(s.meta, shape)
@@ -142,18 +158,19 @@ def _frame_fans(samples) -> dict[str, tuple[Fan, str]]:
         if fan is not None:
             found[sid] = (fan, "manifest")
             continue
-        peers = groups.get((s.meta.get("clip") or s.subject, tuple(shape)), [])
-        if peers:
-            vals = np.median([[f.apex_x, f.apex_y, f.theta_left, f.theta_right, f.r_inner, f.r_outer] for f in peers],
+        kind = "clip" if s.meta.get("clip") else "subject"
+        same = peers.get((group(s), shape), [])
+        if same:
+            vals = np.median([[f.apex_x, f.apex_y, f.theta_left, f.theta_right, f.r_inner, f.r_outer] for f in same],
                              axis=0)
             try:
-                found[sid] = (Fan(*map(float, vals), shape=tuple(shape)), "clip" if s.meta.get("clip") else "subject")
+                found[sid] = (Fan(*map(float, vals), shape=shape), kind)
                 continue
             except FanError:
                 pass
         raise DatasetError(f"{sid}: {exc}, its manifest row has no fan columns ({', '.join(Fan.COLUMNS)}) and no "
-                           f"other frame of its {'clip' if s.meta.get('clip') else 'person'} at {shape[1]} x "
-                           f"{shape[0]} px shows one to fall back on") from exc
+                           f"other frame of its {'clip' if kind == 'clip' else 'person'} at {shape[1]} x {shape[0]} px "
+                           "shows one to fall back on") from exc
     return found
 
 
@@ -183,8 +200,8 @@ def evaluate_real(segmenter, data: str | Path, split: str | None = "test", prior
     grid = segmenter.network_geometry()
     prior = (location_prior(_split(samples, prior_split, root), grid, clips_dir, depth_mm, face_radius_mm)
              if prior_split else None)
-    need_fan = geometry == "physical" or any(s.meta.get("mm_per_px", "") in ("", None) for s in test)
-    fans = _frame_fans(test) if need_fan else {}
+    need = {s.id for s in test if geometry == "physical" or s.meta.get("mm_per_px", "") in ("", None)}
+    fans = _frame_fans(test, need) if need else {}
     rows = []
     for s in test:
         img, masks = load_sample(s)

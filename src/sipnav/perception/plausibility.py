@@ -58,8 +58,9 @@ class ShadowRule:
         columns on a linear grid).
     max_under_pl: a rib hides the pleura beneath it, so the pleural line is not seen just above its shadow; a
         component with the pleural line within ``under_pl_mm`` above its top (along the beam) on more than this
-        fraction of its beam angles (16 equal bins across it) is a dark region beneath the pleura, not a rib's
-        shadow. 1: off.
+        fraction of its beam angles is a dark region beneath the pleura, not a rib's shadow. The angles are 16
+        equal bins across the component; a bin counts as covered when any line pixel lies in it within the band
+        above the component's top there (so the fraction is read in 1/16 steps, rounded up). 1: off.
     under_pl_mm: how far above a component's top (along the beam) the pleural line counts as lying over it.
     """
 
@@ -78,6 +79,9 @@ class ShadowRule:
                 raise ValueError(f"ShadowRule: {name}={v!r}, expected a finite number >= 0")
         if self.max_under_pl > 1:
             raise ValueError(f"ShadowRule: max_under_pl={self.max_under_pl!r}, expected a fraction in [0, 1]")
+        if self.max_under_pl < 1 and self.under_pl_mm == 0:
+            raise ValueError("ShadowRule: under_pl_mm=0 would never find the line above a shadow; expected a length > 0 "
+                             "(or max_under_pl=1 to turn the line-over-it test off)")
 
 
 @functools.lru_cache(maxsize=16)
@@ -144,14 +148,17 @@ def filter_rib_shadows(pl: np.ndarray, rs: np.ndarray, geometry: ImageGeometry,
             return u[flat], v[flat]
 
         ribs = []
-        for j in np.flatnonzero(keep):
-            if j in deep:
-                continue
-            rib = beam(j)
-            if rule.max_under_pl < 1 and _under_pl(rib, u[pl_at], v[pl_at], rule.under_pl_mm) > rule.max_under_pl:
-                keep[j] = False  # the pleura seen right above it: no rib there
-            else:
-                ribs.append(rib)
+        line_test = rule.max_under_pl < 1
+        if line_test or deep:
+            pl_u, pl_v = u[pl_at], v[pl_at]
+            for j in np.flatnonzero(keep):
+                if j in deep:
+                    continue
+                rib = beam(j)
+                if line_test and _under_pl(rib, pl_u, pl_v, rule.under_pl_mm) > rule.max_under_pl:
+                    keep[j] = False  # the pleura seen right above it: no rib there
+                else:
+                    ribs.append(rib)
         for i in deep:  # a piece broken off the bottom of a rib's shadow still belongs to it
             piece = beam(i)
             keep[i] = any(_beneath(piece, rib, rule.beneath_mm) for rib in ribs)
