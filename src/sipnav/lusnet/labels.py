@@ -27,9 +27,10 @@ import numpy as np
 
 from ..perception.fan import FanError, detect_fan, fan_region, mm_per_px
 from ..viz import overlay_masks
+from .video import brightest_frame, frame_count
 
-__all__ = ["PL_BAND_MM", "Annotation", "LabelError", "build_real_set", "decode_frame", "grid_image",
-           "load_annotation", "people_clips", "rasterise", "subject_of_clip"]
+__all__ = ["PL_BAND_MM", "Annotation", "LabelError", "build_real_set", "clip_fan", "decode_frame", "frame_count",
+           "grid_image", "load_annotation", "people_clips", "rasterise", "subject_of_clip"]
 
 #: Thickness of the pleural-line band [mm] (the protocol: about 2-3 mm).
 PL_BAND_MM = 2.5
@@ -103,15 +104,6 @@ def decode_frame(clip: str | Path, index: int) -> np.ndarray:
     return cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
 
 
-def frame_count(clip: str | Path) -> int:
-    cap = cv2.VideoCapture(str(clip))
-    n = 0
-    while cap.grab():
-        n += 1
-    cap.release()
-    return n
-
-
 def grid_image(frame: np.ndarray, step: int = 25, scale: int = 2) -> np.ndarray:
     """The frame enlarged ``scale`` times with a labelled pixel grid every ``step`` pixels (for drawing labels)."""
     h, w = frame.shape
@@ -130,33 +122,19 @@ def grid_image(frame: np.ndarray, step: int = 25, scale: int = 2) -> np.ndarray:
 
 @functools.lru_cache(maxsize=64)
 def clip_fan(clip: str | Path, samples: int = 24):
-    """The fan of a clip, found on the brightest value of each pixel over ``samples`` frames spread through it.
+    """The fan of a clip, found on the brightest value of each pixel over ``samples`` frames spread through it
+    (:func:`~sipnav.lusnet.video.brightest_frame`).
 
     A clip's geometry does not change; over many frames the fan is filled (no dark shadow or near field
     happens to hide its border), so every frame of the clip gets the same, steadier scale."""
     clip = Path(clip)
     if not clip.is_file():
         raise LabelError(f"clip {str(clip)!r} does not exist")
-    n = frame_count(clip)
-    if n == 0:
-        raise LabelError(f"clip {str(clip)!r}: no decodable frames")
-    want = set(np.linspace(0, n - 1, min(samples, n)).astype(int).tolist())
-    cap = cv2.VideoCapture(str(clip))
-    acc = None
     try:
-        for k in range(n):
-            ok, f = cap.read()
-            if not ok:
-                break
-            if k in want:
-                g = cv2.cvtColor(f, cv2.COLOR_BGR2GRAY)
-                acc = g if acc is None else np.maximum(acc, g)
-    finally:
-        cap.release()
-    try:
-        return detect_fan(acc)
-    except FanError as exc:
-        raise LabelError(f"clip {str(clip)!r}: {exc}") from exc
+        return detect_fan(brightest_frame(clip, samples))
+    except (FanError, ValueError) as exc:
+        msg = str(exc)
+        raise LabelError(msg if msg.startswith("clip ") else f"clip {str(clip)!r}: {msg}") from exc
 
 
 def frame_scale(frame: np.ndarray, fan=None) -> tuple[float, np.ndarray]:

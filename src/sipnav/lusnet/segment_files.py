@@ -76,15 +76,16 @@ def segment_paths(paths: list[Path], out: Path, segmenter: Segmenter, every: int
 
     ``geometry="physical"`` (default): the fan is found and resampled to the network's grid in mm (scale from
     ``depth_mm``, else ``radius_mm``, else the default face radius), the masks mapped back. A video's frames
-    share its recording's fan (:func:`~sipnav.lusnet.labels.clip_fan`: found on the brightest value of each
-    pixel over frames spread through it, so a dark frame does not lose it; ``fan_from: "video"``); where that
+    share its recording's fan (found on the brightest value of each pixel over frames spread through it,
+    :func:`~sipnav.lusnet.video.brightest_frame`, as :func:`~sipnav.lusnet.labels.clip_fan` finds a labelled
+    clip's: a dark frame does not lose it; ``fan_from: "video"``); where that
     is not found, and for images, each frame's own (``"frame"``). A frame without either is a
     :class:`~sipnav.perception.fan.FanError` naming it (what was written before it stays).
     ``"bbox"``: the fan's bounding box squashed to the network's input (any image, no physical scale)."""
     from tqdm import tqdm
 
-    from ..perception.fan import FanError
-    from .labels import LabelError, clip_fan
+    from ..perception.fan import FanError, detect_fan
+    from .video import brightest_frame
 
     if geometry not in ("physical", "bbox"):
         raise ValueError(f"geometry={geometry!r}: expected 'physical' or 'bbox'")
@@ -96,9 +97,9 @@ def segment_paths(paths: list[Path], out: Path, segmenter: Segmenter, every: int
         video_fan = None
         if geometry == "physical" and path.suffix.lower() in VIDEO_SUFFIXES and path.is_file():
             try:
-                video_fan = clip_fan(path)
-            except LabelError:
-                video_fan = None  # each frame's own, where it shows one
+                video_fan = detect_fan(brightest_frame(path))
+            except (FanError, ValueError):
+                video_fan = None  # each frame's own, where it shows one (an unreadable video fails below)
         for stem, frame in iter_frames([path], every):
             fan_from = None
             if geometry == "physical":
