@@ -140,12 +140,13 @@ def filter_rib_shadows(pl: np.ndarray, rs: np.ndarray, geometry: ImageGeometry,
             if top - pl_depth > rule.max_start_below_pl_mm:
                 deep.append(i)
         u, v = _beam_coordinates(geometry, None if apex_mm is None else float(apex_mm))
+        u2, v2 = u.reshape(shape), v.reshape(shape)
 
         def beam(i):  # (u, v) of component i's pixels
             x0, y0, w, h = stats[i, :4]
-            rr, cc = np.divmod(np.flatnonzero(lab[y0:y0 + h, x0:x0 + w] == i), w)
-            flat = (rr + y0) * shape[1] + cc + x0
-            return u[flat], v[flat]
+            box = np.s_[y0:y0 + h, x0:x0 + w]
+            sel = lab[box] == i
+            return u2[box][sel], v2[box][sel]
 
         ribs = []
         line_test = rule.max_under_pl < 1
