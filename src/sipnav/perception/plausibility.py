@@ -60,7 +60,7 @@ class ShadowRule:
         component with the pleural line within ``under_pl_mm`` above its top (along the beam) on more than this
         fraction of its beam angles is a dark region beneath the pleura, not a rib's shadow. The angles are 16
         equal bins across the component; a bin counts as covered when any line pixel lies in it within the band
-        above the component's top there (so the fraction is read in 1/16 steps, rounded up). 1: off.
+        above the component's top there (a bin the line crosses only in part counts whole). 1: off.
     under_pl_mm: how far above a component's top (along the beam) the pleural line counts as lying over it.
     """
 
