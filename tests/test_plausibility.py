@@ -86,8 +86,9 @@ def test_a_dark_region_right_beneath_the_pleural_line_is_no_rib_shadow():
 
 
 def test_in_a_convex_fan_the_line_over_a_shadow_is_read_along_the_beam():
-    """On the network's convex grid: a dark region beneath the curved pleural line goes; a rib's shadow along a
-    ray, where the line stops at the rib, stays."""
+    """On the network's convex grid: a dark region beneath the curved pleural line goes in a view without ribs;
+    beside a rib's shadow (along a ray, the line stopping at it) it stays, since there the line over it may be
+    another rib's surface; with the line run on over the rib too, the rule trusts the line and both go."""
     from sipnav.lusnet.infer import NETWORK_APEX_MM
 
     x, z = G.pixel_to_mm(*np.meshgrid(np.arange(G.width), np.arange(G.height)))
@@ -96,11 +97,25 @@ def test_in_a_convex_fan_the_line_over_a_shadow_is_read_along_the_beam():
     pl = line & (theta > -18) & (theta < 30)  # the pleura, stopping at the rib on the left
     under = (theta > -8) & (theta < 8) & (rho > 65) & (rho < 110)
     rib = (theta > -27) & (theta < -19) & (rho > 64) & (rho < 140)  # begins just below the line's depth
+    assert not filter_rib_shadows(pl, under, G, apex_mm=NETWORK_APEX_MM).any()
     out = filter_rib_shadows(pl, under | rib, G, apex_mm=NETWORK_APEX_MM)
-    assert out[rib].all() and not out[under].any()
-    # the same line run on over the rib too: the rule trusts the line, and the rib's shadow goes as well
+    assert out[rib].all() and out[under].all()
     out = filter_rib_shadows(line & (theta > -35) & (theta < 30), under | rib, G, apex_mm=NETWORK_APEX_MM)
-    assert not out[rib].any()
+    assert not out[rib].any() and not out[under].any()
+
+
+def test_a_region_under_the_line_stays_where_a_rib_is_in_view():
+    """The line-over-it test judges views without ribs: where another shadow passes every test, a dark column
+    under the line is kept (the line over it may be a rib's bright surface taken for the pleura)."""
+    pl = np.zeros((G.height, G.width), bool)
+    pl[_rows(19, 21), _cols(-12, 60)] = True  # the line, from the left rib on to the right edge
+    rs = np.zeros_like(pl)
+    under, rib = (_rows(23, 60), _cols(10, 30)), (_rows(14, 95), _cols(-30, -14))
+    rs[under] = True
+    assert not filter_rib_shadows(pl, rs, G)[under].any()
+    rs[rib] = True
+    out = filter_rib_shadows(pl, rs, G)
+    assert out[under].all() and out[rib].all()
 
 
 def test_a_piece_beneath_a_region_under_the_line_is_not_claimed_by_it():

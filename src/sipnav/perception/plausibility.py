@@ -16,15 +16,17 @@ false ones of the views without ribs began 8-80 mm below it or were smaller than
 compare with).
 
 A third rule: a rib hides the pleura beneath it, so the pleural line is not seen right above a rib's
-shadow; a component with the line within 10 mm above its top on more than 80 % of its beam angles is the dark
-lung beneath the pleura (between A-lines, beside B-lines), not a rib's shadow. Measured on the 56 real
-validation frames of 8 people with the shipped network, before the test frames were scored with it: the
-shadows that lie mostly inside a labelled one had the line over at most 62 % of their beams; the five
-false ones of the views without ribs that passed the other rules, 100 % (the pieces beneath them go with
-them): RS 0.803 -> 0.893, no frame with ribs changed. On the simulator's frames at the network's
-grid (300 of the five humans, 100 of the phantom) it drops nothing that lies in a true shadow. Where the
-network paints the line on across a rib as well (seen on a few randomised simulated frames at a scale
-the rule misreads), it drops that rib's shadow: the rule trusts the line.
+shadow; in a view where no shadow passes without it (no rib in view), a component with the line within
+10 mm above its top on more than 80 % of its beam angles is the dark lung beneath the pleura (between
+A-lines, beside B-lines), not a rib's shadow. Where a rib is in view the rule leaves such a component
+alone: the line over a dark column may then be another rib's bright surface taken for the pleura (on an
+unlabelled Neuruppin clip, 10 of 28 frames lost what looks like a rib's shadow so before this condition).
+Measured on the 56 real validation frames of 8 people with the shipped network, before the test frames
+were scored with it: the shadows that lie mostly inside a labelled one had the line over at most 62 % of
+their beams; the five false ones of the views without ribs that passed the other rules, 100 % (the pieces
+beneath them go with them): RS 0.803 -> 0.893, no frame with ribs changed. On the simulator's frames at
+the network's grid (300 of the five humans, 100 of the phantom) it changes nothing. Where the network
+paints the line on across every rib of a view, it drops their shadows: the rule trusts the line.
 """
 
 from __future__ import annotations
@@ -58,9 +60,10 @@ class ShadowRule:
         columns on a linear grid).
     max_under_pl: a rib hides the pleura beneath it, so the pleural line is not seen just above its shadow; a
         component with the pleural line within ``under_pl_mm`` above its top (along the beam) on more than this
-        fraction of its beam angles is a dark region beneath the pleura, not a rib's shadow. The angles are 16
-        equal bins across the component; a bin counts as covered when any line pixel lies in it within the band
-        above the component's top there (a bin the line crosses only in part counts whole). 1: off.
+        fraction of its beam angles is a dark region beneath the pleura, not a rib's shadow, in a view where no
+        other shadow passes every test (with a rib in view, the line over it may be a rib's surface). The angles
+        are 16 equal bins across the component; a bin counts as covered when any line pixel lies in it within
+        the band above the component's top there (a bin the line crosses only in part counts whole). 1: off.
     under_pl_mm: how far above a component's top (along the beam) the pleural line counts as lying over it.
     """
 
@@ -105,9 +108,9 @@ def filter_rib_shadows(pl: np.ndarray, rs: np.ndarray, geometry: ImageGeometry,
     under ``rule``: those smaller than ``rule.min_area_mm2`` and, where ``pl`` (the pleural line's mask on the
     same grid) is not empty, those whose top lies more than ``rule.max_start_below_pl_mm`` below the pleural
     line's depth beside them, unless they continue a shadow that passes downwards (a piece broken off its bottom:
-    ``rule.beneath_mm``), and those with the line right above them on most of their beams
-    (``rule.max_under_pl``, ``rule.under_pl_mm``; a piece beneath one of them is not claimed by it). Returns a
-    new bool mask; ``rs`` is not changed.
+    ``rule.beneath_mm``), and, where no shadow passes all of these, those with the line right above them on
+    most of their beams (``rule.max_under_pl``, ``rule.under_pl_mm``; a piece beneath one of them is not claimed
+    by it). Returns a new bool mask; ``rs`` is not changed.
 
     Depths are the grid's z (the pleural line of a convex scan lies across the image, not along the face's
     arc: measured on the real validation frames, depth along the beam made a lateral rib's shadow begin 6 mm
@@ -148,7 +151,7 @@ def filter_rib_shadows(pl: np.ndarray, rs: np.ndarray, geometry: ImageGeometry,
             sel = lab[box] == i
             return u2[box][sel], v2[box][sel]
 
-        ribs = []
+        ribs, under = [], []
         line_test = rule.max_under_pl < 1
         if line_test or deep:
             pl_u, pl_v = u[pl_at], v[pl_at]
@@ -157,9 +160,13 @@ def filter_rib_shadows(pl: np.ndarray, rs: np.ndarray, geometry: ImageGeometry,
                     continue
                 rib = beam(j)
                 if line_test and _under_pl(rib, pl_u, pl_v, rule.under_pl_mm) > rule.max_under_pl:
-                    keep[j] = False  # the pleura seen right above it: no rib there
+                    under.append((j, rib))  # the pleura seen right above it: no rib there, in a view without ribs
                 else:
                     ribs.append(rib)
+        if under and not ribs:
+            keep[[j for j, _ in under]] = False
+        else:  # a rib in view: the line over a dark column may be another rib's bright surface taken for the pleura
+            ribs += [rib for _, rib in under]
         for i in deep:  # a piece broken off the bottom of a rib's shadow still belongs to it
             piece = beam(i)
             keep[i] = any(_beneath(piece, rib, rule.beneath_mm) for rib in ribs)
