@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from ..perception.fan import Fan, FanError, detect_fan, mm_per_px, resample_to_grid
-from .data import DatasetError, load_sample, read_manifest
+from .data import DatasetError, _read_grey, load_sample, read_manifest
 from .metrics import dice, line_distance_mm
 
 __all__ = ["evaluate_real", "location_prior"]
@@ -122,8 +122,8 @@ def _frame_fans(samples, need: set[str]) -> dict[str, tuple[Fan, str]]:
     one scanner setting. A frame with none of these is a :class:`DatasetError` that names it. (Each frame is
     read here and again to be scored: the fans first, so that a frame can borrow a later frame's.)"""
 
-    def detect(s):
-        img, _ = load_sample(s)
+    def detect(s):  # the image alone (load_sample checks it, and the masks, when the frame is scored)
+        img = _read_grey(s.image)
         try:
             return detect_fan(img), img.shape, None
         except FanError as exc:
@@ -205,9 +205,7 @@ def evaluate_real(segmenter, data: str | Path, split: str | None = "test", prior
     rows = []
     for s in test:
         img, masks = load_sample(s)
-        own_fan, fan_from, no_scale = None, None, s.meta.get("mm_per_px", "") in ("", None)
-        if geometry == "physical" or no_scale:  # the frame's fan, found once for the resampling and the scale
-            own_fan, fan_from = fans[s.id]
+        own_fan, fan_from = fans.get(s.id, (None, None))  # found once for the resampling and the scale
         s_mm, scale_from = _scale_of(s, own_fan, depth_mm, face_radius_mm)
         if geometry == "physical":
             seg = segmenter.predict_physical(img, fan=own_fan, depth_mm=depth_mm, face_radius_mm=face_radius_mm)

@@ -131,10 +131,13 @@ def clip_fan(clip: str | Path, samples: int = 24):
     if not clip.is_file():
         raise LabelError(f"clip {str(clip)!r} does not exist")
     try:
-        return detect_fan(brightest_frame(clip, samples))
-    except (FanError, ValueError) as exc:
-        msg = str(exc)
-        raise LabelError(msg if msg.startswith("clip ") else f"clip {str(clip)!r}: {msg}") from exc
+        frame = brightest_frame(clip, samples)
+    except ValueError as exc:  # no decodable frame (the message names the clip)
+        raise LabelError(str(exc)) from exc
+    try:
+        return detect_fan(frame)
+    except FanError as exc:
+        raise LabelError(f"clip {str(clip)!r}: {exc}") from exc
 
 
 def frame_scale(frame: np.ndarray, fan=None) -> tuple[float, np.ndarray]:

@@ -19,6 +19,16 @@ IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff"}
 VIDEO_SUFFIXES = {".mp4", ".mpeg", ".mpg", ".mov", ".avi", ".mkv"}
 
 
+def _expand(paths: list[Path]) -> Iterator[Path]:
+    """The files of ``paths``, a folder as its images and videos (sorted, and so on into folders among them)."""
+    for path in paths:
+        path = Path(path)
+        if path.is_dir():
+            yield from _expand(sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES | VIDEO_SUFFIXES))
+        else:
+            yield path
+
+
 def iter_frames(paths: list[Path], every: int = 1) -> Iterator[tuple[str, np.ndarray]]:
     """Yield ``(stem, grey frame)`` for image files, images in folders and video frames.
 
@@ -26,12 +36,8 @@ def iter_frames(paths: list[Path], every: int = 1) -> Iterator[tuple[str, np.nda
     """
     if every < 1:
         raise ValueError(f"every={every!r} must be >= 1")
-    for path in paths:
-        path = Path(path)
-        if path.is_dir():
-            files = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES | VIDEO_SUFFIXES)
-            yield from iter_frames(files, every)
-        elif not path.exists():
+    for path in _expand(paths):
+        if not path.exists():
             raise FileNotFoundError(f"input {str(path)!r} does not exist")
         elif path.suffix.lower() in IMAGE_SUFFIXES:
             img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
@@ -56,16 +62,6 @@ def iter_frames(paths: list[Path], every: int = 1) -> Iterator[tuple[str, np.nda
                 f"input {str(path)!r}: unsupported type {path.suffix!r}; expected images {sorted(IMAGE_SUFFIXES)} "
                 f"or videos {sorted(VIDEO_SUFFIXES)}"
             )
-
-
-def _expand(paths: list[Path]) -> Iterator[Path]:
-    """Files in the order :func:`iter_frames` reads them (a folder's images and videos, sorted)."""
-    for path in paths:
-        path = Path(path)
-        if path.is_dir():
-            yield from _expand(sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES | VIDEO_SUFFIXES))
-        else:
-            yield path
 
 
 def segment_paths(paths: list[Path], out: Path, segmenter: Segmenter, every: int = 1, progress: bool = True,
