@@ -128,7 +128,7 @@ def test_distillation_pulls_a_narrower_student_towards_its_teacher(tiny_dataset,
     train(tiny_dataset, tmp_path / "plain", config=cfg, model_config=student_cfg, progress=False)
     taught = train(tiny_dataset, tmp_path / "taught", config=cfg, model_config=student_cfg, teacher=teacher,
                    distill=1.0, progress=False)
-    assert taught["teacher"] == {"weights": str(teacher), "distill": 1.0}
+    assert taught["teacher"] == {"weights": str(teacher), "distill": 1.0, "on": "all"}
     assert gap(tmp_path / "taught" / "model.safetensors") < 0.7 * gap(tmp_path / "plain" / "model.safetensors")
     train(tiny_dataset, tmp_path / "zero", config=cfg, model_config=student_cfg, teacher=teacher, distill=0.0,
           progress=False)
@@ -138,6 +138,46 @@ def test_distillation_pulls_a_narrower_student_towards_its_teacher(tiny_dataset,
     with pytest.raises(ValueError, match="distill"):
         train(tiny_dataset, tmp_path / "bad", config=cfg, model_config=student_cfg, teacher=teacher, distill=1.5,
               progress=False)
+
+
+def test_distilling_on_the_simulated_frames_alone_leaves_the_scanner_frames_to_their_labels(tiny_dataset, tmp_path):
+    """distill_on="sim": a frame that is not simulated is trained on its labels alone, whatever the teacher says;
+    the simulated frames as with distill_on="all"; a batch's loss weighs the two kinds by their numbers."""
+    from sipnav.lusnet.loss import lusnet_loss
+    from sipnav.lusnet.train import _batch_loss
+
+    torch.manual_seed(3)
+    x = torch.rand(4, 1, 64, 64)
+    y = (torch.rand(4, 2, 64, 64) > 0.7).float()
+    logits = torch.randn(4, 2, 64, 64)
+    tutors = []
+    for bias in (5.0, -5.0):  # two teachers that disagree everywhere
+        t = LUSNet(TINY).eval()
+        with torch.no_grad():
+            for head in (t.pl.head, t.rs.head):
+                head.weight.zero_()
+                head.bias.fill_(bias)
+        tutors.append(t)
+    none, every = torch.zeros(4, dtype=torch.bool), torch.ones(4, dtype=torch.bool)
+    labels_only = lusnet_loss(logits, y)
+    for t in tutors:
+        assert torch.equal(_batch_loss(logits, x, y, t, 1.0, 0.5, none), labels_only)
+        assert torch.allclose(_batch_loss(logits, x, y, t, 0.5, 0.5, every), _batch_loss(logits, x, y, t, 0.5, 0.5))
+    assert not torch.allclose(_batch_loss(logits, x, y, tutors[0], 0.5, 0.5), labels_only)
+    half = torch.tensor([True, False, True, False])
+    mixed = _batch_loss(logits, x, y, tutors[0], 0.5, 0.5, half)
+    expect = 0.5 * _batch_loss(logits[half], x[half], y[half], tutors[0], 0.5, 0.5) + 0.5 * lusnet_loss(logits[~half], y[~half])
+    assert torch.allclose(mixed, expect)
+    # the gradient on the frames that are not simulated does not depend on the teacher
+    grads = []
+    for t in tutors:
+        z = logits.clone().requires_grad_(True)
+        _batch_loss(z, x, y, t, 0.5, 0.5, half).backward()
+        grads.append(z.grad)
+    assert torch.equal(grads[0][~half], grads[1][~half]) and not torch.equal(grads[0][half], grads[1][half])
+    with pytest.raises(ValueError, match="distill_on"):
+        train(tiny_dataset, tmp_path / "bad", config=TrainConfig(epochs=1, threads=1), model_config=TINY,
+              distill_on="real", progress=False)
 
 
 def test_training_resumes_from_checkpoint(tiny_dataset, tmp_path):

@@ -145,7 +145,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                     init=args.init, physical=args.physical, mix_dir=Path(args.mix) if args.mix else None,
                     mix_subjects=_names(args.mix_subjects) if args.mix_subjects else None, mix_repeat=args.mix_repeat,
                     pseudo_dir=Path(args.pseudo) if args.pseudo else None, pseudo_repeat=args.pseudo_repeat,
-                    model_config=model_config, teacher=args.teacher, distill=args.distill)
+                    model_config=model_config, teacher=args.teacher, distill=args.distill, distill_on=args.distill_on)
     print(f"trained {len(summary['history'])} epochs in {summary['train_minutes']:.1f} min; last epoch {summary['history'][-1]}")
     print(f"weights: {Path(args.out) / 'model.safetensors'}")
     return 0
@@ -875,6 +875,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="distil these weights' probabilities into the network (soft targets)")
     p.add_argument("--distill", type=float, default=0.5,
                    help="weight of the teacher's targets against the labels' in the loss, in [0, 1]")
+    p.add_argument("--distill-on", choices=("all", "sim"), default="all",
+                   help="all: every frame has the teacher's targets; sim: only the simulated frames of --data "
+                        "(the --mix and --pseudo scanner frames their labels alone)")
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads (1 on a busy machine)")
     p.add_argument("--style-clips", default=None,
                    help="unlabelled real clips whose low-frequency spectrum half the training images take (FDA)")

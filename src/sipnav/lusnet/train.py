@@ -114,6 +114,27 @@ class _Concat:
         raise IndexError(i)
 
 
+def _batch_loss(model_logits, x, y, tutor, distill: float, alpha: float, sim=None):
+    """Eq. 2 against the labels ``y`` and, with a ``tutor``, ``(1 - distill) * that + distill * Eq. 2 against its
+    probabilities``; ``sim`` (bool per frame, or None: all) says which frames have the tutor's targets, the others
+    their labels alone (the batch's loss: the two kinds' losses weighted by their numbers of frames)."""
+    if tutor is None:
+        return lusnet_loss(model_logits, y, alpha)
+    if sim is None:
+        with torch.no_grad():
+            soft = torch.sigmoid(tutor(x))
+        return (1.0 - distill) * lusnet_loss(model_logits, y, alpha) + distill * lusnet_loss(model_logits, soft, alpha)
+    loss = model_logits.new_zeros(())
+    if sim.any():
+        with torch.no_grad():
+            soft = torch.sigmoid(tutor(x[sim]))
+        part = (1.0 - distill) * lusnet_loss(model_logits[sim], y[sim], alpha) + distill * lusnet_loss(model_logits[sim], soft, alpha)
+        loss = loss + part * (int(sim.sum()) / len(x))
+    if not sim.all():
+        loss = loss + lusnet_loss(model_logits[~sim], y[~sim], alpha) * (int((~sim).sum()) / len(x))
+    return loss
+
+
 def train(
     data_dir: Path,
     out_dir: Path,
@@ -132,6 +153,7 @@ def train(
     pseudo_repeat: int = 1,
     teacher: Path | None = None,
     distill: float = 0.5,
+    distill_on: str = "all",
 ) -> dict:
     """Train LUS-Net; checkpoints ``out_dir/last.pt`` every epoch (resumable), writes
     ``out_dir/model.safetensors`` and ``out_dir/history.json``. Returns the summary.
@@ -151,7 +173,11 @@ def train(
 
     ``teacher``: knowledge distillation from these weights (e.g. the shipped network into a narrower student
     given by ``model_config``): the loss is ``(1 - distill) * Eq. 2 against the labels + distill * Eq. 2 against
-    the teacher's probabilities`` on the same augmented batch (soft targets: BCE and soft Dice)."""
+    the teacher's probabilities`` on the same augmented batch (soft targets: BCE and soft Dice). ``distill_on``:
+    ``"all"`` frames, or ``"sim"``: only the frames of ``data_dir`` (the simulator's) have the teacher's targets,
+    the scanner frames (``mix_dir``, ``pseudo_dir``) their labels alone, so that where the teacher is wrong on
+    real images (a shadow painted into a view without ribs) the labels are not pulled back towards it; the batch's
+    loss is the mean of the two kinds' losses weighted by their numbers of frames."""
     from tqdm import tqdm
 
     cfg = config or TrainConfig()
@@ -168,6 +194,8 @@ def train(
         model = LUSNet(model_config)
     if not 0.0 <= distill <= 1.0:
         raise ValueError(f"train: distill={distill!r} must lie in [0, 1]")
+    if distill_on not in ("all", "sim"):
+        raise ValueError(f"train: distill_on={distill_on!r}, expected 'all' or 'sim'")
     tutor = None
     if teacher is not None:
         tutor, _ = load_lusnet(teacher)
@@ -211,6 +239,7 @@ def train(
         extra.append((part, repeat))
         log.info("mixing %d %s scanner frames (x%d per epoch) into %d training frames", len(part),
                  "labelled" if name == "mix" else "pseudo-labelled", repeat, len(samples))
+    n_sim = len(ds)  # the first n_sim indices are data_dir's frames
     if extra:
         ds = _Concat(ds, extra)
     t0 = time.perf_counter()
@@ -222,13 +251,10 @@ def train(
         bar = tqdm(range(0, len(order), cfg.batch_size), desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="batch", disable=not progress)
         for b in bar:
             xs, ys = zip(*(ds[i] for i in order[b : b + cfg.batch_size]))
-            x = torch.stack(xs)
+            x, y = torch.stack(xs), torch.stack(ys)
             logits = model(x)
-            loss = lusnet_loss(logits, torch.stack(ys), cfg.alpha)
-            if tutor is not None:
-                with torch.no_grad():
-                    soft = torch.sigmoid(tutor(x))
-                loss = (1.0 - distill) * loss + distill * lusnet_loss(logits, soft, cfg.alpha)
+            sim = None if distill_on == "all" else torch.tensor([i < n_sim for i in order[b : b + cfg.batch_size]])
+            loss = _batch_loss(logits, x, y, tutor, distill, cfg.alpha, sim)
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -253,7 +279,7 @@ def train(
         "train_subjects": train_subjects,
         "mix": None if mix_dir is None else {"data": str(mix_dir), "subjects": mix_subjects, "repeat": mix_repeat},
         "pseudo": None if pseudo_dir is None else {"data": str(pseudo_dir), "repeat": pseudo_repeat},
-        "teacher": None if teacher is None else {"weights": str(teacher), "distill": distill},
+        "teacher": None if teacher is None else {"weights": str(teacher), "distill": distill, "on": distill_on},
         "val_subjects": val_subjects,
         "train_config": asdict(cfg),
         "init": None if init is None else str(init),
