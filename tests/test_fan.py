@@ -1,6 +1,7 @@
 """Fan detection and physical resampling (sipnav.perception.fan), and labels drawn on real frames."""
 
 import json
+from pathlib import Path
 import math
 
 import cv2
@@ -149,6 +150,35 @@ def test_annotation_errors_name_the_file_and_key(tmp_path):
     p.write_text("{not json")
     with pytest.raises(LabelError, match="not readable JSON"):
         load_annotation(p)
+
+
+_REAL_CLIPS = Path(__file__).resolve().parents[2] / "shared" / "data" / "lus-real-cc-by" / "clips"
+
+
+@pytest.mark.skipif(not _REAL_CLIPS.is_dir(), reason="the real CC BY clips are not on this machine")
+def test_a_labelled_set_is_built_from_several_annotation_folders(tmp_path):
+    """label build --annotations A --annotations B: the frames of both folders in one set; a frame in both is an
+    error that names it (it would be written twice), as is an empty list of folders."""
+    import shutil
+
+    from sipnav.cli import main
+    from sipnav.lusnet.labels import build_real_set
+
+    src = sorted((Path(__file__).resolve().parents[1] / "data" / "lus_real_labels" / "annotations").glob("Reg_pat4*.json"))
+    for name, files in (("a", src[:1]), ("b", src[1:3])):
+        (tmp_path / name).mkdir()
+        for f in files:
+            shutil.copy(f, tmp_path / name)
+    splits = "neuruppin_pat4=validation"
+    assert main(["label", "build", "--annotations", str(tmp_path / "a"), "--annotations", str(tmp_path / "b"),
+                 "--clips", str(_REAL_CLIPS), "--splits", splits, "--out", str(tmp_path / "out")]) == 0
+    manifest = (tmp_path / "out" / "manifest.csv").read_text().splitlines()
+    assert sorted(line.split(",")[0] for line in manifest[1:]) == sorted(f.stem for f in src[:3])
+    shutil.copy(src[0], tmp_path / "b")
+    with pytest.raises(LabelError, match=src[0].name):
+        build_real_set([tmp_path / "a", tmp_path / "b"], _REAL_CLIPS, tmp_path / "out2", {"neuruppin_pat4": "validation"})
+    with pytest.raises(LabelError, match="no folder"):
+        build_real_set([], _REAL_CLIPS, tmp_path / "out3", {})
 
 
 def test_rasterise_draws_a_band_of_the_protocol_thickness_inside_the_fan():

@@ -723,7 +723,7 @@ def cmd_label_build(args: argparse.Namespace) -> int:
             raise CliError(f"--splits: {item!r} is not SUBJECT=SPLIT")
         splits[subject.strip()] = split.strip()
     try:
-        rows = build_real_set(args.annotations, args.clips, args.out, splits)
+        rows = build_real_set(args.annotations or ["data/lus_real_labels/annotations"], args.clips, args.out, splits)
     except _label_errors() as exc:
         raise CliError(str(exc)) from exc
     counts = {}
@@ -845,7 +845,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="results/label_check")
     p.set_defaults(func=cmd_label_check)
     p = lab.add_parser("build", help="write the labelled real data set (images, masks, manifest) from annotations")
-    p.add_argument("--annotations", default="data/lus_real_labels/annotations")
+    p.add_argument("--annotations", action="append", default=None,
+                   help="folder of annotation files (repeatable: their frames together; default "
+                        "data/lus_real_labels/annotations)")
     p.add_argument("--clips", default="../shared/data/lus-real-cc-by/clips")
     p.add_argument("--splits", required=True, help="SUBJECT=SPLIT,... (splits are by person)")
     p.add_argument("--out", default="results/real_labels")

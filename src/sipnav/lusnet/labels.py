@@ -187,14 +187,25 @@ def overlay(frame: np.ndarray, pl: np.ndarray, rs: np.ndarray) -> np.ndarray:
     return overlay_masks(frame, pl, rs)
 
 
-def build_real_set(annotations: str | Path, clips: str | Path, out: str | Path, splits: dict[str, str]) -> list[dict]:
+def build_real_set(annotations, clips: str | Path, out: str | Path, splits: dict[str, str]) -> list[dict]:
     """Write the project's data-set layout (``images/``, ``masks/``, ``manifest.csv``) from annotation files.
 
-    ``splits``: subject -> split name (e.g. ``"val"``, ``"test"``); a subject not in it raises."""
-    ann_dir, clips, out = Path(annotations), Path(clips), Path(out)
-    files = sorted(ann_dir.glob("*.json"))
-    if not files:
-        raise LabelError(f"annotations {str(ann_dir)!r}: no *.json files")
+    ``annotations``: a folder of annotation files, or several (a list): their frames together, each frame in one
+    folder only. ``splits``: subject -> split name (e.g. ``"val"``, ``"test"``); a subject not in it raises."""
+    dirs = [Path(annotations)] if isinstance(annotations, (str, Path)) else [Path(a) for a in annotations]
+    if not dirs:
+        raise LabelError("annotations: no folder given")
+    clips, out = Path(clips), Path(out)
+    files, seen = [], {}
+    for ann_dir in dirs:
+        found = sorted(ann_dir.glob("*.json"))
+        if not found:
+            raise LabelError(f"annotations {str(ann_dir)!r}: no *.json files")
+        for f in found:
+            if f.name in seen:
+                raise LabelError(f"annotations: {f.name!r} is in both {str(seen[f.name])!r} and {str(ann_dir)!r}")
+            seen[f.name] = ann_dir
+        files += found
     (out / "images").mkdir(parents=True, exist_ok=True)
     (out / "masks").mkdir(parents=True, exist_ok=True)
     rows = []
