@@ -64,6 +64,15 @@ def test_every_labelled_person_has_a_split_and_the_recipes_name_the_jobs_people(
     splits = dict(item.split("=") for item in REAL_SPLITS.split(","))
     people = {subject_of_clip(load_annotation(f).clip) for f in (root / "data/lus_real_labels/annotations").glob("*.json")}
     assert people == set(splits), "labelled people and REAL_SPLITS differ"
+    from sipnav.eval.results import MORE_CLIPS
+
+    more = [load_annotation(f) for f in (root / MORE_CLIPS).glob("*.json")]
+    assert more and {subject_of_clip(a.clip) for a in more} <= set(REAL_VALIDATION.split(",")), \
+        "the later clips' frames are of validation people only"
+    first = {f.name for f in (root / "data/lus_real_labels/annotations").glob("*.json")}
+    assert not first & {f.name for f in (root / MORE_CLIPS).glob("*.json")}, "a frame labelled in both folders"
+    assert not {a.clip for a in more} & {load_annotation(root / "data/lus_real_labels/annotations" / f).clip for f in first}, \
+        "the later folder holds clips of their own"
     assert set(REAL_VALIDATION.split(",")).isdisjoint(REAL_TEST.split(","))
     assert set(LATER_PEOPLE.split(",")) <= set(REAL_VALIDATION.split(","))
     assert set(REAL_VALIDATION_0.split(",")) == set(REAL_VALIDATION.split(",")) - set(LATER_PEOPLE.split(","))

@@ -42,6 +42,9 @@ REAL_PEOPLE = REAL_VALIDATION + "," + REAL_TEST
 LATER_PEOPLE = "volpicelli_v2,volpicelli_v3,volpicelli_v4"
 REAL_VALIDATION_0 = ",".join(p for p in REAL_VALIDATION.split(",") if p not in LATER_PEOPLE.split(","))
 REAL_SPLITS_0 = ",".join(f"{p}={'later' if p in LATER_PEOPLE.split(',') else split}" for p, split in _SPLIT_OF.items())
+#: Frames of more clips of the validation people, labelled after the shipped networks were trained (their own folder,
+#: so that the jobs that made those networks rebuild the set they were trained on).
+MORE_CLIPS = "data/lus_real_labels/annotations_more_clips"
 #: Self-training judged without the test people: labelled group A teaches, group B (validation) judges.
 SELFTRAIN_A = "neuruppin_pat1,neuruppin_pat2,volpicelli_v1"
 SELFTRAIN_B = "neuruppin_pat4,Cov_recommendations_lightbeam_mov6"
@@ -120,8 +123,21 @@ JOBS: tuple[Job, ...] = (
                          "--out", "results/real_eval/validation.json"),
                         ("evaluate-real", "--data", "results/real_labels", "--split", "validation", "--prior-split", "",
                          "--shadow-rule", "off", "--out", "results/real_eval/validation_no_shadow_rule.json"),
+                        # frames of more clips of the validation people, labelled later: no shipped network was
+                        # trained on their labels (data/lus_real_labels/README.md)
+                        ("label", "build", "--annotations", MORE_CLIPS, "--splits", REAL_SPLITS,
+                         "--out", "results/real_labels_more"),
+                        ("evaluate-real", "--data", "results/real_labels_more", "--split", "validation", "--prior-split",
+                         "", "--out", "results/real_eval/more_clips.json"),
+                        ("evaluate-real", "--data", "results/real_labels_more", "--split", "validation", "--prior-split",
+                         "", "--threads", "1", "--compare", "simulator + randomisation=src/sipnav/data/lusnet_sim.safetensors",
+                         "--compare", "full model (8, 16, 32, 48)=src/sipnav/data/lusnet_full.safetensors",
+                         "--compare", "shipped (4, 8, 16, 24)=src/sipnav/data/lusnet.safetensors",
+                         "--out", "results/real_eval/more_clips.md"),
                         ("evaluate-real", "--data", "results/real_labels", "--split", "test", "--geometry", "bbox")),
-        {"results/real_eval/test.json": "docs/results/lusnet_real_test.json",
+        {"results/real_eval/more_clips.json": "docs/results/lusnet_real_more_clips.json",
+         "results/real_eval/more_clips.md": "docs/results/lusnet_real_more_clips.md",
+         "results/real_eval/test.json": "docs/results/lusnet_real_test.json",
          "results/real_eval/test_no_shadow_rule.json": "docs/results/lusnet_real_test_no_shadow_rule.json",
          "results/real_eval/validation.json": "docs/results/lusnet_real_validation.json",
          "results/real_eval/validation_no_shadow_rule.json": "docs/results/lusnet_real_validation_no_shadow_rule.json"},
