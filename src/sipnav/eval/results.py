@@ -45,6 +45,8 @@ REAL_SPLITS_0 = ",".join(f"{p}={'later' if p in LATER_PEOPLE.split(',') else spl
 #: Frames of more clips of the validation people, labelled after the shipped networks were trained (their own folder,
 #: so that the jobs that made those networks rebuild the set they were trained on).
 MORE_CLIPS = "data/lus_real_labels/annotations_more_clips"
+#: The network the fifth and sixth stages go on from: the four-stage distilled network.
+STAGE4 = "src/sipnav/data/lusnet.safetensors"
 #: Self-training judged without the test people: labelled group A teaches, group B (validation) judges.
 SELFTRAIN_A = "neuruppin_pat1,neuruppin_pat2,volpicelli_v1"
 SELFTRAIN_B = "neuruppin_pat4,Cov_recommendations_lightbeam_mov6"
@@ -229,6 +231,50 @@ JOBS: tuple[Job, ...] = (
          "results/real_eval/stage5_test.md": "docs/results/lusnet_stage5_test.md",
          "results/real_eval/stage5_sim_distill_e.json": "docs/results/lusnet_stage5_sim_labels.json",
          "results/real_eval/stage5_sim_distill_e_kd.json": "docs/results/lusnet_stage5_sim_labels_teacher.json"},
+        long=True),
+    Job("lusnet_stage6", (
+        # a sixth stage from the four-stage network with the teacher's targets on the simulated frames alone
+        # (--distill-on sim: the labelled and pseudo-labelled real frames on their labels), at two teacher weights,
+        # each once with the labelled set the shipped network was trained on and once with the later clips'
+        # frames added; judged as the fifth stage was, and on the later clips' frames where a network never
+        # trained on their labels; the test frames only reported
+        ("label", "build", "--splits", REAL_SPLITS, "--out", "results/real_labels"),
+        ("label", "build", "--annotations", MORE_CLIPS, "--splits", REAL_SPLITS, "--out", "results/real_labels_more"),
+        ("label", "build", "--annotations", "data/lus_real_labels/annotations", "--annotations", MORE_CLIPS,
+         "--splits", REAL_SPLITS, "--out", "results/real_labels_all"),
+        ("dataset", "generate", "--randomise", "--per-subject", "300", "--seed", "11", "--out", "results/dataset_dr2"),
+        ("pseudo-label", "--weights", "src/sipnav/data/lusnet_full.safetensors", "--every", "5", "--exclude-people",
+         REAL_TEST, "--threads", "1", "--out", "results/pseudo_r2", "--force"),
+        *(("train", "--data", "results/dataset_dr2", "--init", STAGE4, "--teacher",
+           "src/sipnav/data/lusnet_full.safetensors", "--distill", distill, "--distill-on", "sim", "--mix", mix,
+           "--mix-subjects", REAL_VALIDATION, "--mix-repeat", "8", "--pseudo", "results/pseudo_r2", "--epochs", "8",
+           "--lr", "5e-5", "--seed", "4", "--threads", threads, "--out", out, "--resume")
+          for distill, mix, threads, out in (("0.5", "results/real_labels", "2", "runs/s6a_simkd"),
+                                             ("0.8", "results/real_labels", "1", "runs/s6b_simkd08"),
+                                             ("0.8", "results/real_labels_all", "1", "runs/s6c_simkd08_all"),
+                                             ("1.0", "results/real_labels", "1", "runs/s6d_simkd10"),
+                                             ("1.0", "results/real_labels_all", "1", "runs/s6e_simkd10_all"))),
+        *(("evaluate-real", "--data", data, "--split", split, *extra, "--threads", "1",
+           "--compare", "full model (8, 16, 32, 48)=src/sipnav/data/lusnet_full.safetensors",
+           "--compare", f"four stages (4, 8, 16, 24)={STAGE4}",
+           "--compare", "+ sixth stage, teacher 0.5 on the simulated frames=runs/s6a_simkd/model.safetensors",
+           "--compare", "+ sixth stage, teacher 0.8=runs/s6b_simkd08/model.safetensors",
+           "--compare", "+ sixth stage, teacher 0.8, later clips' labels=runs/s6c_simkd08_all/model.safetensors",
+           "--compare", "+ sixth stage, teacher 1.0=runs/s6d_simkd10/model.safetensors",
+           "--compare", "+ sixth stage, teacher 1.0, later clips' labels=runs/s6e_simkd10_all/model.safetensors",
+           "--out", f"results/real_eval/stage6_{name}.md")
+          for data, split, extra, name in (("results/real_labels", "validation", ("--prior-split", ""), "validation"),
+                                           ("results/real_labels_more", "validation", ("--prior-split", ""), "more_clips"),
+                                           ("results/real_labels", "test", (), "test"))),
+        ("dataset", "generate", "--subjects", HUMANS, "--per-subject", "60", "--seed", "7", "--out", "results/dataset_eval"),
+        *(("evaluate", "--weights", f"runs/{run}/model.safetensors", "--data", "results/dataset_eval",
+           "--out", f"results/real_eval/stage6_sim_{run}.json")
+          for run in ("s6a_simkd", "s6b_simkd08", "s6c_simkd08_all", "s6d_simkd10", "s6e_simkd10_all"))),
+        {"results/real_eval/stage6_validation.md": "docs/results/lusnet_stage6_validation.md",
+         "results/real_eval/stage6_more_clips.md": "docs/results/lusnet_stage6_more_clips.md",
+         "results/real_eval/stage6_test.md": "docs/results/lusnet_stage6_test.md",
+         **{f"results/real_eval/stage6_sim_{run}.json": f"docs/results/lusnet_stage6_sim_{run}.json"
+            for run in ("s6a_simkd", "s6b_simkd08", "s6c_simkd08_all", "s6d_simkd10", "s6e_simkd10_all")}},
         long=True),
     Job("lusnet_selftrain", (
         ("label", "build", "--splits", REAL_SPLITS_0, "--out", "results/real_labels"),
