@@ -35,6 +35,8 @@ def test_train_refuses_bad_distillation_options(tmp_path, capsys):
     assert "--teacher=" in capsys.readouterr().err
     assert main(["train", "--data", str(tmp_path), "--distill", "1.5"]) == 2
     assert "--distill=1.5" in capsys.readouterr().err
+    assert main(["train", "--data", str(tmp_path), "--distill-on", "sim"]) == 2
+    assert "--distill-on sim" in capsys.readouterr().err
     w = tmp_path / "w.safetensors"
     w.write_bytes(b"x")
     assert main(["train", "--data", str(tmp_path), "--widths", "4,8", "--init", str(w)]) == 2

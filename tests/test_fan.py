@@ -1,8 +1,8 @@
 """Fan detection and physical resampling (sipnav.perception.fan), and labels drawn on real frames."""
 
 import json
-from pathlib import Path
 import math
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -157,12 +157,10 @@ _REAL_CLIPS = Path(__file__).resolve().parents[2] / "shared" / "data" / "lus-rea
 
 @pytest.mark.skipif(not _REAL_CLIPS.is_dir(), reason="the real CC BY clips are not on this machine")
 def test_a_labelled_set_is_built_from_several_annotation_folders(tmp_path):
-    """label build --annotations A --annotations B: the frames of both folders in one set; a frame in both is an
-    error that names it (it would be written twice), as is an empty list of folders."""
+    """label build --annotations A --annotations B: the frames of both folders in one set."""
     import shutil
 
     from sipnav.cli import main
-    from sipnav.lusnet.labels import build_real_set
 
     src = sorted((Path(__file__).resolve().parents[1] / "data" / "lus_real_labels" / "annotations").glob("Reg_pat4*.json"))
     for name, files in (("a", src[:1]), ("b", src[1:3])):
@@ -174,11 +172,30 @@ def test_a_labelled_set_is_built_from_several_annotation_folders(tmp_path):
                  "--clips", str(_REAL_CLIPS), "--splits", splits, "--out", str(tmp_path / "out")]) == 0
     manifest = (tmp_path / "out" / "manifest.csv").read_text().splitlines()
     assert sorted(line.split(",")[0] for line in manifest[1:]) == sorted(f.stem for f in src[:3])
-    shutil.copy(src[0], tmp_path / "b")
-    with pytest.raises(LabelError, match=src[0].name):
-        build_real_set([tmp_path / "a", tmp_path / "b"], _REAL_CLIPS, tmp_path / "out2", {"neuruppin_pat4": "validation"})
+
+
+def test_building_from_several_folders_refuses_a_frame_drawn_twice_before_writing(tmp_path):
+    """The same frame (clip and index) in two files, of two folders or under another name, would be written
+    twice and counted twice: an error that names both files, before anything is written; so is a folder given
+    twice or none."""
+    from sipnav.lusnet.labels import build_real_set
+
+    ann = {"clip": "Reg_pat4Image_140238.mpeg", "frame": 86, "pl": [], "rs": [], "annotator": "t", "notes": ""}
+    for name in ("a", "b"):
+        (tmp_path / name).mkdir()
+    (tmp_path / "a" / "one.json").write_text(json.dumps(ann))
+    (tmp_path / "b" / "renamed.json").write_text(json.dumps(ann))
+    splits = {"neuruppin_pat4": "validation"}
+    with pytest.raises(LabelError, match=r"Reg_pat4Image_140238_f0086.*one\.json.*renamed\.json"):
+        build_real_set([tmp_path / "a", tmp_path / "b"], tmp_path / "no_clips", tmp_path / "out", splits)
+    assert not (tmp_path / "out").exists()
+    with pytest.raises(LabelError, match="given twice"):
+        build_real_set([tmp_path / "a", tmp_path / "a"], tmp_path / "no_clips", tmp_path / "out", splits)
     with pytest.raises(LabelError, match="no folder"):
-        build_real_set([], _REAL_CLIPS, tmp_path / "out3", {})
+        build_real_set([], tmp_path / "no_clips", tmp_path / "out", splits)
+    with pytest.raises(LabelError, match="has no split"):
+        build_real_set([tmp_path / "a"], tmp_path / "no_clips", tmp_path / "out", {})
+    assert not (tmp_path / "out").exists()
 
 
 def test_rasterise_draws_a_band_of_the_protocol_thickness_inside_the_fan():

@@ -125,3 +125,47 @@ def test_training_mixes_labelled_scanner_frames_into_the_simulated_set(tmp_path)
     summary = json.loads((out / "history.json").read_text())
     assert summary["mix"]["repeat"] == 2
     assert main(["train", "--data", str(tmp_path / "sim"), "--out", str(out), "--mix", str(tmp_path / "nope")]) == 2
+
+
+def test_distilling_on_the_simulated_frames_flags_exactly_the_simulated_frames_of_each_batch(tmp_path, monkeypatch):
+    """--distill-on sim: in every batch, the frames of --data (and only they) are flagged for the teacher; the
+    --mix and --pseudo frames, drawn after them in the epoch's index space, are not."""
+    import torch
+
+    import sipnav.lusnet.train as train_mod
+    from sipnav.lusnet.generate import generate_dataset
+    from sipnav.lusnet.model import LUSNet, LUSNetConfig
+    from sipnav.lusnet.train import TrainConfig, train
+    from sipnav.lusnet.weights import save_lusnet
+    from sipnav.sim import get_subject
+    from test_fan import write_real_set
+
+    write_real_set(tmp_path / "real", n=2)
+    generate_dataset([get_subject("train1")], tmp_path / "sim", per_subject=3, seed=1, progress=False)
+    cfg = LUSNetConfig(features=(2, 4), dilations=(1, 2), input_size=(64, 64))
+    teacher = save_lusnet(LUSNet(cfg), tmp_path / "t.safetensors")
+    flags = []
+    real = train_mod._batch_loss
+
+    def recording(logits, x, y, tutor, distill, alpha, sim=None):
+        flags.append(sim.clone())
+        return real(logits, x, y, tutor, distill, alpha, sim)
+
+    monkeypatch.setattr(train_mod, "_batch_loss", recording)
+    seen = []
+    sim_frames = {float(train_mod.SegmentationDataset(train_mod.read_manifest(tmp_path / "sim"), size=(64, 64))[i][0].sum())
+                  for i in range(3)}
+    real_get = train_mod._Concat.__getitem__
+
+    def tag(self, i):
+        out = real_get(self, i)
+        seen.append((i, float(out[0].sum()) in sim_frames))
+        return out
+
+    monkeypatch.setattr(train_mod._Concat, "__getitem__", tag)
+    train(tmp_path / "sim", tmp_path / "run", config=TrainConfig(epochs=1, batch_size=2, seed=0, threads=1, augment=False),
+          model_config=cfg, teacher=teacher, distill=0.5, distill_on="sim", mix_dir=tmp_path / "real", mix_repeat=2,
+          progress=False)
+    got = torch.cat(flags).tolist()
+    assert len(got) == 3 + 2 * 2 and sum(got) == 3
+    assert got == [is_sim for _, is_sim in seen]  # the flag of each frame says whether it is a simulated one

@@ -133,6 +133,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         raise CliError(f"--teacher={str(args.teacher)!r}: no such weights file")
     if not 0.0 <= args.distill <= 1.0:
         raise CliError(f"--distill={args.distill!r} must lie in [0, 1]")
+    if args.distill_on == "sim" and args.teacher is None:
+        raise CliError("--distill-on sim: says which frames have a teacher's targets, but no --teacher is given")
     model_config = None
     if args.widths:
         from .lusnet import LUSNetConfig

@@ -19,6 +19,7 @@ from __future__ import annotations
 import csv
 import functools
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -187,36 +188,41 @@ def overlay(frame: np.ndarray, pl: np.ndarray, rs: np.ndarray) -> np.ndarray:
     return overlay_masks(frame, pl, rs)
 
 
-def build_real_set(annotations, clips: str | Path, out: str | Path, splits: dict[str, str]) -> list[dict]:
+def build_real_set(annotations: str | Path | Sequence[str | Path], clips: str | Path, out: str | Path,
+                   splits: dict[str, str]) -> list[dict]:
     """Write the project's data-set layout (``images/``, ``masks/``, ``manifest.csv``) from annotation files.
 
-    ``annotations``: a folder of annotation files, or several (a list): their frames together, each frame in one
-    folder only. ``splits``: subject -> split name (e.g. ``"val"``, ``"test"``); a subject not in it raises."""
+    ``annotations``: a folder of annotation files, or several (a sequence): their frames together, each frame
+    (clip and frame index) drawn once. ``splits``: subject -> split name (e.g. ``"val"``, ``"test"``); a subject
+    not in it raises. Every annotation is read and checked before anything is written."""
     dirs = [Path(annotations)] if isinstance(annotations, (str, Path)) else [Path(a) for a in annotations]
     if not dirs:
         raise LabelError("annotations: no folder given")
+    if len(set(dirs)) < len(dirs):
+        raise LabelError(f"annotations: a folder is given twice ({[str(d) for d in dirs]})")
     clips, out = Path(clips), Path(out)
-    files, seen = [], {}
+    anns, seen = [], {}
     for ann_dir in dirs:
         found = sorted(ann_dir.glob("*.json"))
         if not found:
             raise LabelError(f"annotations {str(ann_dir)!r}: no *.json files")
         for f in found:
-            if f.name in seen:
-                raise LabelError(f"annotations: {f.name!r} is in both {str(seen[f.name])!r} and {str(ann_dir)!r}")
-            seen[f.name] = ann_dir
-        files += found
+            ann = load_annotation(f)
+            if ann.id in seen:
+                raise LabelError(f"annotations: frame {ann.id!r} is drawn in both {str(seen[ann.id])!r} and {str(f)!r}")
+            seen[ann.id] = f
+            subject = subject_of_clip(ann.clip)
+            if subject not in splits:
+                raise LabelError(f"annotation {str(f)!r}: subject {subject!r} has no split (known: {sorted(splits)})")
+            anns.append((f, ann))
     (out / "images").mkdir(parents=True, exist_ok=True)
     (out / "masks").mkdir(parents=True, exist_ok=True)
     rows = []
-    for f in files:
-        ann = load_annotation(f)
+    for f, ann in anns:
         frame = decode_frame(clips / ann.clip, ann.frame)
         fan = clip_fan(clips / ann.clip)
         pl, rs, s = rasterise(ann, frame, fan)
         subject = subject_of_clip(ann.clip)
-        if subject not in splits:
-            raise LabelError(f"annotation {str(f)!r}: subject {subject!r} has no split (known: {sorted(splits)})")
         cv2.imwrite(str(out / "images" / f"{ann.id}.png"), frame)
         cv2.imwrite(str(out / "masks" / f"{ann.id}_pl.png"), pl * 255)
         cv2.imwrite(str(out / "masks" / f"{ann.id}_rs.png"), rs * 255)

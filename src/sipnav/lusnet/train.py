@@ -8,6 +8,7 @@ import math
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -114,10 +115,12 @@ class _Concat:
         raise IndexError(i)
 
 
-def _batch_loss(model_logits, x, y, tutor, distill: float, alpha: float, sim=None):
-    """Eq. 2 against the labels ``y`` and, with a ``tutor``, ``(1 - distill) * that + distill * Eq. 2 against its
-    probabilities``; ``sim`` (bool per frame, or None: all) says which frames have the tutor's targets, the others
-    their labels alone (the batch's loss: the two kinds' losses weighted by their numbers of frames)."""
+def _batch_loss(model_logits: torch.Tensor, x: torch.Tensor, y: torch.Tensor, tutor: torch.nn.Module | None,
+                distill: float, alpha: float, sim: torch.Tensor | None = None) -> torch.Tensor:
+    """Eq. 2 of ``model_logits (B, C, H, W)`` against the labels ``y (B, C, H, W)`` and, with a ``tutor``,
+    ``(1 - distill) * that + distill * Eq. 2 against its probabilities`` on the images ``x (B, 1, H, W)``;
+    ``sim`` (``(B,)`` bool, or None: all) says which frames have the tutor's targets, the others their labels
+    alone (the batch's loss: the two kinds' losses weighted by their numbers of frames)."""
     if tutor is None:
         return lusnet_loss(model_logits, y, alpha)
     if sim is None:
@@ -153,7 +156,7 @@ def train(
     pseudo_repeat: int = 1,
     teacher: Path | None = None,
     distill: float = 0.5,
-    distill_on: str = "all",
+    distill_on: Literal["all", "sim"] = "all",
 ) -> dict:
     """Train LUS-Net; checkpoints ``out_dir/last.pt`` every epoch (resumable), writes
     ``out_dir/model.safetensors`` and ``out_dir/history.json``. Returns the summary.
@@ -196,6 +199,8 @@ def train(
         raise ValueError(f"train: distill={distill!r} must lie in [0, 1]")
     if distill_on not in ("all", "sim"):
         raise ValueError(f"train: distill_on={distill_on!r}, expected 'all' or 'sim'")
+    if distill_on == "sim" and teacher is None:
+        raise ValueError("train: distill_on='sim' says which frames have a teacher's targets, but no teacher is given")
     tutor = None
     if teacher is not None:
         tutor, _ = load_lusnet(teacher)
@@ -250,10 +255,11 @@ def train(
         losses = []
         bar = tqdm(range(0, len(order), cfg.batch_size), desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="batch", disable=not progress)
         for b in bar:
-            xs, ys = zip(*(ds[i] for i in order[b : b + cfg.batch_size]))
+            batch = order[b : b + cfg.batch_size]
+            xs, ys = zip(*(ds[i] for i in batch))
             x, y = torch.stack(xs), torch.stack(ys)
             logits = model(x)
-            sim = None if distill_on == "all" else torch.tensor([i < n_sim for i in order[b : b + cfg.batch_size]])
+            sim = None if distill_on == "all" else torch.tensor([i < n_sim for i in batch])  # data_dir's frames
             loss = _batch_loss(logits, x, y, tutor, distill, cfg.alpha, sim)
             opt.zero_grad()
             loss.backward()
