@@ -187,6 +187,16 @@ def test_training_resumes_from_checkpoint(tiny_dataset, tmp_path):
     full = train(tiny_dataset, tmp_path / "f", config=cfg2, model_config=TINY, progress=False)
     assert [h["epoch"] for h in resumed["history"]] == [1, 2]
     assert resumed["history"][-1]["loss"] == pytest.approx(full["history"][-1]["loss"], rel=1e-6)
+    # a run goes on only with the recipe it was started with (more epochs or other threads are fine)
+    for other in (TrainConfig(epochs=3, batch_size=4, seed=1, threads=1, lr=1e-3), TrainConfig(epochs=3, batch_size=4, seed=2, threads=1)):
+        with pytest.raises(ValueError, match=r"another recipe: (lr|seed)="):
+            train(tiny_dataset, tmp_path / "r", config=other, model_config=TINY, resume=True, progress=False)
+    with pytest.raises(ValueError, match="another recipe: init="):
+        train(tiny_dataset, tmp_path / "r", config=cfg2, init=tmp_path / "f" / "model.safetensors", resume=True,
+              progress=False)
+    more = train(tiny_dataset, tmp_path / "r", config=TrainConfig(epochs=3, batch_size=4, seed=1, threads=2),
+                 model_config=TINY, resume=True, progress=False)
+    assert [h["epoch"] for h in more["history"]] == [1, 2, 3]
 
 
 def test_weights_round_trip_and_bad_files(tmp_path):

@@ -209,10 +209,25 @@ def train(
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     start_epoch, history = 0, []
     ckpt_path = out_dir / "last.pt"
+    # what decides the weights, but for the number of epochs (a run may go on) and the threads
+    recipe = {k: v for k, v in asdict(cfg).items() if k not in ("epochs", "threads")} | {
+        "data": str(data_dir), "train_subjects": train_subjects, "physical": physical,
+        "init": None if init is None else str(init), "teacher": None if teacher is None else str(teacher),
+        "distill": distill if teacher is not None else None, "distill_on": distill_on if teacher is not None else None,
+        "mix": None if mix_dir is None else str(mix_dir), "mix_subjects": mix_subjects, "mix_repeat": mix_repeat,
+        "pseudo": None if pseudo_dir is None else str(pseudo_dir), "pseudo_repeat": pseudo_repeat}
+    recipe = json.loads(json.dumps(recipe))  # tuples as lists, as the checkpoint holds them
     if resume and ckpt_path.is_file():
         ckpt = torch.load(ckpt_path, weights_only=True)
         if ckpt["model_config"] != model.config.to_dict():
             raise ValueError(f"--resume: {ckpt_path} was trained with another architecture {ckpt['model_config']}")
+        if "recipe" in ckpt:  # (checkpoints written before the recipe was kept are taken as they are)
+            before = json.loads(ckpt["recipe"])
+            changed = sorted(k for k in recipe.keys() | before.keys() if recipe.get(k) != before.get(k))
+            if changed:
+                raise ValueError(f"--resume: {ckpt_path} was trained with another recipe: "
+                                 + ", ".join(f"{k}={before.get(k)!r} there, {recipe.get(k)!r} now" for k in changed)
+                                 + " (another --out, or the same options)")
         model.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optimizer"])
         start_epoch, history = int(ckpt["epoch"]) + 1, json.loads(ckpt["history"])
@@ -278,6 +293,7 @@ def train(
                 "epoch": epoch,
                 "history": json.dumps(history),
                 "model_config": model.config.to_dict(),
+                "recipe": json.dumps(recipe),
             },
             ckpt_path,
         )
