@@ -41,6 +41,27 @@ def test_a_job_runs_its_command_and_keeps_its_files(tmp_path):
         run_results(tmp_path, only=["nonsense"])
 
 
+def test_a_job_refuses_to_run_on_an_input_that_is_not_the_one_it_was_made_from(tmp_path):
+    """``requires``: a job whose start (e.g. the weights a training goes on from) was replaced stops before it
+    runs anything, naming the file; and the real jobs pin the four-stage network they go on from."""
+    from sipnav.eval.results import STAGE4, STAGE4_SHA256
+
+    (tmp_path / "w.bin").write_bytes(b"weights")
+    ran = tmp_path / "results" / "ran.txt"
+    job = Job("pinned", (("sim", "render", "--subject", "human2", "--frames", "1", "--out", "results/ran"),),
+              requires={"w.bin": hashlib.sha256(b"other").hexdigest()})
+    with pytest.raises(RuntimeError, match="w.bin is another file"):
+        run_results(tmp_path, jobs=(job,), log=lambda *a: None)
+    assert not (tmp_path / "results" / "ran").exists() and not ran.exists()
+    (tmp_path / "w.bin").unlink()
+    with pytest.raises(RuntimeError, match="w.bin is missing"):
+        run_results(tmp_path, jobs=(job,), log=lambda *a: None)
+    for name in ("lusnet_stage5", "lusnet_stage6"):
+        j = next(j for j in JOBS if j.name == name)
+        assert j.requires == {STAGE4: STAGE4_SHA256}
+        assert all(c[c.index("--init") + 1] == STAGE4 for c in j.commands if "--init" in c)
+
+
 def test_every_docs_result_has_a_job():
     from pathlib import Path
 

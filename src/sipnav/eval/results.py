@@ -45,8 +45,10 @@ REAL_SPLITS_0 = ",".join(f"{p}={'later' if p in LATER_PEOPLE.split(',') else spl
 #: Frames of more clips of the validation people, labelled after the shipped networks were trained (their own folder,
 #: so that the jobs that made those networks rebuild the set they were trained on).
 MORE_CLIPS = "data/lus_real_labels/annotations_more_clips"
-#: The network the fifth and sixth stages go on from: the four-stage distilled network.
+#: The network the fifth and sixth stages go on from: the four-stage distilled network (shipped since the eleventh
+#: session; the jobs check its sha256, so that a newer shipped network does not silently become their start).
 STAGE4 = "src/sipnav/data/lusnet.safetensors"
+STAGE4_SHA256 = "298c7769fac8bc852a8b9eb40be698cc05d2b99c06a4040360bea0320f614387"
 #: Self-training judged without the test people: labelled group A teaches, group B (validation) judges.
 SELFTRAIN_A = "neuruppin_pat1,neuruppin_pat2,volpicelli_v1"
 SELFTRAIN_B = "neuruppin_pat4,Cov_recommendations_lightbeam_mov6"
@@ -60,6 +62,8 @@ class Job:
 
     ``stdout_json``: keep the last line of the last command's output (a JSON object) as this file.
     ``long``: takes hours on the project's 2-core machine (the LUS-Net training).
+    ``requires``: ``{path: sha256}`` of input files the job must find as they were (e.g. the weights a training
+    goes on from, which a newer shipped network would replace); checked before the job runs.
     """
 
     name: str
@@ -67,6 +71,7 @@ class Job:
     files: dict[str, str] = field(default_factory=dict)
     stdout_json: str | None = None
     long: bool = False
+    requires: dict[str, str] = field(default_factory=dict)
 
 
 def _exp(out: str, *extra: str) -> tuple[str, ...]:
@@ -208,7 +213,7 @@ JOBS: tuple[Job, ...] = (
         ("dataset", "generate", "--randomise", "--per-subject", "300", "--seed", "11", "--out", "results/dataset_dr2"),
         ("pseudo-label", "--weights", "src/sipnav/data/lusnet_full.safetensors", "--every", "5", "--exclude-people",
          REAL_TEST, "--threads", "1", "--out", "results/pseudo_r2", "--force"),
-        *(("train", "--data", "results/dataset_dr2", "--init", "src/sipnav/data/lusnet.safetensors", *teacher,
+        *(("train", "--data", "results/dataset_dr2", "--init", STAGE4, *teacher,
            "--mix", "results/real_labels", "--mix-subjects", REAL_VALIDATION, "--mix-repeat", "8", "--pseudo",
            "results/pseudo_r2", "--epochs", "8", "--lr", "5e-5", "--seed", "4", "--threads", "2", "--out", out, "--resume")
           for teacher, out in (((), "runs/distill_e"),
@@ -216,7 +221,7 @@ JOBS: tuple[Job, ...] = (
                                 "runs/distill_e_kd"))),
         *(("evaluate-real", "--data", "results/real_labels", "--split", split, *extra, "--threads", "1",
            "--compare", "full model (8, 16, 32, 48)=src/sipnav/data/lusnet_full.safetensors",
-           "--compare", "shipped (4, 8, 16, 24)=src/sipnav/data/lusnet.safetensors",
+           "--compare", f"shipped (4, 8, 16, 24)={STAGE4}",
            "--compare", "+ fifth stage, labels=runs/distill_e/model.safetensors",
            "--compare", "+ fifth stage, labels and teacher=runs/distill_e_kd/model.safetensors",
            "--out", f"results/real_eval/stage5_{name}.md")
@@ -231,7 +236,7 @@ JOBS: tuple[Job, ...] = (
          "results/real_eval/stage5_test.md": "docs/results/lusnet_stage5_test.md",
          "results/real_eval/stage5_sim_distill_e.json": "docs/results/lusnet_stage5_sim_labels.json",
          "results/real_eval/stage5_sim_distill_e_kd.json": "docs/results/lusnet_stage5_sim_labels_teacher.json"},
-        long=True),
+        long=True, requires={STAGE4: STAGE4_SHA256}),
     Job("lusnet_stage6", (
         # a sixth stage from the four-stage network with the teacher's targets on the simulated frames alone
         # (--distill-on sim: the labelled and pseudo-labelled real frames on their labels), at two teacher weights,
@@ -275,7 +280,7 @@ JOBS: tuple[Job, ...] = (
          "results/real_eval/stage6_test.md": "docs/results/lusnet_stage6_test.md",
          **{f"results/real_eval/stage6_sim_{run}.json": f"docs/results/lusnet_stage6_sim_{run}.json"
             for run in ("s6a_simkd", "s6b_simkd08", "s6c_simkd08_all", "s6d_simkd10", "s6e_simkd10_all")}},
-        long=True),
+        long=True, requires={STAGE4: STAGE4_SHA256}),
     Job("lusnet_selftrain", (
         ("label", "build", "--splits", REAL_SPLITS_0, "--out", "results/real_labels"),
         # the simulator-only model's data (src/sipnav/data/lusnet_sim.safetensors was trained on them)
@@ -390,6 +395,12 @@ def run_results(root: Path, only: list[str] | None = None, skip_long: bool = Fal
     for job in jobs:
         if (only and job.name not in only) or (skip_long and job.long and not only):
             continue
+        for path, sha in job.requires.items():
+            have = hashlib.sha256((root / path).read_bytes()).hexdigest() if (root / path).is_file() else None
+            if have != sha:
+                raise RuntimeError(f"results job {job.name}: {path} is {'missing' if have is None else 'another file'} "
+                                   f"(sha256 {have}), expected sha256 {sha}: the file the job's results were made from "
+                                   f"(restore it from git history)")
         command = " && ".join("sipnav " + shlex.join(c) for c in job.commands)
         log(f"[{job.name}] {command}")
         t0 = time.perf_counter()
