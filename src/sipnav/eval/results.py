@@ -49,6 +49,12 @@ MORE_CLIPS = "data/lus_real_labels/annotations_more_clips"
 #: session; the jobs check its sha256, so that a newer shipped network does not silently become their start).
 STAGE4 = "src/sipnav/data/lusnet.safetensors"
 STAGE4_SHA256 = "298c7769fac8bc852a8b9eb40be698cc05d2b99c06a4040360bea0320f614387"
+#: The sixth stage's runs: (out folder under runs/, teacher weight, labelled set, threads, name in the tables).
+STAGE6_RUNS = (("s6a_simkd", "0.5", "results/real_labels", "2", "teacher 0.5 on the simulated frames"),
+               ("s6b_simkd08", "0.8", "results/real_labels", "1", "teacher 0.8"),
+               ("s6c_simkd08_all", "0.8", "results/real_labels_all", "1", "teacher 0.8, later clips' labels"),
+               ("s6d_simkd10", "1.0", "results/real_labels", "1", "teacher 1.0"),
+               ("s6e_simkd10_all", "1.0", "results/real_labels_all", "1", "teacher 1.0, later clips' labels"))
 #: Self-training judged without the test people: labelled group A teaches, group B (validation) judges.
 SELFTRAIN_A = "neuruppin_pat1,neuruppin_pat2,volpicelli_v1"
 SELFTRAIN_B = "neuruppin_pat4,Cov_recommendations_lightbeam_mov6"
@@ -253,33 +259,25 @@ JOBS: tuple[Job, ...] = (
         *(("train", "--data", "results/dataset_dr2", "--init", STAGE4, "--teacher",
            "src/sipnav/data/lusnet_full.safetensors", "--distill", distill, "--distill-on", "sim", "--mix", mix,
            "--mix-subjects", REAL_VALIDATION, "--mix-repeat", "8", "--pseudo", "results/pseudo_r2", "--epochs", "8",
-           "--lr", "5e-5", "--seed", "4", "--threads", threads, "--out", out, "--resume")
-          for distill, mix, threads, out in (("0.5", "results/real_labels", "2", "runs/s6a_simkd"),
-                                             ("0.8", "results/real_labels", "1", "runs/s6b_simkd08"),
-                                             ("0.8", "results/real_labels_all", "1", "runs/s6c_simkd08_all"),
-                                             ("1.0", "results/real_labels", "1", "runs/s6d_simkd10"),
-                                             ("1.0", "results/real_labels_all", "1", "runs/s6e_simkd10_all"))),
+           "--lr", "5e-5", "--seed", "4", "--threads", threads, "--out", f"runs/{run}", "--resume")
+          for run, distill, mix, threads, _ in STAGE6_RUNS),
         *(("evaluate-real", "--data", data, "--split", split, *extra, "--threads", "1",
            "--compare", "full model (8, 16, 32, 48)=src/sipnav/data/lusnet_full.safetensors",
            "--compare", f"four stages (4, 8, 16, 24)={STAGE4}",
-           "--compare", "+ sixth stage, teacher 0.5 on the simulated frames=runs/s6a_simkd/model.safetensors",
-           "--compare", "+ sixth stage, teacher 0.8=runs/s6b_simkd08/model.safetensors",
-           "--compare", "+ sixth stage, teacher 0.8, later clips' labels=runs/s6c_simkd08_all/model.safetensors",
-           "--compare", "+ sixth stage, teacher 1.0=runs/s6d_simkd10/model.safetensors",
-           "--compare", "+ sixth stage, teacher 1.0, later clips' labels=runs/s6e_simkd10_all/model.safetensors",
+           *(arg for run, *_, label in STAGE6_RUNS
+             for arg in ("--compare", f"+ sixth stage, {label}=runs/{run}/model.safetensors")),
            "--out", f"results/real_eval/stage6_{name}.md")
           for data, split, extra, name in (("results/real_labels", "validation", ("--prior-split", ""), "validation"),
                                            ("results/real_labels_more", "validation", ("--prior-split", ""), "more_clips"),
                                            ("results/real_labels", "test", (), "test"))),
         ("dataset", "generate", "--subjects", HUMANS, "--per-subject", "60", "--seed", "7", "--out", "results/dataset_eval"),
         *(("evaluate", "--weights", f"runs/{run}/model.safetensors", "--data", "results/dataset_eval",
-           "--out", f"results/real_eval/stage6_sim_{run}.json")
-          for run in ("s6a_simkd", "s6b_simkd08", "s6c_simkd08_all", "s6d_simkd10", "s6e_simkd10_all"))),
+           "--out", f"results/real_eval/stage6_sim_{run}.json") for run, *_ in STAGE6_RUNS)),
         {"results/real_eval/stage6_validation.md": "docs/results/lusnet_stage6_validation.md",
          "results/real_eval/stage6_more_clips.md": "docs/results/lusnet_stage6_more_clips.md",
          "results/real_eval/stage6_test.md": "docs/results/lusnet_stage6_test.md",
          **{f"results/real_eval/stage6_sim_{run}.json": f"docs/results/lusnet_stage6_sim_{run}.json"
-            for run in ("s6a_simkd", "s6b_simkd08", "s6c_simkd08_all", "s6d_simkd10", "s6e_simkd10_all")}},
+            for run, *_ in STAGE6_RUNS}},
         long=True, requires={STAGE4: STAGE4_SHA256}),
     Job("lusnet_selftrain", (
         ("label", "build", "--splits", REAL_SPLITS_0, "--out", "results/real_labels"),

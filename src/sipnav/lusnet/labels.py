@@ -214,15 +214,14 @@ def build_real_set(annotations: str | Path | Sequence[str | Path], clips: str | 
             subject = subject_of_clip(ann.clip)
             if subject not in splits:
                 raise LabelError(f"annotation {str(f)!r}: subject {subject!r} has no split (known: {sorted(splits)})")
-            anns.append((f, ann))
+            anns.append((ann, subject))
     (out / "images").mkdir(parents=True, exist_ok=True)
     (out / "masks").mkdir(parents=True, exist_ok=True)
     rows = []
-    for f, ann in anns:
+    for ann, subject in anns:
         frame = decode_frame(clips / ann.clip, ann.frame)
         fan = clip_fan(clips / ann.clip)
         pl, rs, s = rasterise(ann, frame, fan)
-        subject = subject_of_clip(ann.clip)
         cv2.imwrite(str(out / "images" / f"{ann.id}.png"), frame)
         cv2.imwrite(str(out / "masks" / f"{ann.id}_pl.png"), pl * 255)
         cv2.imwrite(str(out / "masks" / f"{ann.id}_rs.png"), rs * 255)

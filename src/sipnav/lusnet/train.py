@@ -123,16 +123,17 @@ def _batch_loss(model_logits: torch.Tensor, x: torch.Tensor, y: torch.Tensor, tu
     alone (the batch's loss: the two kinds' losses weighted by their numbers of frames)."""
     if tutor is None:
         return lusnet_loss(model_logits, y, alpha)
-    if sim is None:
+
+    def taught(logits, images, labels):
         with torch.no_grad():
-            soft = torch.sigmoid(tutor(x))
-        return (1.0 - distill) * lusnet_loss(model_logits, y, alpha) + distill * lusnet_loss(model_logits, soft, alpha)
+            soft = torch.sigmoid(tutor(images))
+        return (1.0 - distill) * lusnet_loss(logits, labels, alpha) + distill * lusnet_loss(logits, soft, alpha)
+
+    if sim is None:
+        return taught(model_logits, x, y)
     loss = model_logits.new_zeros(())
     if sim.any():
-        with torch.no_grad():
-            soft = torch.sigmoid(tutor(x[sim]))
-        part = (1.0 - distill) * lusnet_loss(model_logits[sim], y[sim], alpha) + distill * lusnet_loss(model_logits[sim], soft, alpha)
-        loss = loss + part * (int(sim.sum()) / len(x))
+        loss = loss + taught(model_logits[sim], x[sim], y[sim]) * (int(sim.sum()) / len(x))
     if not sim.all():
         loss = loss + lusnet_loss(model_logits[~sim], y[~sim], alpha) * (int((~sim).sum()) / len(x))
     return loss
