@@ -333,6 +333,19 @@ def cmd_export_onnx(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_interpolate_weights(args: argparse.Namespace) -> int:
+    from .lusnet.weights import interpolate_lusnet, save_lusnet
+
+    out = Path(args.out)
+    for name in ("base", "tuned"):
+        if out.resolve() == Path(getattr(args, name)).resolve():
+            raise SystemExit(f"--out {args.out!r} is the --{name} file; write the interpolated network elsewhere")
+    model, meta = interpolate_lusnet(args.base, args.tuned, args.alpha)
+    save_lusnet(model, out, extra=meta)
+    print(f"wrote {out} = {1 - args.alpha:g} x {args.base} + {args.alpha:g} x {args.tuned}")
+    return 0
+
+
 def cmd_figure_real(args: argparse.Namespace) -> int:
     from .eval.figures import real_segmentation_figure
 
@@ -977,6 +990,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--weights", required=True)
     p.add_argument("--out", default=None)
     p.set_defaults(func=cmd_export_onnx)
+
+    p = sub.add_parser("interpolate-weights",
+                       help="(1 - alpha) x base + alpha x tuned: a fine-tuned LUS-Net pulled back towards its start (WiSE-FT)")
+    p.add_argument("--base", required=True, help="the weights the fine-tuning started from")
+    p.add_argument("--tuned", required=True, help="the fine-tuned weights (same architecture)")
+    p.add_argument("--alpha", type=float, required=True, help="0 = base, 1 = tuned")
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=cmd_interpolate_weights)
 
     fig = sub.add_parser("figure", help="figures").add_subparsers(dest="figure_command", required=True)
     p = fig.add_parser("real-seg", help="LUS-Net on SIP frames of the real CC BY clips (credited)")

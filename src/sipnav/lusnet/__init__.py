@@ -5,7 +5,7 @@ from .infer import Segmentation, Segmenter, default_onnx_path, default_weights_p
 from .loss import lusnet_loss
 from .metrics import dice
 from .model import CLASSES, AttentionUNet2d, LUSNet, LUSNetConfig
-from .weights import WeightsError, load_lusnet, save_lusnet
+from .weights import WeightsError, interpolate_lusnet, load_lusnet, save_lusnet
 
 __all__ = [
     "CLASSES",
@@ -22,6 +22,7 @@ __all__ = [
     "dice",
     "export_onnx",
     "fan_bbox",
+    "interpolate_lusnet",
     "load_lusnet",
     "load_sample",
     "lusnet_loss",

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from .model import LUSNet, LUSNetConfig
 
-__all__ = ["save_lusnet", "load_lusnet", "WeightsError"]
+__all__ = ["save_lusnet", "load_lusnet", "interpolate_lusnet", "WeightsError"]
 
 
 class WeightsError(ValueError):
@@ -53,3 +53,47 @@ def load_lusnet(path: str | Path) -> tuple[LUSNet, dict]:
     except RuntimeError as exc:
         raise WeightsError(f"weights file {str(path)!r} does not match the LUS-Net architecture: {exc}") from exc
     return model.eval(), meta
+
+
+def interpolate_lusnet(base: str | Path, tuned: str | Path, alpha: float) -> tuple[LUSNet, dict]:
+    """Weight-space interpolation ``(1 - alpha) * base + alpha * tuned`` of two LUS-Nets (WiSE-FT).
+
+    Wortsman et al., "Robust fine-tuning of zero-shot models", CVPR 2022: a network fine-tuned from
+    ``base`` lies in the same basin, and points between the two often keep most of the fine-tuning's
+    gain while giving back less of what the base was good at. Every floating-point tensor is interpolated
+    (BatchNorm running statistics included); integer counters are the base's. Returns ``(model in eval mode,
+    metadata to save with it)``: both sources' SHA-256 and ``alpha``.
+    """
+    import hashlib
+    import math
+
+    import torch
+
+    if not isinstance(alpha, (int, float)) or not math.isfinite(alpha) or not 0.0 <= alpha <= 1.0:
+        raise ValueError(f"alpha: expected a number in [0, 1] (0 = base, 1 = tuned), got {alpha!r}")
+    model_a, _ = load_lusnet(base)
+    model_b, _ = load_lusnet(tuned)
+    if model_a.config != model_b.config:
+        raise WeightsError(f"weights {str(tuned)!r} ({model_b.config.to_dict()}) and {str(base)!r} "
+                           f"({model_a.config.to_dict()}) are different architectures; only one net's weights interpolate")
+    sa, sb = model_a.state_dict(), model_b.state_dict()
+    state = {}
+    for k, va in sa.items():
+        vb = sb[k]
+        if va.is_floating_point():
+            v = torch.lerp(va, vb, float(alpha))
+            if not torch.isfinite(v).all():
+                raise WeightsError(f"interpolated tensor {k!r} is not finite (a source holds NaN or inf)")
+            state[k] = v
+        else:
+            state[k] = va.clone()
+    out = LUSNet(model_a.config)
+    out.load_state_dict(state, strict=True)
+
+    def sha(path: str | Path) -> str:
+        return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+    meta = {"interpolation": {"method": "WiSE-FT weight-space interpolation", "alpha": float(alpha),
+                              "base": str(base), "base_sha256": sha(base),
+                              "tuned": str(tuned), "tuned_sha256": sha(tuned)}}
+    return out.eval(), meta
