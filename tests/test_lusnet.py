@@ -2,6 +2,7 @@
 
 import csv
 import json
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -16,6 +17,7 @@ from sipnav.lusnet import (
     WeightsError,
     dice,
     export_onnx,
+    interpolate_lusnet,
     load_lusnet,
     lusnet_loss,
     read_manifest,
@@ -223,6 +225,64 @@ def test_weights_round_trip_and_bad_files(tmp_path):
         load_lusnet(tmp_path / "mix.safetensors")
 
 
+def test_weight_interpolation_is_the_line_between_two_nets_and_refuses_bad_input(tmp_path):
+    def net(seed: int, updates: int) -> LUSNet:
+        torch.manual_seed(seed)
+        m = LUSNet(TINY).train()
+        with torch.no_grad():  # moves the BatchNorm running statistics (and counters) away from their start
+            for _ in range(updates):
+                m(torch.rand(2, 1, 64, 64))
+        return m.eval()
+
+    a, b = net(0, 1), net(1, 3)
+    pa, pb = save_lusnet(a, tmp_path / "a.safetensors"), save_lusnet(b, tmp_path / "b.safetensors")
+    x = torch.rand(1, 1, 64, 64)
+    with torch.no_grad():
+        for alpha, ref in ((0.0, a), (1.0, b)):
+            m, _ = interpolate_lusnet(pa, pb, alpha)
+            assert torch.allclose(m(x), ref(x), atol=1e-6)
+    mid, meta = interpolate_lusnet(pa, pb, 0.25)
+    sa, sb, sm = a.state_dict(), b.state_dict(), mid.state_dict()
+    for k, v in sm.items():
+        if v.is_floating_point():
+            assert torch.allclose(v, 0.75 * sa[k] + 0.25 * sb[k], atol=1e-6), k
+        else:
+            assert torch.equal(v, sa[k]), k  # counters are the base's
+    assert any(not torch.equal(sa[k], sb[k]) for k in sa if "running_mean" in k)
+    assert any(not torch.equal(sa[k], sb[k]) for k in sa if "num_batches_tracked" in k)
+    # the sources travel with the file
+    _, loaded = load_lusnet(save_lusnet(mid, tmp_path / "mid.safetensors", extra=meta))
+    info = json.loads(loaded["interpolation"])
+    assert info["alpha"] == 0.25 and len(info["base_sha256"]) == 64 and info["base_sha256"] != info["tuned_sha256"]
+    for bad in (-0.1, 1.5, float("nan")):
+        with pytest.raises(ValueError, match="alpha"):
+            interpolate_lusnet(pa, pb, bad)
+    other = save_lusnet(LUSNet(LUSNetConfig(features=(4, 6), dilations=(1, 2), input_size=(64, 64))),
+                        tmp_path / "other.safetensors")
+    with pytest.raises(WeightsError, match="different architectures"):
+        interpolate_lusnet(pa, other, 0.5)
+    with torch.no_grad():
+        next(b.parameters()).view(-1)[0] = float("nan")
+    with pytest.raises(WeightsError, match="not finite"):
+        interpolate_lusnet(pa, save_lusnet(b, tmp_path / "nan.safetensors"), 0.5)
+
+
+def test_interpolate_weights_command_writes_a_loadable_net_and_never_over_its_sources(tmp_path, capsys):
+    from sipnav.cli import main
+
+    torch.manual_seed(0)
+    pa = save_lusnet(LUSNet(TINY), tmp_path / "a.safetensors")
+    pb = save_lusnet(LUSNet(TINY), tmp_path / "b.safetensors")
+    before = pa.read_bytes()
+    with pytest.raises(SystemExit, match="--out .* is the --base file"):
+        main(["interpolate-weights", "--base", str(pa), "--tuned", str(pb), "--alpha", "0.5", "--out", str(pa)])
+    assert pa.read_bytes() == before
+    out = tmp_path / "mid.safetensors"
+    assert main(["interpolate-weights", "--base", str(pa), "--tuned", str(pb), "--alpha", "0.5", "--out", str(out)]) == 0
+    assert json.loads(load_lusnet(out)[1]["interpolation"])["alpha"] == 0.5
+    assert "0.5 x" in capsys.readouterr().out
+
+
 def test_onnx_runtime_gives_the_same_masks(tmp_path, world):
     torch.manual_seed(1)
     model = LUSNet(LUSNetConfig(features=(4, 8, 16), dilations=(1, 2, 2), input_size=(256, 256))).eval()
@@ -407,8 +467,22 @@ def test_shipped_model_is_small_safe_and_onnx_matches_pytorch(world):
     w, o = default_weights_path(), default_onnx_path()
     assert w.stat().st_size < 10 * 2**20 and o.stat().st_size < 10 * 2**20
     model, meta = load_lusnet(w)
-    # the README's recipe: the last distillation stage (seed 3) of a (4, 8, 16, 24) student of the full model
-    assert json.loads(meta["train"])["train_config"]["seed"] == 3 and model.config.features == (4, 8, 16, 24)
+    # the README's recipe: 0.25 x the four-stage student of the full model (its last stage seed 3) + 0.75 x its sixth
+    # stage (seed 4), exactly what `sipnav interpolate-weights` makes of the two kept files (results job lusnet_wise)
+    from sipnav.eval.results import STAGE4, STAGE4_SHA256, STAGE6, STAGE6_SHA256
+
+    import hashlib
+
+    stage4, stage6 = (w.with_name(Path(p).name) for p in (STAGE4, STAGE6))
+    assert [hashlib.sha256(p.read_bytes()).hexdigest() for p in (stage4, stage6)] == [STAGE4_SHA256, STAGE6_SHA256]
+    assert json.loads(load_lusnet(stage4)[1]["train"])["train_config"]["seed"] == 3
+    assert json.loads(load_lusnet(stage6)[1]["train"])["train_config"]["seed"] == 4
+    info = json.loads(meta["interpolation"])
+    assert info["alpha"] == 0.75 and info["base_sha256"] == STAGE4_SHA256 and info["tuned_sha256"] == STAGE6_SHA256
+    remade, _ = interpolate_lusnet(stage4, stage6, 0.75)
+    shipped_state, remade_state = model.state_dict(), remade.state_dict()
+    assert all(torch.equal(shipped_state[k], remade_state[k]) for k in shipped_state)
+    assert model.config.features == (4, 8, 16, 24)
     full, _ = load_lusnet(w.with_name("lusnet_full.safetensors"))
     assert full.config.features == (8, 16, 32, 48)
     frame = world.render(world.sip_pose())

@@ -45,10 +45,19 @@ REAL_SPLITS_0 = ",".join(f"{p}={'later' if p in LATER_PEOPLE.split(',') else spl
 #: Frames of more clips of the validation people, labelled after the shipped networks were trained (their own folder,
 #: so that the jobs that made those networks rebuild the set they were trained on).
 MORE_CLIPS = "data/lus_real_labels/annotations_more_clips"
-#: The network the fifth and sixth stages go on from: the four-stage distilled network (shipped since the eleventh
-#: session; the jobs check its sha256, so that a newer shipped network does not silently become their start).
-STAGE4 = "src/sipnav/data/lusnet.safetensors"
+#: The network the fifth and sixth stages go on from: the four-stage distilled network (shipped as lusnet.safetensors
+#: from the eleventh to the thirteenth session, kept under its own name since; the jobs check its sha256).
+STAGE4 = "src/sipnav/data/lusnet_stage4.safetensors"
 STAGE4_SHA256 = "298c7769fac8bc852a8b9eb40be698cc05d2b99c06a4040360bea0320f614387"
+#: The sixth stage's run with teacher 1.0 (runs/s6d_simkd10/model.safetensors of lusnet_stage6), kept: the shipped
+#: network is 0.25 x STAGE4 + 0.75 x STAGE6 (lusnet_wise).
+STAGE6 = "src/sipnav/data/lusnet_stage6.safetensors"
+STAGE6_SHA256 = "84ecb8b62fbe929628df9ead3debb39a645cd6026f13eaadcd7ca4f81d776789"
+#: The sixth stage's run with teacher 1.0 and the later clips' labels (not shipped; lusnet_stage6 trains it).
+STAGE6_ALL = "runs/s6e_simkd10_all/model.safetensors"
+STAGE6_ALL_SHA256 = "568030f2cdb562371c496863ef29c798de0a3db6a5e310b376ccfd75852002a6"
+#: The weight-space interpolations (WiSE-FT) between STAGE4 and the sixth stage that lusnet_wise scores.
+WISE_ALPHAS = ("0.25", "0.5", "0.75")
 #: The sixth stage's runs: (out folder under runs/, teacher weight, labelled set, threads, name in the tables).
 STAGE6_RUNS = (("s6a_simkd", "0.5", "results/real_labels", "2", "teacher 0.5 on the simulated frames"),
                ("s6b_simkd08", "0.8", "results/real_labels", "1", "teacher 0.8"),
@@ -145,6 +154,7 @@ JOBS: tuple[Job, ...] = (
                         ("evaluate-real", "--data", "results/real_labels_more", "--split", "validation", "--prior-split",
                          "", "--threads", "1", "--compare", "simulator + randomisation=src/sipnav/data/lusnet_sim.safetensors",
                          "--compare", "full model (8, 16, 32, 48)=src/sipnav/data/lusnet_full.safetensors",
+                         "--compare", f"four stages (4, 8, 16, 24)={STAGE4}",
                          "--compare", "shipped (4, 8, 16, 24)=src/sipnav/data/lusnet.safetensors",
                          "--out", "results/real_eval/more_clips.md"),
                         ("evaluate-real", "--data", "results/real_labels", "--split", "test", "--geometry", "bbox")),
@@ -197,11 +207,11 @@ JOBS: tuple[Job, ...] = (
               (("--init", "runs/distill_c/model.safetensors"), "0.8", "8", "5e-5", "3", "runs/distill_d"))),
         ("evaluate-real", "--data", "results/real_labels", "--split", "validation", "--threads", "1", "--prior-split", "",
          "--compare", "full model (8, 16, 32, 48)=src/sipnav/data/lusnet_full.safetensors",
-         "--compare", "shipped: distilled (4, 8, 16, 24)=src/sipnav/data/lusnet.safetensors",
+         "--compare", f"distilled in four stages (4, 8, 16, 24)={STAGE4}",
          "--out", "results/real_eval/distill_validation.md"),
         ("evaluate-real", "--data", "results/real_labels", "--split", "test", "--threads", "1",
          "--compare", "full model (8, 16, 32, 48)=src/sipnav/data/lusnet_full.safetensors",
-         "--compare", "shipped: distilled (4, 8, 16, 24)=src/sipnav/data/lusnet.safetensors",
+         "--compare", f"distilled in four stages (4, 8, 16, 24)={STAGE4}",
          "--out", "results/real_eval/distill_test.md"),
         ("dataset", "generate", "--subjects", HUMANS, "--per-subject", "60", "--seed", "7", "--out", "results/dataset_eval"),
         ("evaluate", "--weights", "src/sipnav/data/lusnet_full.safetensors", "--data", "results/dataset_eval")),
@@ -279,6 +289,41 @@ JOBS: tuple[Job, ...] = (
          **{f"results/real_eval/stage6_sim_{run}.json": f"docs/results/lusnet_stage6_sim_{run}.json"
             for run, *_ in STAGE6_RUNS}},
         long=True, requires={STAGE4: STAGE4_SHA256}),
+    Job("lusnet_wise", (
+        # the sixth stage pulled back towards its start in weight space (sipnav interpolate-weights, WiSE-FT): the
+        # four-stage network and the teacher-1.0 run at three mixing weights, and the run with the later clips'
+        # labels at the weight chosen; chosen by the rule of the fifth and sixth stages (the simulated humans within
+        # 0.01 of the full model, both validation sets no worse than the four-stage network), the largest weight that
+        # passes; the test frames only reported. The shipped network is the one at 0.75 (tests/test_lusnet.py)
+        ("label", "build", "--splits", REAL_SPLITS, "--out", "results/real_labels"),
+        ("label", "build", "--annotations", MORE_CLIPS, "--splits", REAL_SPLITS, "--out", "results/real_labels_more"),
+        *(("interpolate-weights", "--base", STAGE4, "--tuned", STAGE6, "--alpha", a,
+           "--out", f"results/wise/stage6_{a}.safetensors") for a in WISE_ALPHAS),
+        ("interpolate-weights", "--base", STAGE4, "--tuned", STAGE6_ALL, "--alpha", WISE_ALPHAS[-1],
+         "--out", f"results/wise/stage6_all_{WISE_ALPHAS[-1]}.safetensors"),
+        *(("evaluate-real", "--data", data, "--split", split, *extra, "--threads", "1",
+           "--compare", "full model (8, 16, 32, 48)=src/sipnav/data/lusnet_full.safetensors",
+           "--compare", f"four stages (4, 8, 16, 24)={STAGE4}",
+           "--compare", f"sixth stage, teacher 1.0={STAGE6}",
+           *(arg for a in WISE_ALPHAS
+             for arg in ("--compare", f"{1 - float(a):g} x four stages + {a} x sixth=results/wise/stage6_{a}.safetensors")),
+           "--compare", f"sixth stage, teacher 1.0, later clips' labels={STAGE6_ALL}",
+           "--compare", f"{1 - float(WISE_ALPHAS[-1]):g} x four stages + {WISE_ALPHAS[-1]} x that="
+                        f"results/wise/stage6_all_{WISE_ALPHAS[-1]}.safetensors",
+           "--out", f"results/real_eval/wise_{name}.md")
+          for data, split, extra, name in (("results/real_labels", "validation", ("--prior-split", ""), "validation"),
+                                           ("results/real_labels_more", "validation", ("--prior-split", ""), "more_clips"),
+                                           ("results/real_labels", "test", (), "test"))),
+        ("dataset", "generate", "--subjects", HUMANS, "--per-subject", "60", "--seed", "7", "--out", "results/dataset_eval"),
+        *(("evaluate", "--weights", f"results/wise/{w}.safetensors", "--data", "results/dataset_eval",
+           "--out", f"results/real_eval/wise_sim_{w}.json")
+          for w in (*(f"stage6_{a}" for a in WISE_ALPHAS), f"stage6_all_{WISE_ALPHAS[-1]}"))),
+        {"results/real_eval/wise_validation.md": "docs/results/lusnet_wise_validation.md",
+         "results/real_eval/wise_more_clips.md": "docs/results/lusnet_wise_more_clips.md",
+         "results/real_eval/wise_test.md": "docs/results/lusnet_wise_test.md",
+         **{f"results/real_eval/wise_sim_{w}.json": f"docs/results/lusnet_wise_sim_{w}.json"
+            for w in (*(f"stage6_{a}" for a in WISE_ALPHAS), f"stage6_all_{WISE_ALPHAS[-1]}")}},
+        long=True, requires={STAGE4: STAGE4_SHA256, STAGE6: STAGE6_SHA256, STAGE6_ALL: STAGE6_ALL_SHA256}),
     Job("lusnet_selftrain", (
         ("label", "build", "--splits", REAL_SPLITS_0, "--out", "results/real_labels"),
         # the simulator-only model's data (src/sipnav/data/lusnet_sim.safetensors was trained on them)
