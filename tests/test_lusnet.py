@@ -252,19 +252,25 @@ def test_weight_interpolation_is_the_line_between_two_nets_and_refuses_bad_input
     assert any(not torch.equal(sa[k], sb[k]) for k in sa if "num_batches_tracked" in k)
     # the sources travel with the file
     _, loaded = load_lusnet(save_lusnet(mid, tmp_path / "mid.safetensors", extra=meta))
+    import hashlib
+
     info = json.loads(loaded["interpolation"])
-    assert info["alpha"] == 0.25 and len(info["base_sha256"]) == 64 and info["base_sha256"] != info["tuned_sha256"]
-    for bad in (-0.1, 1.5, float("nan")):
+    assert info["alpha"] == 0.25
+    assert info["base_sha256"] == hashlib.sha256(pa.read_bytes()).hexdigest()
+    assert info["tuned_sha256"] == hashlib.sha256(pb.read_bytes()).hexdigest()
+    for bad in (-0.1, 1.5, float("nan"), True):
         with pytest.raises(ValueError, match="alpha"):
             interpolate_lusnet(pa, pb, bad)
     other = save_lusnet(LUSNet(LUSNetConfig(features=(4, 6), dilations=(1, 2), input_size=(64, 64))),
                         tmp_path / "other.safetensors")
-    with pytest.raises(WeightsError, match="different architectures"):
+    with pytest.raises(WeightsError, match="other.safetensors.*expected the architecture"):
         interpolate_lusnet(pa, other, 0.5)
     with torch.no_grad():
         next(b.parameters()).view(-1)[0] = float("nan")
-    with pytest.raises(WeightsError, match="not finite"):
-        interpolate_lusnet(pa, save_lusnet(b, tmp_path / "nan.safetensors"), 0.5)
+    nan = save_lusnet(b, tmp_path / "nan.safetensors")
+    for args in ((pa, nan), (nan, pa)):  # either source, at any alpha: the file is named
+        with pytest.raises(WeightsError, match="nan.safetensors.* NaN or inf"):
+            interpolate_lusnet(*args, 0.0)
 
 
 def test_interpolate_weights_command_writes_a_loadable_net_and_never_over_its_sources(tmp_path, capsys):
@@ -273,10 +279,15 @@ def test_interpolate_weights_command_writes_a_loadable_net_and_never_over_its_so
     torch.manual_seed(0)
     pa = save_lusnet(LUSNet(TINY), tmp_path / "a.safetensors")
     pb = save_lusnet(LUSNet(TINY), tmp_path / "b.safetensors")
-    before = pa.read_bytes()
-    with pytest.raises(SystemExit, match="--out .* is the --base file"):
-        main(["interpolate-weights", "--base", str(pa), "--tuned", str(pb), "--alpha", "0.5", "--out", str(pa)])
-    assert pa.read_bytes() == before
+    before = pa.read_bytes(), pb.read_bytes()
+    for out, which in ((pa, "--base"), (pb, "--tuned")):
+        assert main(["interpolate-weights", "--base", str(pa), "--tuned", str(pb), "--alpha", "0.5", "--out", str(out)]) == 2
+        assert f"is the {which} file" in capsys.readouterr().err
+    for alpha in ("1.5", "nan", "-0.2"):
+        assert main(["interpolate-weights", "--base", str(pa), "--tuned", str(pb), "--alpha", alpha,
+                     "--out", str(tmp_path / "x.safetensors")]) == 2
+        assert f"--alpha={float(alpha)!r}: expected a number in [0, 1]" in capsys.readouterr().err
+    assert (pa.read_bytes(), pb.read_bytes()) == before and not (tmp_path / "x.safetensors").exists()
     out = tmp_path / "mid.safetensors"
     assert main(["interpolate-weights", "--base", str(pa), "--tuned", str(pb), "--alpha", "0.5", "--out", str(out)]) == 0
     assert json.loads(load_lusnet(out)[1]["interpolation"])["alpha"] == 0.5
@@ -477,6 +488,8 @@ def test_shipped_model_is_small_safe_and_onnx_matches_pytorch(world):
     assert [hashlib.sha256(p.read_bytes()).hexdigest() for p in (stage4, stage6)] == [STAGE4_SHA256, STAGE6_SHA256]
     assert json.loads(load_lusnet(stage4)[1]["train"])["train_config"]["seed"] == 3
     assert json.loads(load_lusnet(stage6)[1]["train"])["train_config"]["seed"] == 4
+    assert json.loads(meta["base_train"])["train_config"]["seed"] == 3  # the sources' records travel with it
+    assert json.loads(meta["tuned_train"])["train_config"]["seed"] == 4
     info = json.loads(meta["interpolation"])
     assert info["alpha"] == 0.75 and info["base_sha256"] == STAGE4_SHA256 and info["tuned_sha256"] == STAGE6_SHA256
     remade, _ = interpolate_lusnet(stage4, stage6, 0.75)

@@ -232,8 +232,11 @@ def test_on_real_validation_frames_the_rule_only_removes_false_shadows(tmp_path)
         for rule in (DEFAULT_SHADOW_RULE, ShadowRule(max_under_pl=1.0), None))
     assert on["net"]["dice_pl"] == off["net"]["dice_pl"]
     assert on["net"]["dice_rs"] > off["net"]["dice_rs"] + 0.05, (on["net"], off["net"])
-    # the line-over-it test on its own clears views without ribs (five of them when it was chosen)
-    assert on["net"]["dice_rs"] > no_line_test["net"]["dice_rs"] + 0.05, (on["net"], no_line_test["net"])
+    # the line-over-it test on its own clears views without ribs: five with the four-stage network it was chosen
+    # on, two with the shipped network (whose other false shadows the rest of the rule already takes)
+    cleared = [a["id"] for a, c in zip(on["rows"], no_line_test["rows"])
+               if not a["label_rs"] and a["net"]["dice_rs"] == 1.0 > c["net"]["dice_rs"]]
+    assert len(cleared) >= 2, (cleared, on["net"], no_line_test["net"])
     for a, b, c in zip(on["rows"], off["rows"], no_line_test["rows"]):
         if b["label_rs"]:
             assert a["net"]["dice_rs"] >= max(b["net"]["dice_rs"], c["net"]["dice_rs"]) - 0.005, a["id"]

@@ -2,6 +2,7 @@
 
 import hashlib
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -56,10 +57,23 @@ def test_a_job_refuses_to_run_on_an_input_that_is_not_the_one_it_was_made_from(t
     (tmp_path / "w.bin").unlink()
     with pytest.raises(RuntimeError, match="w.bin is missing"):
         run_results(tmp_path, jobs=(job,), log=lambda *a: None)
+    trained = Job("trained", job.commands, requires={"runs/a/model.safetensors": "0" * 64})
+    with pytest.raises(RuntimeError, match="runs/a/model.safetensors is missing.*the job that trains it"):
+        run_results(tmp_path, jobs=(trained,), log=lambda *a: None)
     for name in ("lusnet_stage5", "lusnet_stage6"):
         j = next(j for j in JOBS if j.name == name)
         assert j.requires == {STAGE4: STAGE4_SHA256}
         assert all(c[c.index("--init") + 1] == STAGE4 for c in j.commands if "--init" in c)
+    # the interpolations the shipped network was chosen from: the kept four-stage and sixth-stage files, pinned
+    from sipnav.eval.results import STAGE6, STAGE6_ALL, STAGE6_ALL_SHA256, STAGE6_SHA256
+
+    wise = next(j for j in JOBS if j.name == "lusnet_wise")
+    assert wise.requires == {STAGE4: STAGE4_SHA256, STAGE6: STAGE6_SHA256, STAGE6_ALL: STAGE6_ALL_SHA256}
+    interpolations = [c for c in wise.commands if c[0] == "interpolate-weights"]
+    assert len(interpolations) == 4 and all(c[c.index("--base") + 1] == STAGE4 for c in interpolations)
+    root = Path(__file__).resolve().parents[1]
+    for path, sha in ((STAGE4, STAGE4_SHA256), (STAGE6, STAGE6_SHA256)):
+        assert hashlib.sha256((root / path).read_bytes()).hexdigest() == sha, path
 
 
 def test_every_docs_result_has_a_job():

@@ -336,10 +336,14 @@ def cmd_export_onnx(args: argparse.Namespace) -> int:
 def cmd_interpolate_weights(args: argparse.Namespace) -> int:
     from .lusnet.weights import interpolate_lusnet, save_lusnet
 
+    import math
+
+    if not math.isfinite(args.alpha) or not 0.0 <= args.alpha <= 1.0:
+        raise CliError(f"--alpha={args.alpha!r}: expected a number in [0, 1] (0 = the --base weights, 1 = --tuned)")
     out = Path(args.out)
     for name in ("base", "tuned"):
         if out.resolve() == Path(getattr(args, name)).resolve():
-            raise SystemExit(f"--out {args.out!r} is the --{name} file; write the interpolated network elsewhere")
+            raise CliError(f"--out {args.out!r} is the --{name} file; write the interpolated network elsewhere")
     model, meta = interpolate_lusnet(args.base, args.tuned, args.alpha)
     save_lusnet(model, out, extra=meta)
     print(f"wrote {out} = {1 - args.alpha:g} x {args.base} + {args.alpha:g} x {args.tuned}")

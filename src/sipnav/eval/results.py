@@ -192,7 +192,7 @@ JOBS: tuple[Job, ...] = (
          "--out", "results/real_eval/compare_test.md")),
         {"results/real_eval/compare_test.md": "docs/results/lusnet_real_compare.md"}, long=True),
     Job("lusnet_distill", (
-        # the shipped (4, 8, 16, 24) network: distilled from the full model (lusnet_full) in four stages, each going on
+        # the four-stage (4, 8, 16, 24) network (STAGE4; shipped until lusnet_wise): distilled from the full model in four stages, each going on
         # from the last with a lower learning rate, the last with more weight on the teacher; the data of
         # lusnet_real_compare (results/dataset_dr2, results/pseudo_final)
         ("label", "build", "--splits", REAL_SPLITS_0, "--out", "results/real_labels"),
@@ -219,11 +219,11 @@ JOBS: tuple[Job, ...] = (
          "results/real_eval/distill_test.md": "docs/results/lusnet_distill_test.md"},
         stdout_json="docs/results/lusnet_full_eval.json", long=True),
     Job("lusnet_stage5", (
-        # a fifth training stage once volpicelli v2-v4 were labelled, from the shipped network (trained again after
+        # a fifth training stage once volpicelli v2-v4 were labelled, from the four-stage network (shipped then; trained again after
         # the face fix of detect_fan, which moved v2's scale by 6 %): the labels of all
         # validation people and pseudo-labels made again (by the full model, with the rib-shadow rule, on the clips
         # of every person but the test people), with and without the full model as teacher; judged by the rules the
-        # shipped network was chosen by (the validation frames, and the simulated humans within 0.01 of the full
+        # four-stage network was chosen by (the validation frames, and the simulated humans within 0.01 of the full
         # model's Dice), the test frames only reported
         ("label", "build", "--splits", REAL_SPLITS, "--out", "results/real_labels"),
         ("dataset", "generate", "--randomise", "--per-subject", "300", "--seed", "11", "--out", "results/dataset_dr2"),
@@ -237,7 +237,7 @@ JOBS: tuple[Job, ...] = (
                                 "runs/distill_e_kd"))),
         *(("evaluate-real", "--data", "results/real_labels", "--split", split, *extra, "--threads", "1",
            "--compare", "full model (8, 16, 32, 48)=src/sipnav/data/lusnet_full.safetensors",
-           "--compare", f"shipped (4, 8, 16, 24)={STAGE4}",
+           "--compare", f"four stages (4, 8, 16, 24)={STAGE4}",
            "--compare", "+ fifth stage, labels=runs/distill_e/model.safetensors",
            "--compare", "+ fifth stage, labels and teacher=runs/distill_e_kd/model.safetensors",
            "--out", f"results/real_eval/stage5_{name}.md")
@@ -256,7 +256,7 @@ JOBS: tuple[Job, ...] = (
     Job("lusnet_stage6", (
         # a sixth stage from the four-stage network with the teacher's targets on the simulated frames alone
         # (--distill-on sim: the labelled and pseudo-labelled real frames on their labels), at two teacher weights,
-        # each once with the labelled set the shipped network was trained on and once with the later clips'
+        # each once with the labelled set the four-stage network was trained on and once with the later clips'
         # frames added; judged as the fifth stage was, and on the later clips' frames where a network never
         # trained on their labels; the test frames only reported
         ("label", "build", "--splits", REAL_SPLITS, "--out", "results/real_labels"),
@@ -315,6 +315,7 @@ JOBS: tuple[Job, ...] = (
                                            ("results/real_labels_more", "validation", ("--prior-split", ""), "more_clips"),
                                            ("results/real_labels", "test", (), "test"))),
         ("dataset", "generate", "--subjects", HUMANS, "--per-subject", "60", "--seed", "7", "--out", "results/dataset_eval"),
+        ("evaluate", "--weights", STAGE4, "--data", "results/dataset_eval", "--out", "results/real_eval/wise_sim_stage4.json"),
         *(("evaluate", "--weights", f"results/wise/{w}.safetensors", "--data", "results/dataset_eval",
            "--out", f"results/real_eval/wise_sim_{w}.json")
           for w in (*(f"stage6_{a}" for a in WISE_ALPHAS), f"stage6_all_{WISE_ALPHAS[-1]}"))),
@@ -322,7 +323,7 @@ JOBS: tuple[Job, ...] = (
          "results/real_eval/wise_more_clips.md": "docs/results/lusnet_wise_more_clips.md",
          "results/real_eval/wise_test.md": "docs/results/lusnet_wise_test.md",
          **{f"results/real_eval/wise_sim_{w}.json": f"docs/results/lusnet_wise_sim_{w}.json"
-            for w in (*(f"stage6_{a}" for a in WISE_ALPHAS), f"stage6_all_{WISE_ALPHAS[-1]}")}},
+            for w in ("stage4", *(f"stage6_{a}" for a in WISE_ALPHAS), f"stage6_all_{WISE_ALPHAS[-1]}")}},
         long=True, requires={STAGE4: STAGE4_SHA256, STAGE6: STAGE6_SHA256, STAGE6_ALL: STAGE6_ALL_SHA256}),
     Job("lusnet_selftrain", (
         ("label", "build", "--splits", REAL_SPLITS_0, "--out", "results/real_labels"),
@@ -441,9 +442,11 @@ def run_results(root: Path, only: list[str] | None = None, skip_long: bool = Fal
         for path, sha in job.requires.items():
             have = hashlib.sha256((root / path).read_bytes()).hexdigest() if (root / path).is_file() else None
             if have != sha:
+                where = ("make it with the job that trains it (e.g. lusnet_stage6) with the same commands"
+                         if path.startswith("runs/") else "restore it from git history")
                 raise RuntimeError(f"results job {job.name}: {path} is {'missing' if have is None else 'another file'} "
                                    f"(sha256 {have}), expected sha256 {sha}: the file the job's results were made from "
-                                   f"(restore it from git history)")
+                                   f"({where})")
         command = " && ".join("sipnav " + shlex.join(c) for c in job.commands)
         log(f"[{job.name}] {command}")
         t0 = time.perf_counter()

@@ -62,31 +62,27 @@ def interpolate_lusnet(base: str | Path, tuned: str | Path, alpha: float) -> tup
     ``base`` lies in the same basin, and points between the two often keep most of the fine-tuning's
     gain while giving back less of what the base was good at. Every floating-point tensor is interpolated
     (BatchNorm running statistics included); integer counters are the base's. Returns ``(model in eval mode,
-    metadata to save with it)``: both sources' SHA-256 and ``alpha``.
+    metadata to save with it)``: ``alpha``, both sources' paths and SHA-256, and their own training records.
     """
     import hashlib
     import math
 
     import torch
 
-    if not isinstance(alpha, (int, float)) or not math.isfinite(alpha) or not 0.0 <= alpha <= 1.0:
-        raise ValueError(f"alpha: expected a number in [0, 1] (0 = base, 1 = tuned), got {alpha!r}")
-    model_a, _ = load_lusnet(base)
-    model_b, _ = load_lusnet(tuned)
+    if isinstance(alpha, bool) or not isinstance(alpha, (int, float)) or not math.isfinite(alpha) \
+            or not 0.0 <= alpha <= 1.0:
+        raise ValueError(f"alpha={alpha!r}: expected a number in [0, 1] (0 = base, 1 = tuned)")
+    (model_a, meta_a), (model_b, meta_b) = load_lusnet(base), load_lusnet(tuned)
     if model_a.config != model_b.config:
-        raise WeightsError(f"weights {str(tuned)!r} ({model_b.config.to_dict()}) and {str(base)!r} "
-                           f"({model_a.config.to_dict()}) are different architectures; only one net's weights interpolate")
+        raise WeightsError(f"tuned weights {str(tuned)!r} are architecture {model_b.config.to_dict()}; expected the "
+                           f"architecture of the base weights {str(base)!r}, {model_a.config.to_dict()}")
     sa, sb = model_a.state_dict(), model_b.state_dict()
-    state = {}
-    for k, va in sa.items():
-        vb = sb[k]
-        if va.is_floating_point():
-            v = torch.lerp(va, vb, float(alpha))
-            if not torch.isfinite(v).all():
-                raise WeightsError(f"interpolated tensor {k!r} is not finite (a source holds NaN or inf)")
-            state[k] = v
-        else:
-            state[k] = va.clone()
+    for path, state in ((base, sa), (tuned, sb)):
+        bad = [k for k, v in state.items() if v.is_floating_point() and not torch.isfinite(v).all()]
+        if bad:
+            raise WeightsError(f"weights {str(path)!r} hold NaN or inf in {len(bad)} tensors (first: {bad[0]!r}); "
+                               f"expected finite weights")
+    state = {k: torch.lerp(va, sb[k], float(alpha)) if va.is_floating_point() else va.clone() for k, va in sa.items()}
     out = LUSNet(model_a.config)
     out.load_state_dict(state, strict=True)
 
@@ -95,5 +91,6 @@ def interpolate_lusnet(base: str | Path, tuned: str | Path, alpha: float) -> tup
 
     meta = {"interpolation": {"method": "WiSE-FT weight-space interpolation", "alpha": float(alpha),
                               "base": str(base), "base_sha256": sha(base),
-                              "tuned": str(tuned), "tuned_sha256": sha(tuned)}}
+                              "tuned": str(tuned), "tuned_sha256": sha(tuned)},
+            **{f"{name}_train": m["train"] for name, m in (("base", meta_a), ("tuned", meta_b)) if "train" in m}}
     return out.eval(), meta
