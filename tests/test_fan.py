@@ -386,6 +386,9 @@ def test_evaluate_real_compare_writes_one_table(tmp_path):
     assert lines[0].startswith("| model |") and lines[2].startswith("| a |") and lines[3].startswith("| b |")
     assert lines[2].split("|")[2:] == lines[3].split("|")[2:]  # the same weights, the same scores
     assert "location prior" in lines[4]
+    scores = json.loads((tmp_path / "t_scores.json").read_text())  # the same table at full precision
+    assert [m["model"] for m in scores["models"]][:2] == ["a", "b"] and scores["frames"] == int(lines[-1].split()[0])
+    assert f"{scores['models'][0]['net']['dice_pl']:.3f}" == lines[2].split("|")[2].strip()
     assert main(["evaluate-real", "--data", str(tmp_path / "real"), "--compare", "a=/nope.safetensors"]) == 2
 
 

@@ -230,7 +230,7 @@ def cmd_evaluate_real(args: argparse.Namespace) -> int:
     split = None if args.split in ("all", "") else args.split
     scale = {"depth_mm": args.depth_mm, "face_radius_mm": args.radius_mm}
     if args.compare:
-        rows = []
+        rows, scores = [], []
         for item in args.compare:
             name, _, path = item.partition("=")
             if not name or not path or not Path(path).is_file():
@@ -242,17 +242,22 @@ def cmd_evaluate_real(args: argparse.Namespace) -> int:
             except (FanError, DatasetError) as exc:
                 raise CliError(str(exc)) from exc
             rows.append((name, r["net"]))
+            scores.append({"model": name, "weights": path, "net": r["net"], "net_by_view": r.get("net_by_view", {})})
         if "prior" in r:
             rows.append((f"location prior (from {args.prior_split})", r["prior"]))
+            scores.append({"model": rows[-1][0], "net": r["prior"]})
         table = ["| model | Dice PL | Dice RS | PL line [mm] | PL missed |", "|---|---|---|---|---|"]
         table += [f"| {n} | {v['dice_pl']:.3f} | {v['dice_rs']:.3f} | {v['pl_line_mm']:.2f} | {v['pl_missed']} |"
                   for n, v in rows]
         who = f", people {', '.join(people)}" if people else ""
         text = "\n".join(table) + f"\n\n{r['frames']} frames of {r['clips']} clips, split {args.split!r}{who}\n"
         print(text)
-        if args.out:
-            Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-            Path(args.out).write_text(text)
+        if args.out:  # the table, and beside it the same scores at full precision (rules are decided on these)
+            out = Path(args.out)
+            out.parent.mkdir(parents=True, exist_ok=True)
+            out.write_text(text)
+            out.with_name(out.stem + "_scores.json").write_text(json.dumps(
+                {"split": args.split, "frames": r["frames"], "clips": r["clips"], "models": scores}, indent=1))
         return 0
     seg = Segmenter(args.weights, backend="torch" if args.weights else "onnx", threads=args.threads,
                     shadow_rule=_shadow_rule(args))
@@ -926,7 +931,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--geometry", choices=("physical", "bbox"), default="physical",
                    help="physical: the fan resampled to the network's mm grid; bbox: its bounding box squashed")
     p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--out", default=None, help="write every frame's scores to this JSON file (--compare: the table)")
+    p.add_argument("--out", default=None, help="write every frame's scores to this JSON file (--compare: the table, "
+                   "and beside it <stem>_scores.json, its scores at full precision)")
     p.add_argument("--compare", action="append", default=None,
                    help="NAME=WEIGHTS (repeatable): a markdown table of these models and the prior")
     p.add_argument("--subjects", default=None, help="only these people's frames of the split (comma-separated)")

@@ -319,9 +319,8 @@ JOBS: tuple[Job, ...] = (
         *(("evaluate", "--weights", f"results/wise/{w}.safetensors", "--data", "results/dataset_eval",
            "--out", f"results/real_eval/wise_sim_{w}.json")
           for w in (*(f"stage6_{a}" for a in WISE_ALPHAS), f"stage6_all_{WISE_ALPHAS[-1]}"))),
-        {"results/real_eval/wise_validation.md": "docs/results/lusnet_wise_validation.md",
-         "results/real_eval/wise_more_clips.md": "docs/results/lusnet_wise_more_clips.md",
-         "results/real_eval/wise_test.md": "docs/results/lusnet_wise_test.md",
+        {**{f"results/real_eval/wise_{name}{ext}": f"docs/results/lusnet_wise_{name}{ext}"
+            for name in ("validation", "more_clips", "test") for ext in (".md", "_scores.json")},
          **{f"results/real_eval/wise_sim_{w}.json": f"docs/results/lusnet_wise_sim_{w}.json"
             for w in ("stage4", *(f"stage6_{a}" for a in WISE_ALPHAS), f"stage6_all_{WISE_ALPHAS[-1]}")}},
         long=True, requires={STAGE4: STAGE4_SHA256, STAGE6: STAGE6_SHA256, STAGE6_ALL: STAGE6_ALL_SHA256}),
