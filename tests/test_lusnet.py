@@ -294,6 +294,33 @@ def test_interpolate_weights_command_writes_a_loadable_net_and_never_over_its_so
     assert "0.5 x" in capsys.readouterr().out
 
 
+def test_interpolation_figure_draws_the_path_and_names_what_it_cannot_find(tmp_path, capsys):
+    from sipnav.cli import main
+    from sipnav.eval.figures import interpolation_figure
+
+    points = []
+    for i, pl in enumerate((0.894, 0.892, 0.890)):
+        (tmp_path / f"sim{i}.json").write_text(json.dumps({"dice_pl": pl, "dice_rs": 0.94, "images": 3}))
+        points.append((f"m{i}", tmp_path / f"sim{i}.json"))
+    net = {"dice_pl": 0.8, "dice_rs": 0.9, "pl_line_mm": 0.6, "pl_missed": 0}
+    (tmp_path / "val_scores.json").write_text(json.dumps({"models": [{"model": f"m{i}", "net": net} for i in range(3)]}))
+    out = interpolation_figure(points, [("val", tmp_path / "val_scores.json")], tmp_path / "f.png",
+                               full=tmp_path / "sim0.json", tags=["0", "0.5", "1"])
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 10_000
+    with pytest.raises(ValueError, match="has no model 'm9'"):
+        interpolation_figure([*points, ("m9", points[0][1])], [("val", tmp_path / "val_scores.json")], out)
+    with pytest.raises(ValueError, match="tags: expected one per point"):
+        interpolation_figure(points, [("val", tmp_path / "val_scores.json")], out, tags=["a"])
+    with pytest.raises(ValueError, match="at least two"):
+        interpolation_figure(points[:1], [("val", tmp_path / "val_scores.json")], out)
+    (tmp_path / "bad.json").write_text("{not json")
+    with pytest.raises(ValueError, match="bad.json.*not a readable JSON"):
+        interpolation_figure([points[0], ("m1", tmp_path / "bad.json")], [("val", tmp_path / "val_scores.json")], out)
+    assert main(["figure", "interpolation", "--point", f"m0={points[0][1]}", "--point", "m1=/nope.json",
+                 "--scores", f"val={tmp_path / 'val_scores.json'}", "--out", str(tmp_path / "g.png")]) == 2
+    assert "--point 'm1=/nope.json'" in capsys.readouterr().err and not (tmp_path / "g.png").exists()
+
+
 def test_onnx_runtime_gives_the_same_masks(tmp_path, world):
     torch.manual_seed(1)
     model = LUSNet(LUSNetConfig(features=(4, 8, 16), dilations=(1, 2, 2), input_size=(256, 256))).eval()

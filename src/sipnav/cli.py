@@ -355,6 +355,28 @@ def cmd_interpolate_weights(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_figure_interpolation(args: argparse.Namespace) -> int:
+    from .eval.figures import interpolation_figure
+
+    def pairs(items: list[str], arg: str) -> list[tuple[str, Path]]:
+        out = []
+        for item in items or []:
+            name, _, path = item.partition("=")
+            if not name or not path or not Path(path).is_file():
+                raise CliError(f"{arg} {item!r}: expected NAME=FILE with an existing file")
+            out.append((name, Path(path)))
+        return out
+
+    try:
+        path = interpolation_figure(pairs(args.point, "--point"), pairs(args.scores, "--scores"), Path(args.out),
+                                    full=Path(args.full) if args.full else None,
+                                    tags=args.tags.split(",") if args.tags else None)
+    except ValueError as exc:
+        raise CliError(str(exc)) from exc
+    print(f"wrote {path}")
+    return 0
+
+
 def cmd_figure_real(args: argparse.Namespace) -> int:
     from .eval.figures import real_segmentation_figure
 
@@ -1015,6 +1037,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="docs/figures/lusnet_real.png")
     p.add_argument("--weights", default=None)
     p.set_defaults(func=cmd_figure_real)
+    p = fig.add_parser("interpolation", help="networks along a path in weight space: simulated against real scores")
+    p.add_argument("--point", action="append", required=True,
+                   help="LABEL=SIM_JSON (repeatable, in the path's order): sipnav evaluate --out of the network "
+                        "named LABEL in the --scores files")
+    p.add_argument("--scores", action="append", required=True,
+                   help="SET=SCORES_JSON (repeatable): the _scores.json of sipnav evaluate-real --compare on one real set")
+    p.add_argument("--full", default=None, help="the full model's sipnav evaluate --out (the speed issue's 0.01 line)")
+    p.add_argument("--tags", default=None, help="comma-separated short names of the points, in order (default: labels)")
+    p.add_argument("--out", default="docs/figures/lusnet_wise.png")
+    p.set_defaults(func=cmd_figure_interpolation)
 
     def profile_arg(p: argparse.ArgumentParser) -> None:
         p.add_argument("--record-profile", choices=("foxglove", "ros2"), default="foxglove",

@@ -13,8 +13,8 @@ import numpy as np
 from ..defaults import DESIRED_FORCE_N
 from ..viz import overlay_masks
 
-__all__ = ["REAL_CREDIT", "clip_path", "image_statistics", "read_clip_frame", "real_segmentation_figure", "render_sweep",
-           "sim_vs_real_figure"]
+__all__ = ["REAL_CREDIT", "clip_path", "image_statistics", "interpolation_figure", "read_clip_frame",
+           "real_segmentation_figure", "render_sweep", "sim_vs_real_figure"]
 
 #: Credit line for frames of the real CC BY 4.0 clips (see shared/data/lus-real-cc-by/README.md).
 REAL_CREDIT = (
@@ -134,6 +134,74 @@ REAL_SIP_STEMS = (
     "Reg_pat3Image_135128", "Reg_pat3Image_135215", "Reg_pat4Image_135904", "Reg_pat4Image_140238",
     "Reg_pat4Image_140606", "Reg_pat4Image_140705",
 )
+
+
+def interpolation_figure(points: list[tuple[str, Path]], scores: list[tuple[str, Path]], out: Path,
+                         full: Path | None = None, margin: float = 0.01, tags: list[str] | None = None) -> Path:
+    """The trade-off of networks on one path (e.g. ``sipnav interpolate-weights`` at several alphas): each one's
+    Dice on the simulated humans (x) against its real-frame PL Dice, RS Dice and PL line (three panels).
+
+    ``points``: ``(label, simulated score JSON of sipnav evaluate)`` in the path's order; ``label`` names the
+    model in every ``scores`` file (``(set name, *_scores.json of sipnav evaluate-real --compare)``). ``full``:
+    the full model's simulated score, drawn with the line ``margin`` below it that the speed issue allows.
+    ``tags``: a short name per point written beside it (default: the labels).
+    """
+    import json
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    def read(path: Path, what: str) -> dict:
+        try:
+            return json.loads(Path(path).read_text())
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"{what} {str(path)!r} is not a readable JSON file: {exc}") from exc
+
+    if len(points) < 2:
+        raise ValueError(f"points: expected at least two networks on the path, got {len(points)}")
+    tags = [label for label, _ in points] if tags is None else list(tags)
+    if len(tags) != len(points):
+        raise ValueError(f"tags: expected one per point ({len(points)}), got {len(tags)}: {tags}")
+    sim = []
+    for label, path in points:
+        d = read(path, f"simulated score of {label!r}")
+        if not {"dice_pl", "dice_rs"} <= d.keys():
+            raise ValueError(f"simulated score of {label!r} {str(path)!r}: expected 'dice_pl' and 'dice_rs' "
+                             f"(sipnav evaluate --out), got keys {sorted(d)}")
+        sim.append(d["dice_pl"])
+    real = {}
+    for name, path in scores:
+        models = {m["model"]: m["net"] for m in read(path, f"scores {name!r}").get("models", [])}
+        missing = [label for label, _ in points if label not in models]
+        if missing:
+            raise ValueError(f"scores {name!r} {str(path)!r} has no model {missing[0]!r}; it has {sorted(models)}")
+        real[name] = [models[label] for label, _ in points]
+    fig, axes = plt.subplots(1, 3, figsize=(13.5, 4.2))
+    for ax, key, title in zip(axes, ("dice_pl", "dice_rs", "pl_line_mm"),
+                              ("real PL Dice", "real RS Dice", "real PL line [mm] (lower is better)")):
+        for name, rows in real.items():
+            ax.plot(sim, [r[key] for r in rows], "o-", label=name)
+        for i, tag in enumerate(tags):
+            ax.annotate(tag, (sim[i], next(iter(real.values()))[i][key]), fontsize=8, xytext=(0, 6),
+                        textcoords="offset points", ha="center")
+        if full is not None:
+            limit = read(full, "full model's simulated score")["dice_pl"] - margin
+            ax.axvline(limit, color="grey", ls="--", lw=1)
+            ax.text(limit, ax.get_ylim()[0], f" full model - {margin:g} ", color="grey", fontsize=7, va="bottom",
+                    ha="right", rotation=90)
+        ax.set_xlabel("simulated humans, PL Dice")
+        ax.set_title(title, fontsize=10)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle("Networks along one path in weight space: simulated against real-frame scores")
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out
 
 
 def real_segmentation_figure(data_dir: Path, out: Path, weights: str | None = None) -> tuple[Path, dict]:

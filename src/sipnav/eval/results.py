@@ -315,14 +315,29 @@ JOBS: tuple[Job, ...] = (
                                            ("results/real_labels_more", "validation", ("--prior-split", ""), "more_clips"),
                                            ("results/real_labels", "test", (), "test"))),
         ("dataset", "generate", "--subjects", HUMANS, "--per-subject", "60", "--seed", "7", "--out", "results/dataset_eval"),
+        ("evaluate", "--weights", "src/sipnav/data/lusnet_full.safetensors", "--data", "results/dataset_eval",
+         "--out", "results/real_eval/wise_sim_full.json"),
         ("evaluate", "--weights", STAGE4, "--data", "results/dataset_eval", "--out", "results/real_eval/wise_sim_stage4.json"),
         *(("evaluate", "--weights", f"results/wise/{w}.safetensors", "--data", "results/dataset_eval",
            "--out", f"results/real_eval/wise_sim_{w}.json")
-          for w in (*(f"stage6_{a}" for a in WISE_ALPHAS), f"stage6_all_{WISE_ALPHAS[-1]}"))),
+          for w in (*(f"stage6_{a}" for a in WISE_ALPHAS), f"stage6_all_{WISE_ALPHAS[-1]}")),
+        ("evaluate", "--weights", STAGE6, "--data", "results/dataset_eval", "--out", "results/real_eval/wise_sim_stage6.json"),
+        # the path from the four-stage network (a = 0) to the sixth stage (a = 1)
+        ("figure", "interpolation",
+         "--point", "four stages (4, 8, 16, 24)=results/real_eval/wise_sim_stage4.json",
+         *(arg for a in WISE_ALPHAS for arg in ("--point", f"{1 - float(a):g} x four stages + {a} x sixth="
+                                                            f"results/real_eval/wise_sim_stage6_{a}.json")),
+         "--point", "sixth stage, teacher 1.0=results/real_eval/wise_sim_stage6.json",
+         "--scores", "validation (56 frames)=results/real_eval/wise_validation_scores.json",
+         "--scores", "later clips (20 frames)=results/real_eval/wise_more_clips_scores.json",
+         "--full", "results/real_eval/wise_sim_full.json",
+         "--tags", ",".join(("a = 0", *WISE_ALPHAS[:-1], f"{WISE_ALPHAS[-1]} (shipped)", "1")),
+         "--out", "results/figures/lusnet_wise.png")),
         {**{f"results/real_eval/wise_{name}{ext}": f"docs/results/lusnet_wise_{name}{ext}"
             for name in ("validation", "more_clips", "test") for ext in (".md", "_scores.json")},
          **{f"results/real_eval/wise_sim_{w}.json": f"docs/results/lusnet_wise_sim_{w}.json"
-            for w in ("stage4", *(f"stage6_{a}" for a in WISE_ALPHAS), f"stage6_all_{WISE_ALPHAS[-1]}")}},
+            for w in ("stage4", *(f"stage6_{a}" for a in WISE_ALPHAS), f"stage6_all_{WISE_ALPHAS[-1]}")},
+         "results/figures/lusnet_wise.png": "docs/figures/lusnet_wise.png"},
         long=True, requires={STAGE4: STAGE4_SHA256, STAGE6: STAGE6_SHA256, STAGE6_ALL: STAGE6_ALL_SHA256}),
     Job("lusnet_selftrain", (
         ("label", "build", "--splits", REAL_SPLITS_0, "--out", "results/real_labels"),
