@@ -389,6 +389,10 @@ def test_evaluate_real_compare_writes_one_table(tmp_path):
     scores = json.loads((tmp_path / "t_scores.json").read_text())  # the same table at full precision
     assert [m["model"] for m in scores["models"]][:2] == ["a", "b"] and scores["frames"] == int(lines[-1].split()[0])
     assert f"{scores['models'][0]['net']['dice_pl']:.3f}" == lines[2].split("|")[2].strip()
+    one = tmp_path / "one.json"  # the same weights scored alone: the very same numbers, not rounded ones
+    assert main(["evaluate-real", "--data", str(tmp_path / "real"), "--threads", "1", "--weights", w, "--out", str(one)]) == 0
+    assert scores["models"][0]["net"] == json.loads(one.read_text())["net"]
+    assert scores["split"] == "test" and scores["shadow_rule"] == "on" and scores["subjects"] is None
     assert main(["evaluate-real", "--data", str(tmp_path / "real"), "--compare", "a=/nope.safetensors"]) == 2
 
 

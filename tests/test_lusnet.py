@@ -302,20 +302,34 @@ def test_interpolation_figure_draws_the_path_and_names_what_it_cannot_find(tmp_p
     for i, pl in enumerate((0.894, 0.892, 0.890)):
         (tmp_path / f"sim{i}.json").write_text(json.dumps({"dice_pl": pl, "dice_rs": 0.94, "images": 3}))
         points.append((f"m{i}", tmp_path / f"sim{i}.json"))
-    net = {"dice_pl": 0.8, "dice_rs": 0.9, "pl_line_mm": 0.6, "pl_missed": 0}
-    (tmp_path / "val_scores.json").write_text(json.dumps({"models": [{"model": f"m{i}", "net": net} for i in range(3)]}))
-    out = interpolation_figure(points, [("val", tmp_path / "val_scores.json")], tmp_path / "f.png",
-                               full=tmp_path / "sim0.json", tags=["0", "0.5", "1"])
-    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 10_000
+    models = [{"model": f"m{i}", "net": {"dice_pl": 0.80 + 0.01 * i, "dice_rs": 0.90 - 0.01 * i,
+                                        "pl_line_mm": 0.6 + 0.1 * i, "pl_missed": 0}} for i in (2, 0, 1)]
+    (tmp_path / "val_scores.json").write_text(json.dumps({"models": models}))  # in another order than the path
+    val = [("val", tmp_path / "val_scores.json")]
+    out, drawn = interpolation_figure(points, val, tmp_path / "f.png", full=tmp_path / "sim0.json",
+                                      tags=["0", "0.5", "1"])
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # each point's simulated score is paired with its own real scores, the line 0.01 below the full model
+    assert drawn["sim_pl"] == [0.894, 0.892, 0.890] and abs(drawn["limit"] - 0.884) < 1e-12
+    for key, want in (("dice_pl", [0.80, 0.81, 0.82]), ("dice_rs", [0.90, 0.89, 0.88]), ("pl_line_mm", [0.6, 0.7, 0.8])):
+        assert drawn["real"]["val"][key] == pytest.approx(want), key
     with pytest.raises(ValueError, match="has no model 'm9'"):
-        interpolation_figure([*points, ("m9", points[0][1])], [("val", tmp_path / "val_scores.json")], out)
-    with pytest.raises(ValueError, match="tags: expected one per point"):
-        interpolation_figure(points, [("val", tmp_path / "val_scores.json")], out, tags=["a"])
-    with pytest.raises(ValueError, match="at least two"):
-        interpolation_figure(points[:1], [("val", tmp_path / "val_scores.json")], out)
+        interpolation_figure([*points, ("m9", points[0][1])], val, out)
+    with pytest.raises(ValueError, match="--tags .*expected one per --point"):
+        interpolation_figure(points, val, out, tags=["a"])
+    with pytest.raises(ValueError, match="--point: expected at least two"):
+        interpolation_figure(points[:1], val, out)
+    with pytest.raises(ValueError, match="--scores: expected at least one"):
+        interpolation_figure(points, [], out)
     (tmp_path / "bad.json").write_text("{not json")
-    with pytest.raises(ValueError, match="bad.json.*not a readable JSON"):
-        interpolation_figure([points[0], ("m1", tmp_path / "bad.json")], [("val", tmp_path / "val_scores.json")], out)
+    (tmp_path / "list.json").write_text("[1, 2]")
+    (tmp_path / "keys.json").write_text(json.dumps({"dice": 1}))
+    for bad, match in (("bad.json", "not a readable JSON"), ("list.json", "expected a JSON object"),
+                       ("keys.json", "expected 'dice_pl' and 'dice_rs'")):
+        with pytest.raises(ValueError, match=f"--point 'm1' .*{bad}.*{match}"):
+            interpolation_figure([points[0], ("m1", tmp_path / bad)], val, out)
+        with pytest.raises(ValueError, match="--full"):
+            interpolation_figure(points, val, out, full=tmp_path / bad)
     assert main(["figure", "interpolation", "--point", f"m0={points[0][1]}", "--point", "m1=/nope.json",
                  "--scores", f"val={tmp_path / 'val_scores.json'}", "--out", str(tmp_path / "g.png")]) == 2
     assert "--point 'm1=/nope.json'" in capsys.readouterr().err and not (tmp_path / "g.png").exists()

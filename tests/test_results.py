@@ -84,6 +84,16 @@ def test_every_docs_result_has_a_job():
     assert {p.name for p in docs.iterdir()} - {"MANIFEST.json"} <= kept, "a file in docs/results that no job writes"
 
 
+def test_every_file_a_job_keeps_is_written_by_one_of_its_commands():
+    """A kept file is a command's output: named by an argument, inside a folder one names, or the
+    ``<stem>_scores.json`` that ``evaluate-real --compare --out <stem>.md`` writes beside its table."""
+    for job in JOBS:
+        args = [a for c in job.commands for a in c]
+        for src in job.files:
+            assert any(a == src or src.startswith(a.rstrip("/") + "/")
+                       or (a.endswith(".md") and src == a[:-3] + "_scores.json") for a in args), (job.name, src)
+
+
 def test_every_labelled_person_has_a_split_and_the_recipes_name_the_jobs_people():
     """The labels' people, the splits the jobs use and the README's training recipe agree: a person labelled
     without a split would stop `label build`, and a README recipe naming other people would not make the

@@ -257,7 +257,9 @@ def cmd_evaluate_real(args: argparse.Namespace) -> int:
             out.parent.mkdir(parents=True, exist_ok=True)
             out.write_text(text)
             out.with_name(out.stem + "_scores.json").write_text(json.dumps(
-                {"split": args.split, "frames": r["frames"], "clips": r["clips"], "models": scores}, indent=1))
+                {"data": args.data, "split": args.split, "subjects": people, "prior_split": args.prior_split or None,
+                 "shadow_rule": args.shadow_rule, "geometry": args.geometry, "frames": r["frames"], "clips": r["clips"],
+                 "models": scores}, indent=1))
         return 0
     seg = Segmenter(args.weights, backend="torch" if args.weights else "onnx", threads=args.threads,
                     shadow_rule=_shadow_rule(args))
@@ -368,9 +370,11 @@ def cmd_figure_interpolation(args: argparse.Namespace) -> int:
         return out
 
     try:
-        path = interpolation_figure(pairs(args.point, "--point"), pairs(args.scores, "--scores"), Path(args.out),
-                                    full=Path(args.full) if args.full else None,
-                                    tags=args.tags.split(",") if args.tags else None)
+        if args.full and not Path(args.full).is_file():
+            raise CliError(f"--full {args.full!r}: expected an existing file (sipnav evaluate --out of the full model)")
+        path, _ = interpolation_figure(pairs(args.point, "--point"), pairs(args.scores, "--scores"), Path(args.out),
+                                       full=Path(args.full) if args.full else None,
+                                       tags=args.tags.split(",") if args.tags else None)
     except ValueError as exc:
         raise CliError(str(exc)) from exc
     print(f"wrote {path}")

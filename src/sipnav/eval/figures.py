@@ -137,57 +137,70 @@ REAL_SIP_STEMS = (
 
 
 def interpolation_figure(points: list[tuple[str, Path]], scores: list[tuple[str, Path]], out: Path,
-                         full: Path | None = None, margin: float = 0.01, tags: list[str] | None = None) -> Path:
+                         full: Path | None = None, margin: float = 0.01,
+                         tags: list[str] | None = None) -> tuple[Path, dict]:
     """The trade-off of networks on one path (e.g. ``sipnav interpolate-weights`` at several alphas): each one's
     Dice on the simulated humans (x) against its real-frame PL Dice, RS Dice and PL line (three panels).
 
-    ``points``: ``(label, simulated score JSON of sipnav evaluate)`` in the path's order; ``label`` names the
-    model in every ``scores`` file (``(set name, *_scores.json of sipnav evaluate-real --compare)``). ``full``:
-    the full model's simulated score, drawn with the line ``margin`` below it that the speed issue allows.
-    ``tags``: a short name per point written beside it (default: the labels).
+    ``points`` (``--point``): ``(label, simulated score JSON of sipnav evaluate)`` in the path's order; ``label``
+    names the model in every ``scores`` file (``--scores``: ``(set name, *_scores.json of sipnav evaluate-real
+    --compare)``). ``full`` (``--full``): the full model's simulated score, drawn with the line ``margin`` below it
+    that the speed issue allows. ``tags`` (``--tags``): a short name per point written beside it (default: the
+    labels). Returns ``(out, the plotted data)``.
     """
     import json
+
+    def read(path: Path, what: str) -> dict:
+        try:
+            d = json.loads(Path(path).read_text())
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"{what} {str(path)!r} is not a readable JSON file: {exc}") from exc
+        if not isinstance(d, dict):
+            raise ValueError(f"{what} {str(path)!r}: expected a JSON object, got {type(d).__name__}")
+        return d
+
+    def sim_pl(path: Path, what: str) -> float:
+        d = read(path, what)
+        if not {"dice_pl", "dice_rs"} <= d.keys():
+            raise ValueError(f"{what} {str(path)!r}: expected 'dice_pl' and 'dice_rs' (sipnav evaluate --out), "
+                             f"got keys {sorted(d)}")
+        return float(d["dice_pl"])
+
+    if len(points) < 2:
+        raise ValueError(f"--point: expected at least two networks on the path, got {len(points)}")
+    if not scores:
+        raise ValueError("--scores: expected at least one real set's scores, got none")
+    tags = [label for label, _ in points] if tags is None else list(tags)
+    if len(tags) != len(points):
+        raise ValueError(f"--tags {tags}: expected one per --point ({len(points)}), got {len(tags)}")
+    sim = [sim_pl(path, f"--point {label!r}") for label, path in points]
+    limit = None if full is None else sim_pl(full, "--full") - margin
+    real = {}
+    for name, path in scores:
+        models = read(path, f"--scores {name!r}").get("models")
+        if not isinstance(models, list):
+            raise ValueError(f"--scores {name!r} {str(path)!r}: expected a 'models' list (sipnav evaluate-real "
+                             f"--compare --out), got {type(models).__name__}")
+        models = {m["model"]: m["net"] for m in models}
+        missing = [label for label, _ in points if label not in models]
+        if missing:
+            raise ValueError(f"--scores {name!r} {str(path)!r} has no model {missing[0]!r}; it has {sorted(models)}")
+        real[name] = {key: [models[label][key] for label, _ in points] for key in ("dice_pl", "dice_rs", "pl_line_mm")}
 
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    def read(path: Path, what: str) -> dict:
-        try:
-            return json.loads(Path(path).read_text())
-        except (OSError, ValueError) as exc:
-            raise ValueError(f"{what} {str(path)!r} is not a readable JSON file: {exc}") from exc
-
-    if len(points) < 2:
-        raise ValueError(f"points: expected at least two networks on the path, got {len(points)}")
-    tags = [label for label, _ in points] if tags is None else list(tags)
-    if len(tags) != len(points):
-        raise ValueError(f"tags: expected one per point ({len(points)}), got {len(tags)}: {tags}")
-    sim = []
-    for label, path in points:
-        d = read(path, f"simulated score of {label!r}")
-        if not {"dice_pl", "dice_rs"} <= d.keys():
-            raise ValueError(f"simulated score of {label!r} {str(path)!r}: expected 'dice_pl' and 'dice_rs' "
-                             f"(sipnav evaluate --out), got keys {sorted(d)}")
-        sim.append(d["dice_pl"])
-    real = {}
-    for name, path in scores:
-        models = {m["model"]: m["net"] for m in read(path, f"scores {name!r}").get("models", [])}
-        missing = [label for label, _ in points if label not in models]
-        if missing:
-            raise ValueError(f"scores {name!r} {str(path)!r} has no model {missing[0]!r}; it has {sorted(models)}")
-        real[name] = [models[label] for label, _ in points]
     fig, axes = plt.subplots(1, 3, figsize=(13.5, 4.2))
     for ax, key, title in zip(axes, ("dice_pl", "dice_rs", "pl_line_mm"),
                               ("real PL Dice", "real RS Dice", "real PL line [mm] (lower is better)")):
-        for name, rows in real.items():
-            ax.plot(sim, [r[key] for r in rows], "o-", label=name)
+        for name, series in real.items():
+            ax.plot(sim, series[key], "o-", label=name)
+        first = next(iter(real.values()))[key]
         for i, tag in enumerate(tags):
-            ax.annotate(tag, (sim[i], next(iter(real.values()))[i][key]), fontsize=8, xytext=(0, 6),
-                        textcoords="offset points", ha="center")
-        if full is not None:
-            limit = read(full, "full model's simulated score")["dice_pl"] - margin
+            ax.annotate(tag, (sim[i], first[i]), fontsize=8, xytext=(0, 6), textcoords="offset points", ha="center")
+        if limit is not None:
             ax.axvline(limit, color="grey", ls="--", lw=1)
             ax.text(limit, ax.get_ylim()[0], f" full model - {margin:g} ", color="grey", fontsize=7, va="bottom",
                     ha="right", rotation=90)
@@ -201,7 +214,7 @@ def interpolation_figure(points: list[tuple[str, Path]], scores: list[tuple[str,
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=100)
     plt.close(fig)
-    return out
+    return out, {"sim_pl": sim, "limit": limit, "tags": tags, "real": real}
 
 
 def real_segmentation_figure(data_dir: Path, out: Path, weights: str | None = None) -> tuple[Path, dict]:

@@ -336,7 +336,8 @@ JOBS: tuple[Job, ...] = (
         {**{f"results/real_eval/wise_{name}{ext}": f"docs/results/lusnet_wise_{name}{ext}"
             for name in ("validation", "more_clips", "test") for ext in (".md", "_scores.json")},
          **{f"results/real_eval/wise_sim_{w}.json": f"docs/results/lusnet_wise_sim_{w}.json"
-            for w in ("stage4", *(f"stage6_{a}" for a in WISE_ALPHAS), f"stage6_all_{WISE_ALPHAS[-1]}")},
+            for w in ("full", "stage4", *(f"stage6_{a}" for a in WISE_ALPHAS), "stage6",
+                      f"stage6_all_{WISE_ALPHAS[-1]}")},
          "results/figures/lusnet_wise.png": "docs/figures/lusnet_wise.png"},
         long=True, requires={STAGE4: STAGE4_SHA256, STAGE6: STAGE6_SHA256, STAGE6_ALL: STAGE6_ALL_SHA256}),
     Job("lusnet_selftrain", (
