@@ -220,6 +220,14 @@ def _add_shadow_rule(p: argparse.ArgumentParser) -> None:
                         "sipnav.perception.plausibility); off: the network's masks as they are")
 
 
+def _named_file(item: str, arg: str, expected: str) -> tuple[str, Path]:
+    """``NAME=PATH`` of an option ``arg`` as ``(NAME, PATH)``; the file must exist."""
+    name, _, path = item.partition("=")
+    if not name or not path or not Path(path).is_file():
+        raise CliError(f"{arg} {item!r}: expected {expected}")
+    return name, Path(path)
+
+
 def cmd_evaluate_real(args: argparse.Namespace) -> int:
     from .lusnet.data import DatasetError
     from .lusnet.evaluate_real import evaluate_real
@@ -230,25 +238,23 @@ def cmd_evaluate_real(args: argparse.Namespace) -> int:
     split = None if args.split in ("all", "") else args.split
     scale = {"depth_mm": args.depth_mm, "face_radius_mm": args.radius_mm}
     if args.compare:
-        rows, scores = [], []
+        scores = []
         for item in args.compare:
-            name, _, path = item.partition("=")
-            if not name or not path or not Path(path).is_file():
-                raise CliError(f"--compare {item!r}: expected NAME=WEIGHTS with an existing weights file")
+            name, path = _named_file(item, "--compare", "NAME=WEIGHTS with an existing weights file")
             try:
                 r = evaluate_real(Segmenter(path, backend="torch", threads=args.threads, shadow_rule=_shadow_rule(args)),
                                   Path(args.data), split, args.prior_split or None, args.geometry, subjects=people,
                                   **scale)
             except (FanError, DatasetError) as exc:
                 raise CliError(str(exc)) from exc
-            rows.append((name, r["net"]))
-            scores.append({"model": name, "weights": path, "net": r["net"], "net_by_view": r.get("net_by_view", {})})
+            scores.append({"model": name, "weights": str(path), "net": r["net"],
+                           "net_by_view": r.get("net_by_view", {})})
         if "prior" in r:
-            rows.append((f"location prior (from {args.prior_split})", r["prior"]))
-            scores.append({"model": rows[-1][0], "net": r["prior"]})
+            scores.append({"model": f"location prior (from {args.prior_split})", "net": r["prior"]})
         table = ["| model | Dice PL | Dice RS | PL line [mm] | PL missed |", "|---|---|---|---|---|"]
-        table += [f"| {n} | {v['dice_pl']:.3f} | {v['dice_rs']:.3f} | {v['pl_line_mm']:.2f} | {v['pl_missed']} |"
-                  for n, v in rows]
+        for m in scores:
+            v = m["net"]
+            table.append(f"| {m['model']} | {v['dice_pl']:.3f} | {v['dice_rs']:.3f} | {v['pl_line_mm']:.2f} | {v['pl_missed']} |")
         who = f", people {', '.join(people)}" if people else ""
         text = "\n".join(table) + f"\n\n{r['frames']} frames of {r['clips']} clips, split {args.split!r}{who}\n"
         print(text)
@@ -361,13 +367,7 @@ def cmd_figure_interpolation(args: argparse.Namespace) -> int:
     from .eval.figures import interpolation_figure
 
     def pairs(items: list[str], arg: str) -> list[tuple[str, Path]]:
-        out = []
-        for item in items or []:
-            name, _, path = item.partition("=")
-            if not name or not path or not Path(path).is_file():
-                raise CliError(f"{arg} {item!r}: expected NAME=FILE with an existing file")
-            out.append((name, Path(path)))
-        return out
+        return [_named_file(item, arg, "NAME=FILE with an existing file") for item in items or []]
 
     try:
         if args.full and not Path(args.full).is_file():
