@@ -58,6 +58,25 @@ STAGE6_ALL = "runs/s6e_simkd10_all/model.safetensors"
 STAGE6_ALL_SHA256 = "568030f2cdb562371c496863ef29c798de0a3db6a5e310b376ccfd75852002a6"
 #: The weight-space interpolations (WiSE-FT) between STAGE4 and the sixth stage that lusnet_wise scores.
 WISE_ALPHAS = ("0.25", "0.5", "0.75")
+
+def _wise_mix(tuned: str, a: str, name: str, label: str) -> tuple:
+    return (f"{name}_{a}", f"{1 - float(a):g} x four stages + {a} x {label}", f"results/wise/{name}_{a}.safetensors",
+            True, (tuned, a))
+
+
+#: lusnet_wise's networks, in its tables' order: (name, label in the tables, weights, simulated score kept, and for
+#: an interpolation (tuned, alpha) of STAGE4 with a sixth-stage run, else None).
+_WISE_MIXES = (*(_wise_mix(STAGE6, a, "stage6", "sixth") for a in WISE_ALPHAS),
+               _wise_mix(STAGE6_ALL, WISE_ALPHAS[-1], "stage6_all", "that"))
+_WISE_NETS = (("full", "full model (8, 16, 32, 48)", "src/sipnav/data/lusnet_full.safetensors", True, None),
+              ("stage4", "four stages (4, 8, 16, 24)", STAGE4, True, None),
+              ("stage6", "sixth stage, teacher 1.0", STAGE6, True, None),
+              *_WISE_MIXES[:-1],
+              ("stage6_all", "sixth stage, teacher 1.0, later clips' labels", STAGE6_ALL, False, None),
+              _WISE_MIXES[-1])
+_WISE_LABEL = {name: label for name, label, *_ in _WISE_NETS}
+#: The interpolation path lusnet_wise draws, from the four-stage network (a = 0) to the sixth stage (a = 1).
+_WISE_PATH = ("stage4", *(f"stage6_{a}" for a in WISE_ALPHAS), "stage6")
 #: The sixth stage's runs: (out folder under runs/, teacher weight, labelled set, threads, name in the tables).
 STAGE6_RUNS = (("s6a_simkd", "0.5", "results/real_labels", "2", "teacher 0.5 on the simulated frames"),
                ("s6b_simkd08", "0.8", "results/real_labels", "1", "teacher 0.8"),
@@ -297,37 +316,21 @@ JOBS: tuple[Job, ...] = (
         # passes; the test frames only reported. The shipped network is the one at 0.75 (tests/test_lusnet.py)
         ("label", "build", "--splits", REAL_SPLITS, "--out", "results/real_labels"),
         ("label", "build", "--annotations", MORE_CLIPS, "--splits", REAL_SPLITS, "--out", "results/real_labels_more"),
-        *(("interpolate-weights", "--base", STAGE4, "--tuned", STAGE6, "--alpha", a,
-           "--out", f"results/wise/stage6_{a}.safetensors") for a in WISE_ALPHAS),
-        ("interpolate-weights", "--base", STAGE4, "--tuned", STAGE6_ALL, "--alpha", WISE_ALPHAS[-1],
-         "--out", f"results/wise/stage6_all_{WISE_ALPHAS[-1]}.safetensors"),
+        *(("interpolate-weights", "--base", STAGE4, "--tuned", tuned, "--alpha", a, "--out", weights)
+          for _, _, weights, _, (tuned, a) in _WISE_MIXES),
         *(("evaluate-real", "--data", data, "--split", split, *extra, "--threads", "1",
-           "--compare", "full model (8, 16, 32, 48)=src/sipnav/data/lusnet_full.safetensors",
-           "--compare", f"four stages (4, 8, 16, 24)={STAGE4}",
-           "--compare", f"sixth stage, teacher 1.0={STAGE6}",
-           *(arg for a in WISE_ALPHAS
-             for arg in ("--compare", f"{1 - float(a):g} x four stages + {a} x sixth=results/wise/stage6_{a}.safetensors")),
-           "--compare", f"sixth stage, teacher 1.0, later clips' labels={STAGE6_ALL}",
-           "--compare", f"{1 - float(WISE_ALPHAS[-1]):g} x four stages + {WISE_ALPHAS[-1]} x that="
-                        f"results/wise/stage6_all_{WISE_ALPHAS[-1]}.safetensors",
+           *(arg for _, label, weights, _, _ in _WISE_NETS for arg in ("--compare", f"{label}={weights}")),
            "--out", f"results/real_eval/wise_{name}.md")
           for data, split, extra, name in (("results/real_labels", "validation", ("--prior-split", ""), "validation"),
                                            ("results/real_labels_more", "validation", ("--prior-split", ""), "more_clips"),
                                            ("results/real_labels", "test", (), "test"))),
         ("dataset", "generate", "--subjects", HUMANS, "--per-subject", "60", "--seed", "7", "--out", "results/dataset_eval"),
-        ("evaluate", "--weights", "src/sipnav/data/lusnet_full.safetensors", "--data", "results/dataset_eval",
-         "--out", "results/real_eval/wise_sim_full.json"),
-        ("evaluate", "--weights", STAGE4, "--data", "results/dataset_eval", "--out", "results/real_eval/wise_sim_stage4.json"),
-        *(("evaluate", "--weights", f"results/wise/{w}.safetensors", "--data", "results/dataset_eval",
-           "--out", f"results/real_eval/wise_sim_{w}.json")
-          for w in (*(f"stage6_{a}" for a in WISE_ALPHAS), f"stage6_all_{WISE_ALPHAS[-1]}")),
-        ("evaluate", "--weights", STAGE6, "--data", "results/dataset_eval", "--out", "results/real_eval/wise_sim_stage6.json"),
+        *(("evaluate", "--weights", weights, "--data", "results/dataset_eval", "--out", f"results/real_eval/wise_sim_{name}.json")
+          for name, _, weights, scored, _ in _WISE_NETS if scored),
         # the path from the four-stage network (a = 0) to the sixth stage (a = 1)
         ("figure", "interpolation",
-         "--point", "four stages (4, 8, 16, 24)=results/real_eval/wise_sim_stage4.json",
-         *(arg for a in WISE_ALPHAS for arg in ("--point", f"{1 - float(a):g} x four stages + {a} x sixth="
-                                                            f"results/real_eval/wise_sim_stage6_{a}.json")),
-         "--point", "sixth stage, teacher 1.0=results/real_eval/wise_sim_stage6.json",
+         *(arg for name in _WISE_PATH
+           for arg in ("--point", f"{_WISE_LABEL[name]}=results/real_eval/wise_sim_{name}.json")),
          "--scores", "validation (56 frames)=results/real_eval/wise_validation_scores.json",
          "--scores", "later clips (20 frames)=results/real_eval/wise_more_clips_scores.json",
          "--full", "results/real_eval/wise_sim_full.json",
@@ -335,9 +338,8 @@ JOBS: tuple[Job, ...] = (
          "--out", "results/figures/lusnet_wise.png")),
         {**{f"results/real_eval/wise_{name}{ext}": f"docs/results/lusnet_wise_{name}{ext}"
             for name in ("validation", "more_clips", "test") for ext in (".md", "_scores.json")},
-         **{f"results/real_eval/wise_sim_{w}.json": f"docs/results/lusnet_wise_sim_{w}.json"
-            for w in ("full", "stage4", *(f"stage6_{a}" for a in WISE_ALPHAS), "stage6",
-                      f"stage6_all_{WISE_ALPHAS[-1]}")},
+         **{f"results/real_eval/wise_sim_{name}.json": f"docs/results/lusnet_wise_sim_{name}.json"
+            for name, _, _, scored, _ in _WISE_NETS if scored},
          "results/figures/lusnet_wise.png": "docs/figures/lusnet_wise.png"},
         long=True, requires={STAGE4: STAGE4_SHA256, STAGE6: STAGE6_SHA256, STAGE6_ALL: STAGE6_ALL_SHA256}),
     Job("lusnet_selftrain", (
