@@ -77,8 +77,6 @@ def test_a_job_refuses_to_run_on_an_input_that_is_not_the_one_it_was_made_from(t
 
 
 def test_every_docs_result_has_a_job():
-    from pathlib import Path
-
     docs = Path(__file__).resolve().parents[1] / "docs" / "results"
     kept = {Path(d).name for j in JOBS for d in [*j.files.values(), j.stdout_json] if d and d.startswith("docs/results")}
     assert {p.name for p in docs.iterdir()} - {"MANIFEST.json"} <= kept, "a file in docs/results that no job writes"
