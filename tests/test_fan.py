@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from sipnav.lusnet.labels import PL_BAND_MM, LabelError, load_annotation, rasterise, Annotation
+from sipnav.eval.fan_marks import GEOMETRIES, MARKS, fan_mark_study, synthetic_scan, true_fan, write_fan_marks
 from sipnav.perception.fan import Fan, FanError, detect_fan, mm_per_px, resample_to_grid
 from sipnav.sim import UltrasoundWorld, get_subject
 from sipnav.sim.world import WorldConfig
@@ -17,16 +18,7 @@ from sipnav.sim.probe import ConvexProbe, ImageGeometry
 
 def synthetic_frame(fan: Fan, seed=0, ui=True) -> np.ndarray:
     """Speckle inside a known fan, dark shadow columns in it, black margins, and (optionally) UI text."""
-    rng = np.random.default_rng(seed)
-    h, w = fan.shape
-    img = np.clip(rng.rayleigh(40.0, (h, w)), 0, 255).astype(np.uint8)
-    r, a = fan.polar(*np.meshgrid(np.arange(w), np.arange(h)))
-    img[(a > -0.25) & (a < -0.12) & (r > fan.r_inner + 40)] //= 8  # a rib shadow: dark, inside the fan
-    img[~fan.mask()] = 0
-    if ui:
-        cv2.putText(img, "C5-2  12cm  FR 25", (5, h - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.4, 255, 1)
-        cv2.rectangle(img, (w - 30, 5), (w - 10, 40), 200, -1)
-    return img
+    return synthetic_scan(fan, seed=seed, ui=ui)
 
 
 TRUE = Fan(apex_x=190.0, apex_y=-150.0, theta_left=math.radians(-30), theta_right=math.radians(30),
@@ -90,6 +82,59 @@ def test_a_fan_cut_flat_at_the_top_has_its_face_there_though_some_columns_start_
     fan = detect_fan(img)
     assert abs(fan.r_inner / -fan.apex_y - 1) < 1e-6  # the face is the top row ...
     assert abs(fan.r_inner / zoomed.r_inner - 1) < 0.03  # ... so the scale is right
+
+
+def _oracle(shift=(0.0, 0.0), inner_scale=1.0):
+    """A detector that knows each synthetic geometry (by image size) and errs by exactly ``shift`` of the apex
+    and ``inner_scale`` of the face radius: the study must report those errors and no others."""
+    fans = {shape: true_fan(shape, half, r_in, depth) for _, shape, half, r_in, depth in GEOMETRIES}
+    assert len(fans) == len(GEOMETRIES)  # the image size names the geometry
+
+    def detect(img):
+        t = fans[img.shape]
+        return Fan(t.apex_x + shift[0], t.apex_y + shift[1], t.theta_left, t.theta_right, t.r_inner * inner_scale,
+                   t.r_outer, t.shape)
+    return detect
+
+
+def test_the_fan_mark_study_reports_a_seeded_error_exactly():
+    exact = fan_mark_study(seeds=1, detector=_oracle())["summary"]
+    assert all(s[k]["max"] == 0.0 for s in exact.values() for k in ("apex_px", "edge_deg", "scale_face_pct",
+                                                                   "scale_depth_pct"))
+    moved = fan_mark_study(seeds=1, kinds=("none", "ticks 2 px outside"), detector=_oracle(shift=(3.0, -4.0)))
+    assert all(abs(s["apex_px"]["median"] - 5.0) < 1e-9 and s["scale_face_pct"]["max"] == 0.0
+               for s in moved["summary"].values())
+    big = fan_mark_study(seeds=1, kinds=("none",), detector=_oracle(inner_scale=1.1))["summary"]["none"]
+    assert abs(big["scale_face_pct"]["median"] - 100 * (1 - 1 / 1.1)) < 1e-6  # 9.09 %
+    assert big["scale_depth_pct"]["max"] > 0  # the depth (r_outer - r_inner) moved with the face
+
+
+def test_marks_beside_the_fan_move_its_face_scale_but_not_its_depth_scale(tmp_path):
+    """What the README advises: with ticks or digits beside the fan, give the imaging depth (--depth-mm). The
+    face radius's scale is off by several per cent there; the depth's stays within 2.5 % for every mark kind."""
+    res = fan_mark_study(seeds=1)
+    s = res["summary"]
+    assert s["none"]["failed"] == 0 and s["none"]["edge_deg"]["max"] < 1.0 and s["none"]["scale_face_pct"]["max"] < 5
+    assert all(v["scale_depth_pct"]["max"] < 2.5 for v in s.values())
+    assert s["ticks 2 px outside"]["scale_face_pct"]["median"] > 2 * s["none"]["scale_face_pct"]["median"]
+    md, js = write_fan_marks(res, tmp_path)
+    assert len(md.read_text().splitlines()) == 2 + len(MARKS) + 2
+    assert len(json.loads(js.read_text())["rows"]) == len(GEOMETRIES) * len(MARKS)
+    with pytest.raises(ValueError, match="kinds"):
+        fan_mark_study(seeds=1, kinds=("rulers",))
+    with pytest.raises(ValueError, match="seeds"):
+        fan_mark_study(seeds=0)
+
+
+def test_fan_marks_command_writes_its_table_and_names_a_bad_option(tmp_path, capsys):
+    from sipnav.cli import main
+
+    assert main(["fan-marks", "--seeds", "1", "--kinds", "none, ticks on the edge", "--out", str(tmp_path)]) == 0
+    assert "| ticks on the edge |" in capsys.readouterr().out and (tmp_path / "fan_marks.json").is_file()
+    assert main(["fan-marks", "--kinds", "rulers", "--out", str(tmp_path / "x")]) == 2
+    assert "--kinds" in capsys.readouterr().err and not (tmp_path / "x").exists()
+    assert main(["fan-marks", "--seeds", "0", "--out", str(tmp_path / "x")]) == 2
+    assert "--seeds=0" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("case,match", [

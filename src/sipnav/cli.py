@@ -307,6 +307,20 @@ def cmd_realism(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_fan_marks(args: argparse.Namespace) -> int:
+    from .eval.fan_marks import MARKS, fan_mark_study, write_fan_marks
+
+    kinds = tuple(k.strip() for k in args.kinds.split(",") if k.strip()) or MARKS
+    bad = [k for k in kinds if k not in MARKS]
+    if bad:
+        raise CliError(f"--kinds: {bad} unknown; expected some of {list(MARKS)}")
+    if args.seeds < 1:
+        raise CliError(f"--seeds={args.seeds}: expected >= 1")
+    md, _ = write_fan_marks(fan_mark_study(seeds=args.seeds, kinds=kinds), args.out)
+    print(md.read_text())
+    return 0
+
+
 def cmd_loso(args: argparse.Namespace) -> int:
     from .lusnet.train import TrainConfig, leave_one_subject_out
 
@@ -965,6 +979,11 @@ def build_parser() -> argparse.ArgumentParser:
     _add_shadow_rule(p)
     p.set_defaults(func=cmd_evaluate_real)
 
+    p = sub.add_parser("fan-marks", help="how far marks beside a fan (depth ticks, digits) move the fan found and its scale")
+    p.add_argument("--seeds", type=int, default=3, help="speckle seeds per fan geometry")
+    p.add_argument("--kinds", default="", help="comma-separated kinds of mark (default: all)")
+    p.add_argument("--out", default="results/fan_marks")
+    p.set_defaults(func=cmd_fan_marks)
     p = sub.add_parser("realism", help="statistics of simulated vs real frames and a sim-vs-real classifier")
     p.add_argument("--sim", action="append", required=True, help="NAME=DATASET_DIR of simulated frames (repeatable)")
     p.add_argument("--clips", default="../shared/data/lus-real-cc-by/clips")
