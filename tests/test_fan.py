@@ -9,16 +9,11 @@ import numpy as np
 import pytest
 
 from sipnav.lusnet.labels import PL_BAND_MM, LabelError, load_annotation, rasterise, Annotation
-from sipnav.eval.fan_marks import GEOMETRIES, MARKS, fan_mark_study, synthetic_scan, true_fan, write_fan_marks
+from sipnav.eval.fan_marks import GEOMETRIES, MARKS, draw_marks, fan_mark_study, synthetic_scan, true_fan, write_fan_marks
 from sipnav.perception.fan import Fan, FanError, detect_fan, mm_per_px, resample_to_grid
 from sipnav.sim import UltrasoundWorld, get_subject
 from sipnav.sim.world import WorldConfig
 from sipnav.sim.probe import ConvexProbe, ImageGeometry
-
-
-def synthetic_frame(fan: Fan, seed=0, ui=True) -> np.ndarray:
-    """Speckle inside a known fan, dark shadow columns in it, black margins, and (optionally) UI text."""
-    return synthetic_scan(fan, seed=seed, ui=ui)
 
 
 TRUE = Fan(apex_x=190.0, apex_y=-150.0, theta_left=math.radians(-30), theta_right=math.radians(30),
@@ -26,7 +21,7 @@ TRUE = Fan(apex_x=190.0, apex_y=-150.0, theta_left=math.radians(-30), theta_righ
 
 
 def test_detect_fan_recovers_a_known_fan_with_ui_and_margins():
-    fan = detect_fan(synthetic_frame(TRUE))
+    fan = detect_fan(synthetic_scan(TRUE))
     assert abs(fan.apex_x - TRUE.apex_x) < 3 and abs(fan.apex_y - TRUE.apex_y) < 6
     assert abs(fan.theta_left - TRUE.theta_left) < math.radians(1.0)
     assert abs(fan.theta_right - TRUE.theta_right) < math.radians(1.0)
@@ -55,7 +50,7 @@ def test_detect_fan_in_a_zoomed_export_whose_edges_leave_the_image_near_the_top(
     the top row and the fan's edges run into the image's sides at a fifth of its height."""
     zoomed = Fan(apex_x=200.0, apex_y=-230.0, theta_left=math.radians(-32), theta_right=math.radians(32),
                  r_inner=230.0, r_outer=650.0, shape=(400, 400))
-    img = synthetic_frame(zoomed, ui=False)
+    img = synthetic_scan(zoomed, ui=False)
     inside = [y for y in range(400) if img[y, 0] == 0 and img[y, -1] == 0]
     assert 60 < len(inside) <= 100  # the middle of the height (rows 100-300) has no edge to fit
     fan = detect_fan(img)
@@ -68,7 +63,7 @@ def test_detect_fan_in_a_zoomed_export_whose_edges_leave_the_image_near_the_top(
     deeper = Fan(apex_x=200.0, apex_y=-120.0, theta_left=math.radians(-55), theta_right=math.radians(55),
                  r_inner=120.0, r_outer=560.0, shape=(400, 400))
     with pytest.raises(FanError, match="cut by the image border"):
-        detect_fan(synthetic_frame(deeper, ui=False))
+        detect_fan(synthetic_scan(deeper, ui=False))
 
 
 def test_a_fan_cut_flat_at_the_top_has_its_face_there_though_some_columns_start_dark():
@@ -77,36 +72,59 @@ def test_a_fan_cut_flat_at_the_top_has_its_face_there_though_some_columns_start_
     was 5-9 % small when the face came from those columns)."""
     zoomed = Fan(apex_x=200.0, apex_y=-230.0, theta_left=math.radians(-32), theta_right=math.radians(32),
                  r_inner=230.0, r_outer=650.0, shape=(400, 400))
-    img = synthetic_frame(zoomed, ui=False)
+    img = synthetic_scan(zoomed, ui=False)
     img[:12, 170:205] = 0  # dark near field over a third of the middle columns
     fan = detect_fan(img)
     assert abs(fan.r_inner / -fan.apex_y - 1) < 1e-6  # the face is the top row ...
     assert abs(fan.r_inner / zoomed.r_inner - 1) < 0.03  # ... so the scale is right
 
 
-def _oracle(shift=(0.0, 0.0), inner_scale=1.0):
-    """A detector that knows each synthetic geometry (by image size) and errs by exactly ``shift`` of the apex
-    and ``inner_scale`` of the face radius: the study must report those errors and no others."""
+def _oracle(shift=(0.0, 0.0), inner_scale=1.0, left_deg=0.0):
+    """A detector that knows each synthetic geometry (by image size) and errs by exactly ``shift`` of the apex,
+    ``inner_scale`` of the face radius and ``left_deg`` of the left edge: the study must report those errors."""
     fans = {shape: true_fan(shape, half, r_in, depth) for _, shape, half, r_in, depth in GEOMETRIES}
     assert len(fans) == len(GEOMETRIES)  # the image size names the geometry
 
     def detect(img):
         t = fans[img.shape]
-        return Fan(t.apex_x + shift[0], t.apex_y + shift[1], t.theta_left, t.theta_right, t.r_inner * inner_scale,
-                   t.r_outer, t.shape)
+        return Fan(t.apex_x + shift[0], t.apex_y + shift[1], t.theta_left + math.radians(left_deg), t.theta_right,
+                   t.r_inner * inner_scale, t.r_outer, t.shape)
     return detect
 
 
 def test_the_fan_mark_study_reports_a_seeded_error_exactly():
+    keys = ("apex_px", "edge_deg", "scale_face_pct", "scale_depth_pct")
     exact = fan_mark_study(seeds=1, detector=_oracle())["summary"]
-    assert all(s[k]["max"] == 0.0 for s in exact.values() for k in ("apex_px", "edge_deg", "scale_face_pct",
-                                                                   "scale_depth_pct"))
+    assert all(s[k]["max"] == 0.0 for s in exact.values() for k in keys)
     moved = fan_mark_study(seeds=1, kinds=("none", "ticks 2 px outside"), detector=_oracle(shift=(3.0, -4.0)))
     assert all(abs(s["apex_px"]["median"] - 5.0) < 1e-9 and s["scale_face_pct"]["max"] == 0.0
                for s in moved["summary"].values())
-    big = fan_mark_study(seeds=1, kinds=("none",), detector=_oracle(inner_scale=1.1))["summary"]["none"]
-    assert abs(big["scale_face_pct"]["median"] - 100 * (1 - 1 / 1.1)) < 1e-6  # 9.09 %
-    assert big["scale_depth_pct"]["max"] > 0  # the depth (r_outer - r_inner) moved with the face
+    turned = fan_mark_study(seeds=1, kinds=("none",), detector=_oracle(left_deg=0.7))["summary"]["none"]
+    assert abs(turned["edge_deg"]["max"] - 0.7) < 1e-9 and turned["apex_px"]["max"] == 0.0
+    big = fan_mark_study(seeds=1, kinds=("none",), detector=_oracle(inner_scale=1.1))
+    assert abs(big["summary"]["none"]["scale_face_pct"]["median"] - 100 * (1 - 1 / 1.1)) < 1e-6  # 9.09 %
+    for row in big["rows"]:  # signed, per frame: the depth in px grew shorter, so its scale is too large
+        _, shape, half, r_in, depth = next(g for g in GEOMETRIES if g[0] == row["geometry"])
+        assert abs(row["scale_depth_pct"] - 100 * (depth / (r_in + depth - 1.1 * r_in) - 1)) < 1e-9
+        assert abs(row["scale_face_pct"] - 100 * (1 / 1.1 - 1)) < 1e-9
+
+
+def test_each_kind_of_mark_lies_outside_the_fan_and_differs_from_the_others():
+    for _, shape, half, r_in, depth in GEOMETRIES:
+        fan = true_fan(shape, half, r_in, depth)
+        assert fan.mask()[5:8].any() and not fan.mask()[:4].any()  # the face's corners on row 5
+        base = synthetic_scan(fan, ui=False)
+        drawn = {kind: draw_marks(base, fan, kind) for kind in MARKS}
+        assert np.array_equal(drawn["none"], base)
+        inside = cv2.erode(fan.mask().astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+        for kind, img in drawn.items():
+            changed = img != base
+            assert not (changed & inside).any(), kind  # beside the fan (ticks on the edge touch it), not on its speckle
+            assert kind == "none" or changed.sum() >= 10, kind
+        others = [img for kind, img in drawn.items() if kind != "none"]
+        assert all(not np.array_equal(a, b) for i, a in enumerate(others) for b in others[i + 1:])
+    with pytest.raises(ValueError, match="kind"):
+        draw_marks(base, fan, "rulers")
 
 
 def test_marks_beside_the_fan_move_its_face_scale_but_not_its_depth_scale(tmp_path):
@@ -115,26 +133,33 @@ def test_marks_beside_the_fan_move_its_face_scale_but_not_its_depth_scale(tmp_pa
     res = fan_mark_study(seeds=1)
     s = res["summary"]
     assert s["none"]["failed"] == 0 and s["none"]["edge_deg"]["max"] < 1.0 and s["none"]["scale_face_pct"]["max"] < 5
-    assert all(v["scale_depth_pct"]["max"] < 2.5 for v in s.values())
+    assert all(v["scale_depth_pct"]["max"] < 2.5 for v in s.values() if v["scale_depth_pct"]["max"] is not None)
     assert s["ticks 2 px outside"]["scale_face_pct"]["median"] > 2 * s["none"]["scale_face_pct"]["median"]
     md, js = write_fan_marks(res, tmp_path)
     assert len(md.read_text().splitlines()) == 2 + len(MARKS) + 2
     assert len(json.loads(js.read_text())["rows"]) == len(GEOMETRIES) * len(MARKS)
-    with pytest.raises(ValueError, match="kinds"):
-        fan_mark_study(seeds=1, kinds=("rulers",))
+    for bad in (("rulers",), (), ("none", "none")):
+        with pytest.raises(ValueError, match="kinds"):
+            fan_mark_study(seeds=1, kinds=bad)
     with pytest.raises(ValueError, match="seeds"):
         fan_mark_study(seeds=0)
+    never = fan_mark_study(seeds=1, kinds=("none",), detector=lambda img: detect_fan(np.zeros_like(img)))
+    assert never["summary"]["none"]["failed"] == len(GEOMETRIES) and never["summary"]["none"]["apex_px"]["max"] is None
+    md, js = write_fan_marks(never, tmp_path / "never")
+    assert "| none | - | - | - | - |" in md.read_text() and "NaN" not in js.read_text()
 
 
 def test_fan_marks_command_writes_its_table_and_names_a_bad_option(tmp_path, capsys):
     from sipnav.cli import main
 
-    assert main(["fan-marks", "--seeds", "1", "--kinds", "none, ticks on the edge", "--out", str(tmp_path)]) == 0
-    assert "| ticks on the edge |" in capsys.readouterr().out and (tmp_path / "fan_marks.json").is_file()
-    assert main(["fan-marks", "--kinds", "rulers", "--out", str(tmp_path / "x")]) == 2
-    assert "--kinds" in capsys.readouterr().err and not (tmp_path / "x").exists()
-    assert main(["fan-marks", "--seeds", "0", "--out", str(tmp_path / "x")]) == 2
-    assert "--seeds=0" in capsys.readouterr().err
+    assert main(["fan-marks", "--seeds", "1", "--kinds", "none, ticks on the edge,none", "--out", str(tmp_path)]) == 0
+    assert "| ticks on the edge |" in capsys.readouterr().out
+    assert len(json.loads((tmp_path / "fan_marks.json").read_text())["rows"]) == 2 * len(GEOMETRIES)
+    for args, said in ((["--kinds", "rulers"], "--kinds"), (["--kinds", " , "], "--kinds"),
+                       (["--seeds", "0"], "--seeds=0"), (["--out", str(tmp_path / "fan_marks.md")], "is a file")):
+        out = args[1] if args[0] == "--out" else str(tmp_path / "x")
+        assert main(["fan-marks", *args] + ([] if args[0] == "--out" else ["--out", out])) == 2
+        assert said in capsys.readouterr().err and not (tmp_path / "x").exists()
 
 
 @pytest.mark.parametrize("case,match", [
@@ -148,7 +173,7 @@ def test_no_fan_is_a_clear_error(case, match):
         img = np.zeros((200, 200), np.uint8)
         img[20:190, 40:160] = np.random.default_rng(0).integers(30, 200, (170, 120))
     elif case == "cropped":  # the fan's left edge cut away by a crop
-        img = synthetic_frame(TRUE, ui=False)[:, 120:]
+        img = synthetic_scan(TRUE, ui=False)[:, 120:]
         img = np.ascontiguousarray(np.pad(img, ((0, 0), (3, 0))))
     elif case == "tiny":
         img = np.zeros((8, 8), np.uint8)
@@ -159,7 +184,7 @@ def test_no_fan_is_a_clear_error(case, match):
 
 
 def test_resampling_puts_anatomy_at_its_depth_in_mm_and_maps_masks_back():
-    frame = synthetic_frame(TRUE, ui=False)
+    frame = synthetic_scan(TRUE, ui=False)
     r, a = TRUE.polar(*np.meshgrid(np.arange(380), np.arange(380)))
     depth_mm = 120.0
     s = depth_mm / TRUE.depth_px
@@ -244,7 +269,7 @@ def test_building_from_several_folders_refuses_a_frame_drawn_twice_before_writin
 
 
 def test_rasterise_draws_a_band_of_the_protocol_thickness_inside_the_fan():
-    frame = synthetic_frame(TRUE, ui=False)
+    frame = synthetic_scan(TRUE, ui=False)
     ann = Annotation("x.mpeg", 0, pl=[np.array([[140.0, 200.0], [240.0, 200.0]])],
                      rs=[np.array([[60.0, 150.0], [120.0, 150.0], [120.0, 600.0], [-50.0, 600.0]])])
     pl, rs, s = rasterise(ann, frame)
@@ -264,7 +289,7 @@ def write_real_set(root, n=4, no_shadow=()):
     rows = []
     for k in range(n):
         fan = Fan(190.0 + 3 * k, -150.0, math.radians(-30), math.radians(30), 155.0, 515.0, (380, 380))
-        frame = synthetic_frame(fan, seed=k, ui=False)
+        frame = synthetic_scan(fan, seed=k, ui=False)
         ann = Annotation("x.mpeg", k, pl=[np.array([[150.0, 60.0 + 2 * k], [260.0, 60.0 + 2 * k]])],
                          rs=[] if k in no_shadow else [np.array([[60.0, 40.0], [120.0, 40.0], [120.0, 600.0], [-50.0, 600.0]])])
         pl, rs, s = rasterise(ann, frame)
@@ -442,7 +467,7 @@ def test_evaluate_real_compare_writes_one_table(tmp_path):
 
 
 def test_float_and_16_bit_frames_and_numpy_scalars_are_accepted():
-    frame = synthetic_frame(TRUE)
+    frame = synthetic_scan(TRUE)
     ref = detect_fan(frame)
     for img in (frame.astype(np.float32) / 255.0, frame.astype(np.uint16) * 257,
                 np.repeat((frame.astype(np.float64) / 255.0)[..., None], 3, axis=2)):

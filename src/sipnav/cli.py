@@ -310,12 +310,16 @@ def cmd_realism(args: argparse.Namespace) -> int:
 def cmd_fan_marks(args: argparse.Namespace) -> int:
     from .eval.fan_marks import MARKS, fan_mark_study, write_fan_marks
 
-    kinds = tuple(k.strip() for k in args.kinds.split(",") if k.strip()) or MARKS
-    bad = [k for k in kinds if k not in MARKS]
-    if bad:
-        raise CliError(f"--kinds: {bad} unknown; expected some of {list(MARKS)}")
+    kinds = MARKS
+    if args.kinds.strip():
+        kinds = tuple(dict.fromkeys(k.strip() for k in args.kinds.split(",") if k.strip()))
+        bad = [k for k in kinds if k not in MARKS]
+        if bad or not kinds:
+            raise CliError(f"--kinds={args.kinds!r}: {bad or 'no kind'}; expected some of {list(MARKS)}")
     if args.seeds < 1:
         raise CliError(f"--seeds={args.seeds}: expected >= 1")
+    if Path(args.out).exists() and not Path(args.out).is_dir():
+        raise CliError(f"--out={args.out!r} is a file; expected a folder")
     md, _ = write_fan_marks(fan_mark_study(seeds=args.seeds, kinds=kinds), args.out)
     print(md.read_text())
     return 0

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -30,26 +29,38 @@ import numpy as np
 
 from ..perception.fan import Fan, FanError, detect_fan
 
-__all__ = ["GEOMETRIES", "MARKS", "draw_marks", "fan_errors", "fan_mark_study", "synthetic_scan", "write_fan_marks"]
+__all__ = ["GEOMETRIES", "MARKS", "draw_marks", "fan_errors", "fan_mark_study", "synthetic_scan", "true_fan",
+           "write_fan_marks"]
 
-#: Fans of known geometry: (name, image (H, W), half sector [deg], face radius [px], depth [px]); the apex is
-#: above the image's top-centre so that the face's arc just fits.
+#: Fans of known geometry: (name, image (H, W), half sector [deg], face radius [px], depth [px]). The whole
+#: face lies in the image (its corners on row 5) and so does the bottom; the zoomed one's edges leave the
+#: image's sides, as in an export zoomed onto the pleura; the others lie whole inside it.
 GEOMETRIES: tuple[tuple[str, tuple[int, int], float, float, float], ...] = (
-    ("380 x 380, 60 deg, zoomed", (380, 380), 30.0, 155.0, 360.0),
+    ("380 x 380, 60 deg, zoomed", (380, 380), 30.0, 155.0, 350.0),
     ("600 x 800, 70 deg", (600, 800), 35.0, 120.0, 560.0),
-    ("480 x 640, 80 deg", (480, 640), 40.0, 70.0, 450.0),
-    ("720 x 960, 90 deg", (720, 960), 45.0, 160.0, 520.0),
+    ("480 x 700, 80 deg", (480, 700), 40.0, 70.0, 450.0),
+    ("720 x 960, 90 deg", (720, 960), 45.0, 160.0, 500.0),
 )
 
-#: Kinds of mark drawn beside the fan; see :func:`draw_marks`.
-MARKS = ("none", "ticks on the edge", "ticks 2 px outside", "ticks 5 px outside", "ticks 10 px outside",
-         "ticks on both edges", "text and focus arrow")
+#: Kinds of mark drawn beside the fan -> (gap outside the edge [px], edges: +1 right, -1 left), None for no
+#: ticks; see :func:`draw_marks`.
+_TICKS: dict[str, tuple[float, tuple[int, ...]] | None] = {
+    "none": None,
+    "ticks on the edge": (0.0, (1,)),
+    "ticks 2 px outside": (2.0, (1,)),
+    "ticks 5 px outside": (5.0, (1,)),
+    "ticks 10 px outside": (10.0, (1,)),
+    "ticks on both edges": (3.0, (1, -1)),
+    "digit and focus arrow": None,
+}
+MARKS = tuple(_TICKS)
 
 
 def true_fan(shape: tuple[int, int], half_deg: float, r_inner: float, depth: float) -> Fan:
-    """The fan of a :data:`GEOMETRIES` entry: apex over the image's centre column, face at row 5."""
-    return Fan(apex_x=shape[1] / 2.0, apex_y=5.0 - r_inner, theta_left=-math.radians(half_deg),
-               theta_right=math.radians(half_deg), r_inner=r_inner, r_outer=r_inner + depth, shape=shape)
+    """The fan of a :data:`GEOMETRIES` entry: apex over the image's centre column, the face's corners on row 5."""
+    half = math.radians(half_deg)
+    return Fan(apex_x=shape[1] / 2.0, apex_y=5.0 - r_inner * math.cos(half), theta_left=-half, theta_right=half,
+               r_inner=r_inner, r_outer=r_inner + depth, shape=shape)
 
 
 def synthetic_scan(fan: Fan, seed: int = 0, ui: bool = True) -> np.ndarray:
@@ -67,39 +78,38 @@ def synthetic_scan(fan: Fan, seed: int = 0, ui: bool = True) -> np.ndarray:
     return img
 
 
-def _ticks(img: np.ndarray, fan: Fan, gap_px: float, side: int, every_mm_px: float, length_px: int = 8) -> None:
-    """Ticks ``length_px`` long every ``every_mm_px`` along one edge (``side`` -1 left, +1 right), starting
-    ``gap_px`` outside it, drawn 1 px wide in a bright grey."""
+def _edge_point(fan: Fan, r: float, side: int, out_px: float) -> tuple[int, int]:
+    """The pixel ``out_px`` outside one edge (``side`` -1 left, +1 right) of ``fan``, at radius ``r`` along it."""
     th = fan.theta_right if side > 0 else fan.theta_left
-    nx, ny = math.cos(th) * side, -math.sin(th) * side  # outward normal of that edge
-    for r in np.arange(fan.r_inner + every_mm_px / 2, fan.r_outer, every_mm_px):
-        x, y = fan.apex_x + r * math.sin(th), fan.apex_y + r * math.cos(th)
-        p0 = (int(round(x + nx * gap_px)), int(round(y + ny * gap_px)))
-        p1 = (int(round(x + nx * (gap_px + length_px))), int(round(y + ny * (gap_px + length_px))))
-        cv2.line(img, p0, p1, 220, 1)
+    nx, ny = math.cos(th) * side, -math.sin(th) * side  # that edge's outward normal
+    x, y = fan.apex_x + r * math.sin(th), fan.apex_y + r * math.cos(th)
+    return int(round(x + nx * out_px)), int(round(y + ny * out_px))
+
+
+def _ticks(img: np.ndarray, fan: Fan, gap_px: float, side: int, every_px: float, length_px: int = 8) -> None:
+    """Ticks ``length_px`` long every ``every_px`` along one edge (``side`` -1 left, +1 right), starting
+    ``gap_px`` outside it, drawn 1 px wide in a bright grey."""
+    for r in np.arange(fan.r_inner + every_px / 2, fan.r_outer, every_px):
+        cv2.line(img, _edge_point(fan, r, side, gap_px), _edge_point(fan, r, side, gap_px + length_px), 220, 1)
 
 
 def draw_marks(img: np.ndarray, fan: Fan, kind: str) -> np.ndarray:
     """A copy of ``img`` with the marks of ``kind`` (one of :data:`MARKS`) drawn beside ``fan``: depth ticks
     every tenth of the fan's depth (a 1 cm scale on a 10 cm scan) on its right edge at a gap, or on both
-    edges 3 px out; or a line of digits and a focus arrow just outside the right edge."""
+    edges 3 px out; or a digit and a focus arrow just outside the right edge, halfway down."""
     if kind not in MARKS:
         raise ValueError(f"kind={kind!r}: expected one of {MARKS}")
     out = img.copy()
-    every = fan.depth_px / 10.0
-    if kind.startswith("ticks on the edge"):
-        _ticks(out, fan, 0.0, +1, every)
-    elif kind.startswith("ticks on both"):
-        _ticks(out, fan, 3.0, +1, every)
-        _ticks(out, fan, 3.0, -1, every)
-    elif kind.startswith("ticks"):
-        _ticks(out, fan, float(kind.split()[1]), +1, every)
-    elif kind.startswith("text"):
-        th = fan.theta_right
+    spec = _TICKS[kind]
+    if spec is not None:
+        gap, sides = spec
+        for side in sides:
+            _ticks(out, fan, gap, side, fan.depth_px / 10.0)
+    elif kind == "digit and focus arrow":
         r = fan.r_inner + 0.5 * fan.depth_px
-        x, y = fan.apex_x + r * math.sin(th), fan.apex_y + r * math.cos(th)
-        cv2.putText(out, "5", (int(x) + 4, int(y)), cv2.FONT_HERSHEY_SIMPLEX, 0.4, 230, 1)
-        cv2.drawMarker(out, (int(x) + 6, int(y) + 25), 230, cv2.MARKER_TRIANGLE_UP, 8, 1)
+        x, y = _edge_point(fan, r, +1, 4.0)
+        cv2.putText(out, "5", (x, y), cv2.FONT_HERSHEY_SIMPLEX, 0.4, 230, 1)  # text's origin: bottom left
+        cv2.drawMarker(out, _edge_point(fan, r + 25.0, +1, 9.0), 230, cv2.MARKER_TRIANGLE_UP, 8, 1)
     return out
 
 
@@ -115,13 +125,6 @@ def fan_errors(found: Fan, true: Fan) -> dict[str, float]:
     }
 
 
-@dataclass(frozen=True)
-class _Case:
-    geometry: str
-    kind: str
-    seed: int
-
-
 def fan_mark_study(seeds: int = 3, kinds: tuple[str, ...] = MARKS,
                    detector: Callable[[np.ndarray], Fan] = detect_fan) -> dict:
     """Detect the fan of every :data:`GEOMETRIES` x ``kinds`` x ``seeds`` frame with ``detector``; per kind,
@@ -130,8 +133,8 @@ def fan_mark_study(seeds: int = 3, kinds: tuple[str, ...] = MARKS,
     if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
         raise ValueError(f"seeds={seeds!r}: expected an integer >= 1")
     bad = [k for k in kinds if k not in MARKS]
-    if bad or not kinds:
-        raise ValueError(f"kinds={list(kinds)!r}: expected a non-empty list of {MARKS}")
+    if bad or not kinds or len(set(kinds)) != len(kinds):
+        raise ValueError(f"kinds={list(kinds)!r}: expected a non-empty list of distinct kinds of {MARKS}")
     rows = []
     for name, shape, half, r_in, depth in GEOMETRIES:
         true = true_fan(shape, half, r_in, depth)
@@ -151,8 +154,9 @@ def fan_mark_study(seeds: int = 3, kinds: tuple[str, ...] = MARKS,
         summary[kind] = {"frames": sum(r["kind"] == kind for r in rows),
                          "failed": sum(r["kind"] == kind and "failed" in r for r in rows)}
         for k in keys:
-            v = np.abs([r[k] for r in ok]) if ok else np.array([np.nan])
-            summary[kind][k] = {"median": float(np.median(v)), "max": float(np.max(v))}
+            v = np.abs([r[k] for r in ok])
+            summary[kind][k] = ({"median": float(np.median(v)), "max": float(np.max(v))} if ok
+                                else {"median": None, "max": None})  # no fan found in any frame of this kind
     return {"geometries": [g[0] for g in GEOMETRIES], "seeds": seeds, "summary": summary, "rows": rows}
 
 
@@ -164,8 +168,8 @@ def write_fan_marks(result: dict, out: str | Path) -> tuple[Path, Path]:
     lines = ["| marks beside the fan | apex [px] | edge angle [deg] | scale from the face radius [%] | "
              "scale from the depth [%] | not found |", "|---|---|---|---|---|---|"]
     for kind, s in result["summary"].items():
-        cells = [f"{s[k]['median']:.1f} / {s[k]['max']:.1f}" for k in ("apex_px", "edge_deg", "scale_face_pct",
-                                                                      "scale_depth_pct")]
+        cells = [f"{s[k]['median']:.1f} / {s[k]['max']:.1f}" if s[k]["max"] is not None else "-"
+                 for k in ("apex_px", "edge_deg", "scale_face_pct", "scale_depth_pct")]
         lines.append(f"| {kind} | " + " | ".join(cells) + f" | {s['failed']} of {s['frames']} |")
     n = len(result["geometries"])
     lines += ["", f"median / largest absolute error over {n} fan geometries x {result['seeds']} speckle seeds "
