@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from sipnav.lusnet.labels import PL_BAND_MM, LabelError, load_annotation, rasterise, Annotation
-from sipnav.eval.fan_marks import GEOMETRIES, MARKS, draw_marks, fan_mark_study, synthetic_scan, true_fan, write_fan_marks
+from sipnav.eval.fan_marks import GEOMETRIES, MARKS, clip_fans, draw_marks, fan_mark_study, synthetic_scan, true_fan, write_fan_marks
 from sipnav.perception.fan import Fan, FanError, detect_fan, mm_per_px, resample_to_grid
 from sipnav.sim import UltrasoundWorld, get_subject
 from sipnav.sim.world import WorldConfig
@@ -149,6 +149,38 @@ def test_marks_beside_the_fan_move_its_face_scale_but_not_its_depth_scale(tmp_pa
     assert "| none | - | - | - | - |" in md.read_text() and "NaN" not in js.read_text()
 
 
+def _clip(path, fan, frames=6):
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10, (fan.shape[1], fan.shape[0]))
+    for k in range(frames):
+        vw.write(cv2.cvtColor(synthetic_scan(fan, seed=k, ui=False), cv2.COLOR_GRAY2BGR))
+    vw.release()
+
+
+def test_clip_fans_gives_each_clips_fan_and_their_spread(tmp_path):
+    """Two recordings of one fan and one of a shallower scan: per clip its median radii; across clips the range."""
+    _clip(tmp_path / "a_1.avi", TRUE)
+    _clip(tmp_path / "a_2.avi", TRUE)
+    shallower = Fan(TRUE.apex_x, TRUE.apex_y, TRUE.theta_left, TRUE.theta_right, TRUE.r_inner, TRUE.r_outer - 60,
+                    TRUE.shape)
+    _clip(tmp_path / "b_1.avi", shallower)
+    (tmp_path / "notes.txt").write_text("not a clip")
+    same = clip_fans(tmp_path, "a_*", frames=3)
+    assert sorted(same["clips"]) == ["a_1.avi", "a_2.avi"] and same["without_fan"] == 0
+    assert all(c["frames"] == 3 for c in same["clips"].values())
+    assert same["range"]["depth_px"]["spread_pct"] < 1.0
+    assert abs(same["clips"]["a_1.avi"]["r_inner_px"] / TRUE.r_inner - 1) < 0.03
+    both = clip_fans(tmp_path, "*", frames=3)
+    lo, hi = both["range"]["depth_px"]["min"], both["range"]["depth_px"]["max"]
+    assert abs((hi - lo) - 60) < 8  # the shallower scan's 60 px less depth is found
+    with pytest.raises(ValueError, match="no video matches 'c_\\*'"):
+        clip_fans(tmp_path, "c_*")
+    with pytest.raises(ValueError, match="frames"):
+        clip_fans(tmp_path, frames=0)
+    res = fan_mark_study(seeds=1, kinds=("none",)) | {"real": same}
+    md, _ = write_fan_marks(res, tmp_path / "out")
+    assert "| a_2.avi | 3 |" in md.read_text() and "Real clips `a_*`" in md.read_text()
+
+
 def test_fan_marks_command_writes_its_table_and_names_a_bad_option(tmp_path, capsys):
     from sipnav.cli import main
 
@@ -156,7 +188,8 @@ def test_fan_marks_command_writes_its_table_and_names_a_bad_option(tmp_path, cap
     assert "| ticks on the edge |" in capsys.readouterr().out
     assert len(json.loads((tmp_path / "fan_marks.json").read_text())["rows"]) == 2 * len(GEOMETRIES)
     for args, said in ((["--kinds", "rulers"], "--kinds"), (["--kinds", " , "], "--kinds"),
-                       (["--seeds", "0"], "--seeds=0"), (["--out", str(tmp_path / "fan_marks.md")], "is a file")):
+                       (["--seeds", "0"], "--seeds=0"), (["--out", str(tmp_path / "fan_marks.md")], "is a file"),
+                       (["--clips", str(tmp_path / "none")], "--clips"), (["--clips", str(tmp_path)], "no video matches")):
         out = args[1] if args[0] == "--out" else str(tmp_path / "x")
         assert main(["fan-marks", *args] + ([] if args[0] == "--out" else ["--out", out])) == 2
         assert said in capsys.readouterr().err and not (tmp_path / "x").exists()

@@ -308,7 +308,7 @@ def cmd_realism(args: argparse.Namespace) -> int:
 
 
 def cmd_fan_marks(args: argparse.Namespace) -> int:
-    from .eval.fan_marks import MARKS, fan_mark_study, write_fan_marks
+    from .eval.fan_marks import MARKS, clip_fans, fan_mark_study, write_fan_marks
 
     kinds = MARKS
     if args.kinds.strip():
@@ -320,7 +320,15 @@ def cmd_fan_marks(args: argparse.Namespace) -> int:
         raise CliError(f"--seeds={args.seeds}: expected >= 1")
     if Path(args.out).exists() and not Path(args.out).is_dir():
         raise CliError(f"--out={args.out!r} is a file; expected a folder")
-    md, _ = write_fan_marks(fan_mark_study(seeds=args.seeds, kinds=kinds), args.out)
+    if args.clips and not Path(args.clips).is_dir():
+        raise CliError(f"--clips={args.clips!r} is not a folder")
+    result = fan_mark_study(seeds=args.seeds, kinds=kinds)
+    if args.clips:
+        try:
+            result["real"] = clip_fans(args.clips, args.clip_pattern)
+        except ValueError as exc:
+            raise CliError(f"--clips / --clip-pattern: {exc}") from exc
+    md, _ = write_fan_marks(result, args.out)
     print(md.read_text())
     return 0
 
@@ -986,6 +994,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("fan-marks", help="how far marks beside a fan (depth ticks, digits) move the fan found and its scale")
     p.add_argument("--seeds", type=int, default=3, help="speckle seeds per fan geometry")
     p.add_argument("--kinds", default="", help="comma-separated kinds of mark (default: all)")
+    p.add_argument("--clips", default="", help="also: the fans of real clips in this folder (one scanner's share one)")
+    p.add_argument("--clip-pattern", default="*", help="which clips of --clips (a glob, e.g. 'Reg_pat*')")
     p.add_argument("--out", default="results/fan_marks")
     p.set_defaults(func=cmd_fan_marks)
     p = sub.add_parser("realism", help="statistics of simulated vs real frames and a sim-vs-real classifier")

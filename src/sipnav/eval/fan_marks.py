@@ -15,6 +15,10 @@ errors that matter downstream:
   ``depth / (r_outer - r_inner)``): a shift of the apex moves both radii, not their difference.
 
 A frame whose fan is not found counts as a failure (``failed``), apart from the errors.
+
+:func:`clip_fans` checks the same on real recordings, where no geometry is known but one is shared: the clips
+of one scanner and preset have one fan, so the spread of each clip's face radius and depth (in px) over such
+clips is the detection's own scatter.
 """
 
 from __future__ import annotations
@@ -29,7 +33,7 @@ import numpy as np
 
 from ..perception.fan import Fan, FanError, detect_fan
 
-__all__ = ["GEOMETRIES", "MARKS", "draw_marks", "fan_errors", "fan_mark_study", "synthetic_scan", "true_fan",
+__all__ = ["GEOMETRIES", "MARKS", "clip_fans", "draw_marks", "fan_errors", "fan_mark_study", "synthetic_scan", "true_fan",
            "write_fan_marks"]
 
 #: Fans of known geometry: (name, image (H, W), half sector [deg], face radius [px], depth [px]). The whole
@@ -160,6 +164,38 @@ def fan_mark_study(seeds: int = 3, kinds: tuple[str, ...] = MARKS,
     return {"geometries": [g[0] for g in GEOMETRIES], "seeds": seeds, "summary": summary, "rows": rows}
 
 
+def clip_fans(clips_dir: str | Path, pattern: str = "*", frames: int = 12) -> dict:
+    """The fan of ``frames`` frames spread through each video in ``clips_dir`` whose name matches ``pattern``
+    (a glob): per clip the median face radius ``r_inner`` and depth ``r_outer - r_inner`` in px and how many
+    frames showed a fan, and over the clips the range of those medians. Raises ``ValueError`` when no clip
+    matches or none shows a fan."""
+    from ..lusnet.segment_files import VIDEO_SUFFIXES, iter_frames
+    from ..lusnet.video import frame_count
+
+    if isinstance(frames, bool) or not isinstance(frames, int) or frames < 1:
+        raise ValueError(f"frames={frames!r}: expected an integer >= 1")
+    paths = sorted(p for p in Path(clips_dir).glob(pattern) if p.suffix.lower() in VIDEO_SUFFIXES)
+    if not paths:
+        raise ValueError(f"clips_dir={str(clips_dir)!r}: no video matches {pattern!r}")
+    clips = {}
+    for path in paths:
+        every = max(1, frame_count(path) // frames)
+        found = []
+        for _, img in iter_frames([path], every):
+            try:
+                found.append(detect_fan(img))
+            except FanError:
+                continue
+        if found:
+            clips[path.name] = {"frames": len(found), "r_inner_px": float(np.median([f.r_inner for f in found])),
+                                "depth_px": float(np.median([f.depth_px for f in found]))}
+    if not clips:
+        raise ValueError(f"clips_dir={str(clips_dir)!r}: no fan found in any clip matching {pattern!r}")
+    span = {k: (min(c[k] for c in clips.values()), max(c[k] for c in clips.values())) for k in ("r_inner_px", "depth_px")}
+    return {"dir": str(clips_dir), "pattern": pattern, "clips": clips, "without_fan": len(paths) - len(clips),
+            "range": {k: {"min": lo, "max": hi, "spread_pct": 100.0 * (hi / lo - 1.0)} for k, (lo, hi) in span.items()}}
+
+
 def write_fan_marks(result: dict, out: str | Path) -> tuple[Path, Path]:
     """``fan_marks.md`` (the table: median / largest absolute error per kind of mark) and ``fan_marks.json``
     (every frame) in ``out``."""
@@ -174,6 +210,17 @@ def write_fan_marks(result: dict, out: str | Path) -> tuple[Path, Path]:
     n = len(result["geometries"])
     lines += ["", f"median / largest absolute error over {n} fan geometries x {result['seeds']} speckle seeds "
               f"({'; '.join(result['geometries'])})"]
+    real = result.get("real")
+    if real:  # clip_fans: one scanner's clips share one fan, so this is the detection's scatter
+        rg = real["range"]
+        lines += ["", f"Real clips `{real['pattern']}` of `{real['dir']}` ({len(real['clips'])} with a fan, "
+                  f"{real['without_fan']} without): each clip's median over its frames; across clips the face radius "
+                  f"spans {rg['r_inner_px']['min']:.0f}-{rg['r_inner_px']['max']:.0f} px "
+                  f"({rg['r_inner_px']['spread_pct']:.1f} %), the depth {rg['depth_px']['min']:.0f}-"
+                  f"{rg['depth_px']['max']:.0f} px ({rg['depth_px']['spread_pct']:.1f} %).", "",
+                  "| clip | frames with a fan | face radius [px] | depth [px] |", "|---|---|---|---|"]
+        lines += [f"| {name} | {c['frames']} | {c['r_inner_px']:.1f} | {c['depth_px']:.1f} |"
+                  for name, c in real["clips"].items()]
     md, js = out / "fan_marks.md", out / "fan_marks.json"
     md.write_text("\n".join(lines) + "\n")
     js.write_text(json.dumps(result, indent=1))
