@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import os
 import sys
 from pathlib import Path
@@ -116,12 +117,24 @@ def cmd_dataset_import(args: argparse.Namespace) -> int:
     return 0
 
 
+def _zoom(text: str) -> tuple[float, float]:
+    """--zoom LOW,HIGH: the training augmentation's scale range."""
+    try:
+        lo, hi = (float(v) for v in text.split(","))
+    except ValueError:
+        raise CliError(f"--zoom={text!r}: expected LOW,HIGH (e.g. 0.85,1.35)") from None
+    if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo <= hi):
+        raise CliError(f"--zoom={text!r}: expected 0 < LOW <= HIGH")
+    return lo, hi
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     from .lusnet.train import TrainConfig, train
 
     cfg = _config(TrainConfig, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
                   augment=not args.no_augment, style_clips=args.style_clips, threads=args.threads,
-                  style_exclude=tuple(_names(args.style_exclude)) if args.style_exclude else ())
+                  style_exclude=tuple(_names(args.style_exclude)) if args.style_exclude else (),
+                  zoom=_zoom(args.zoom))
     if args.style_clips and not Path(args.style_clips).is_dir():
         raise CliError(f"--style-clips={args.style_clips!r} is not a folder of clips")
     if args.init is not None and not Path(args.init).is_file():
@@ -945,6 +958,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=2e-4)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-augment", action="store_true")
+    p.add_argument("--zoom", default="0.85,1.35",
+                   help="LOW,HIGH: the augmentation's scale range (a real frame's scale is assumed, so it is off)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
     p.add_argument("--init", type=Path, default=None, help="start from these weights (fine-tuning)")
     p.add_argument("--widths", default=None,

@@ -13,7 +13,7 @@ from typing import Literal
 import numpy as np
 import torch
 
-from .augment import USAugment
+from .augment import USAugment, USAugmentConfig
 from .data import SegmentationDataset, read_manifest
 from .loss import lusnet_loss
 from .metrics import dice
@@ -40,6 +40,8 @@ class TrainConfig:
     style_clips, style_exclude, style_p: unlabelled real frames (every 10th frame of these clips, without
         the clips of the ``style_exclude`` people) lend their low-frequency spectrum to a ``style_p`` share
         of the training images (:class:`~sipnav.lusnet.augment.FourierStyle`).
+    zoom: the augmentation's scale range (:class:`~sipnav.lusnet.augment.USAugmentConfig`): a real frame's mm per
+        pixel comes from an assumed face radius or depth, so the network meets frames at a scale that is off.
     """
 
     epochs: int = 16
@@ -52,8 +54,12 @@ class TrainConfig:
     style_clips: str | None = None
     style_exclude: tuple[str, ...] = ()
     style_p: float = 0.5
+    zoom: tuple[float, float] = (0.85, 1.35)
 
     def __post_init__(self) -> None:
+        lo, hi = (float(v) for v in self.zoom)
+        if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo <= hi):
+            raise ValueError(f"TrainConfig: zoom={self.zoom!r} must be (low, high) with 0 < low <= high")
         if self.epochs < 1 or self.batch_size < 1:
             raise ValueError(f"TrainConfig: epochs={self.epochs!r} and batch_size={self.batch_size!r} must be >= 1")
         if not (math.isfinite(self.lr) and self.lr > 0):
@@ -224,6 +230,7 @@ def train(
             raise ValueError(f"--resume: {ckpt_path} was trained with another architecture {ckpt['model_config']}")
         if "recipe" in ckpt:  # (checkpoints written before the recipe was kept are taken as they are)
             before = json.loads(ckpt["recipe"])
+            before.setdefault("zoom", [0.85, 1.35])  # the scale range before it was an option
             changed = sorted(k for k in recipe.keys() | before.keys() if recipe.get(k) != before.get(k))
             if changed:
                 raise ValueError(f"--resume: {ckpt_path} was trained with another recipe: "
@@ -234,7 +241,7 @@ def train(
         start_epoch, history = int(ckpt["epoch"]) + 1, json.loads(ckpt["history"])
         log.info("resuming from epoch %d", start_epoch)
     samples = read_manifest(data_dir, train_subjects)
-    augment = USAugment() if cfg.augment else None
+    augment = USAugment(USAugmentConfig(zoom=tuple(cfg.zoom))) if cfg.augment else None
     if cfg.style_clips:
         from .augment import FourierStyle
         from .data import network_grid
