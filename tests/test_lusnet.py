@@ -335,6 +335,44 @@ def test_interpolation_figure_draws_the_path_and_names_what_it_cannot_find(tmp_p
     assert "--point 'm1=/nope.json'" in capsys.readouterr().err and not (tmp_path / "g.png").exists()
 
 
+def test_scale_figure_weights_each_set_by_its_frames_and_reads_the_radius_from_the_file(tmp_path, capsys):
+    from sipnav.cli import main
+    from sipnav.eval.figures import scale_figure
+
+    def write(name, radius, frames, dice):  # dice: model -> (PL, RS)
+        models = [{"model": m, "net": {"dice_pl": pl, "dice_rs": rs, "pl_line_mm": 1.0, "pl_missed": 0}}
+                  for m, (pl, rs) in dice.items()]
+        path = tmp_path / f"{name}_{radius}.json"
+        path.write_text(json.dumps({"radius_mm": radius, "depth_mm": None, "frames": frames, "models": models}))
+        return path
+
+    files = []
+    for radius, (a, b) in {None: ((0.8, 0.9), (0.8, 0.9)), 40: ((0.6, 0.7), (0.7, 0.8)),
+                           60: ((0.7, 0.8), (0.75, 0.85))}.items():
+        files.append(("big", write("big", radius, 30, {"old": a, "new": b})))
+        files.append(("small", write("small", radius, 10, {"old": (a[0] - 0.1, a[1]), "new": b})))
+    out, drawn = scale_figure(files, tmp_path / "s.png")
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and drawn["radii"] == [40.0, 50.0, 60.0]
+    # old, away from 50 mm: big (30 frames) 0.65 and 0.75, small (10) 0.6 and 0.7 -> (30 * 1.4 + 10 * 1.3) / 80
+    assert drawn["summary"]["old"]["off_default"] == pytest.approx((30 * (0.65 + 0.75) + 10 * (0.6 + 0.7)) / 80)
+    assert drawn["summary"]["new"]["default"] == pytest.approx(0.85)
+    assert "| new | 0.7750 | 0.8500 |" in (tmp_path / "s.md").read_text()
+    with pytest.raises(ValueError, match="given twice"):
+        scale_figure(files + [files[0]], tmp_path / "s.png")
+    with pytest.raises(ValueError, match="same radii"):
+        scale_figure(files[:-1], tmp_path / "s.png")
+    odd = write("odd", 40, 5, {"other": (0.1, 0.1)})
+    with pytest.raises(ValueError, match="holds models"):
+        scale_figure(files + [("odd", odd)], tmp_path / "s.png")
+    deep = tmp_path / "deep.json"
+    deep.write_text(json.dumps({"radius_mm": None, "depth_mm": 120, "frames": 3, "models": []}))
+    with pytest.raises(ValueError, match="from a depth"):
+        scale_figure([("d", deep)], tmp_path / "s.png")
+    assert main(["figure", "scale", "--scores", f"big={files[0][1]}", "--scores", "big=/nope.json",
+                 "--out", str(tmp_path / "t.png")]) == 2
+    assert "--scores 'big=/nope.json'" in capsys.readouterr().err and not (tmp_path / "t.png").exists()
+
+
 def test_onnx_runtime_gives_the_same_masks(tmp_path, world):
     torch.manual_seed(1)
     model = LUSNet(LUSNetConfig(features=(4, 8, 16), dilations=(1, 2, 2), input_size=(256, 256))).eval()

@@ -277,7 +277,8 @@ def cmd_evaluate_real(args: argparse.Namespace) -> int:
             out.write_text(text)
             out.with_name(out.stem + "_scores.json").write_text(json.dumps(
                 {"data": args.data, "split": args.split, "subjects": people, "prior_split": args.prior_split or None,
-                 "shadow_rule": args.shadow_rule, "geometry": args.geometry, "frames": r["frames"], "clips": r["clips"],
+                 "shadow_rule": args.shadow_rule, "geometry": args.geometry, "depth_mm": args.depth_mm,
+                 "radius_mm": args.radius_mm, "frames": r["frames"], "clips": r["clips"],
                  "models": scores}, indent=1))
         return 0
     seg = Segmenter(args.weights, backend="torch" if args.weights else "onnx", threads=args.threads,
@@ -417,6 +418,19 @@ def cmd_figure_interpolation(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise CliError(str(exc)) from exc
     print(f"wrote {path}")
+    return 0
+
+
+def cmd_figure_scale(args: argparse.Namespace) -> int:
+    from .eval.figures import scale_figure
+
+    try:
+        path, _ = scale_figure([_named_file(item, "--scores", "SET=FILE with an existing file") for item in args.scores],
+                               Path(args.out), default_mm=args.default_mm)
+    except ValueError as exc:
+        raise CliError(str(exc)) from exc
+    print(path.with_suffix(".md").read_text())
+    print(f"wrote {path} and {path.with_suffix('.md')}")
     return 0
 
 
@@ -1089,6 +1103,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="docs/figures/lusnet_real.png")
     p.add_argument("--weights", default=None)
     p.set_defaults(func=cmd_figure_real)
+    p = fig.add_parser("scale", help="real-frame Dice against the probe radius the frames' scale is taken from")
+    p.add_argument("--scores", action="append", required=True,
+                   help="SET=SCORES_JSON (repeatable, a set once per radius): sipnav evaluate-real --compare [--radius-mm R] --out")
+    p.add_argument("--default-mm", type=float, default=50.0, help="the radius a file without --radius-mm was read at")
+    p.add_argument("--out", default="docs/figures/lusnet_scale.png")
+    p.set_defaults(func=cmd_figure_scale)
     p = fig.add_parser("interpolation", help="networks along a path in weight space: simulated against real scores")
     p.add_argument("--point", action="append", required=True,
                    help="LABEL=SIM_JSON (repeatable, in the path's order): sipnav evaluate --out of the network "

@@ -217,6 +217,93 @@ def interpolation_figure(points: list[tuple[str, Path]], scores: list[tuple[str,
     return out, {"sim_pl": sim, "limit": limit, "tags": tags, "real": real}
 
 
+def scale_figure(scores: list[tuple[str, Path]], out: Path, default_mm: float = 50.0) -> tuple[Path, dict]:
+    """How the networks' real-frame Dice depends on the face radius the frames' scale is taken from (a scanner
+    whose radius is not known): PL and RS Dice (two panels) against the assumed radius, a line per model and real
+    set; and ``out`` with ``.md``: per model the frame-weighted mean of (PL + RS) / 2 over every radius but
+    ``default_mm`` (the scale tolerance) and at ``default_mm``.
+
+    ``scores`` (``--scores SET=FILE``): ``(set name, *_scores.json of sipnav evaluate-real --compare [--radius-mm
+    R] --out)``, a set once per radius; the radius is the file's ``radius_mm`` (``default_mm`` where it is None;
+    a file scaled from ``depth_mm`` is refused). Every file must hold the same models. Returns ``(out, the data)``.
+    """
+    import json
+
+    if not scores:
+        raise ValueError("--scores: expected SET=SCORES_JSON files, got none")
+    table: dict[str, dict[float, dict]] = {}
+    names = None
+    for name, path in scores:
+        try:
+            d = json.loads(Path(path).read_text())
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"--scores {name} {str(path)!r} is not a readable JSON file: {exc}") from exc
+        models = d.get("models") if isinstance(d, dict) else None
+        if not isinstance(models, list) or not isinstance(d.get("frames"), int):
+            raise ValueError(f"--scores {name} {str(path)!r}: expected 'models' and 'frames' (sipnav evaluate-real "
+                             f"--compare --out)")
+        if d.get("depth_mm") is not None:
+            raise ValueError(f"--scores {name} {str(path)!r} was scaled from a depth ({d['depth_mm']} mm), not a radius")
+        radius = float(d.get("radius_mm") or default_mm)
+        here = [m["model"] for m in models]
+        if names is None:
+            names = here
+        elif here != names:
+            raise ValueError(f"--scores {name} {str(path)!r} holds models {here}, the first file {names}")
+        if radius in table.setdefault(name, {}):
+            raise ValueError(f"--scores: set {name!r} at {radius:g} mm given twice")
+        table[name][radius] = {"frames": d["frames"], "models": {m["model"]: m["net"] for m in models}}
+    radii = sorted({r for per in table.values() for r in per})
+    if any(sorted(per) != radii for per in table.values()):
+        raise ValueError(f"--scores: every set needs the same radii {radii}, got "
+                         f"{ {n: sorted(per) for n, per in table.items()} }")
+
+    def mean(model: str, which: list[float]) -> float:
+        num = den = 0.0
+        for per in table.values():
+            for r in which:
+                net, n = per[r]["models"][model], per[r]["frames"]
+                num += n * 0.5 * (net["dice_pl"] + net["dice_rs"])
+                den += n
+        return num / den
+
+    off = [r for r in radii if r != default_mm]
+    summary = {m: {"off_default": mean(m, off) if off else None,
+                   "default": mean(m, [default_mm]) if default_mm in radii else None} for m in names}
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    styles = ["-", "--", ":", "-."]
+    for ax, key, title in zip(axes, ("dice_pl", "dice_rs"), ("real PL Dice", "real RS Dice")):
+        for i, model in enumerate(names):
+            for j, (name, per) in enumerate(table.items()):
+                ax.plot(radii, [per[r]["models"][model][key] for r in radii], styles[j % 4], marker="o", ms=3,
+                        color=f"C{i}", label=f"{model} ({name})")
+        ax.axvline(default_mm, color="grey", lw=1)
+        ax.set_xlabel("face radius the scale is taken from [mm] (the frames' default: 50)")
+        ax.set_title(title, fontsize=10)
+        ax.grid(alpha=0.3)
+    axes[1].legend(fontsize=7)
+    fig.suptitle("Real frames read at a scale that is off: Dice against the assumed probe radius")
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    sets = ", ".join(f"{n} ({next(iter(per.values()))['frames']} frames)" for n, per in table.items())
+    lines = [f"| model | mean (PL + RS) / 2 at {', '.join(f'{r:g}' for r in off)} mm | at {default_mm:g} mm |",
+             "|---|---|---|"]
+    lines += [f"| {m} | " + " | ".join("-" if x is None else f"{x:.4f}" for x in (v["off_default"], v["default"])) + " |"
+              for m, v in summary.items()]
+    lines += ["", f"frame-weighted over {sets}"]
+    out.with_suffix(".md").write_text("\n".join(lines) + "\n")
+    return out, {"radii": radii, "summary": summary, "table": table}
+
+
 def real_segmentation_figure(data_dir: Path, out: Path, weights: str | None = None) -> tuple[Path, dict]:
     """LUS-Net overlays on the middle frame of each real SIP clip (segmented at its physical scale, the whole fan;
     a frame whose fan is not found: its bounding box squashed), with detection counts."""
