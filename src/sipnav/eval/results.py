@@ -83,6 +83,28 @@ STAGE6_RUNS = (("s6a_simkd", "0.5", "results/real_labels", "2", "teacher 0.5 on 
                ("s6c_simkd08_all", "0.8", "results/real_labels_all", "1", "teacher 0.8, later clips' labels"),
                ("s6d_simkd10", "1.0", "results/real_labels", "1", "teacher 1.0"),
                ("s6e_simkd10_all", "1.0", "results/real_labels_all", "1", "teacher 1.0, later clips' labels"))
+#: The seventh stage (lusnet_scale): from the network shipped in the fourteenth session (0.25 x STAGE4 + 0.75 x STAGE6,
+#: made again), trained on as the sixth stage was, with the augmentation's zoom widened to 0.7-1.4 and, as a control
+#: that tells the zoom from the extra epochs, the 0.85-1.35 of before: (run under runs/, --zoom, name in the tables).
+SCALE_START = "results/scale/start.safetensors"
+SCALE_RUNS = (("s7c_control", "0.85,1.35", "zoom 0.85-1.35 (control)"), ("s7z_zoom", "0.7,1.4", "zoom 0.7-1.4"))
+#: The face radii [mm] the real frames' scale is taken from in lusnet_scale (50: the default).
+SCALE_RADII = ("40", "45", "50", "55", "60")
+#: lusnet_scale's networks: (name, label in the tables, weights).
+_SCALE_NETS = (("start", "start: 0.25 x four stages + 0.75 x sixth", SCALE_START),
+               *((run, f"+ seventh stage, {label}", f"runs/{run}/model.safetensors") for run, _, label in SCALE_RUNS),
+               ("s7z_zoom_0.5", "0.5 x start + 0.5 x zoom 0.7-1.4", "results/scale/s7z_zoom_0.5.safetensors"))
+_SCALE_SETS = (("results/real_labels", "validation", "validation (56 frames)"),
+               ("results/real_labels_more", "more_clips", "later clips (20 frames)"))
+
+
+def _scale_eval(data: str, split: str, name: str, radius: str | None, prior: bool = False) -> tuple[str, ...]:
+    return ("evaluate-real", "--data", data, "--split", split, *(() if prior else ("--prior-split", "")),
+            *(() if radius in (None, "50") else ("--radius-mm", radius)), "--threads", "1",
+            *(arg for _, label, weights in _SCALE_NETS for arg in ("--compare", f"{label}={weights}")),
+            "--out", f"results/real_eval/scale_{name}.md")
+
+
 #: Self-training judged without the test people: labelled group A teaches, group B (validation) judges.
 SELFTRAIN_A = "neuruppin_pat1,neuruppin_pat2,volpicelli_v1"
 SELFTRAIN_B = "neuruppin_pat4,Cov_recommendations_lightbeam_mov6"
@@ -346,6 +368,39 @@ JOBS: tuple[Job, ...] = (
             for name, _, _, scored, _ in _WISE_NETS if scored},
          "results/figures/lusnet_wise.png": "docs/figures/lusnet_wise.png"},
         long=True, requires={STAGE4: STAGE4_SHA256, STAGE6: STAGE6_SHA256, STAGE6_ALL: STAGE6_ALL_SHA256}),
+    Job("lusnet_scale", (
+        # real frames reach the network at a scale that is off (the face radius is assumed; within one scanner its
+        # estimate spans 13 %, fan_marks): a seventh stage with the zoom augmentation widened, against a control
+        # with the zoom of before, scored at five assumed radii on both validation sets (figure scale), on the
+        # simulated humans, and (only reported) on the test frames at the default radius
+        ("label", "build", "--splits", REAL_SPLITS, "--out", "results/real_labels"),
+        ("label", "build", "--annotations", MORE_CLIPS, "--splits", REAL_SPLITS, "--out", "results/real_labels_more"),
+        ("dataset", "generate", "--randomise", "--per-subject", "300", "--seed", "11", "--out", "results/dataset_dr2"),
+        ("pseudo-label", "--weights", "src/sipnav/data/lusnet_full.safetensors", "--every", "5", "--exclude-people",
+         REAL_TEST, "--threads", "1", "--out", "results/pseudo_r2", "--force"),
+        ("interpolate-weights", "--base", STAGE4, "--tuned", STAGE6, "--alpha", "0.75", "--out", SCALE_START),
+        *(("train", "--data", "results/dataset_dr2", "--init", SCALE_START, "--teacher",
+           "src/sipnav/data/lusnet_full.safetensors", "--distill", "1.0", "--distill-on", "sim", "--mix",
+           "results/real_labels", "--mix-subjects", REAL_VALIDATION, "--mix-repeat", "8", "--pseudo",
+           "results/pseudo_r2", "--epochs", "8", "--lr", "5e-5", "--seed", "5", "--threads", "1", "--zoom", zoom,
+           "--out", f"runs/{run}", "--resume") for run, zoom, _ in SCALE_RUNS),
+        ("interpolate-weights", "--base", SCALE_START, "--tuned", "runs/s7z_zoom/model.safetensors", "--alpha", "0.5",
+         "--out", "results/scale/s7z_zoom_0.5.safetensors"),
+        *(_scale_eval(data, "validation", f"{name}_{r}", r) for data, name, _ in _SCALE_SETS for r in SCALE_RADII),
+        _scale_eval("results/real_labels", "test", "test", None, prior=True),
+        ("dataset", "generate", "--subjects", HUMANS, "--per-subject", "60", "--seed", "7", "--out", "results/dataset_eval"),
+        *(("evaluate", "--weights", weights, "--data", "results/dataset_eval", "--out", f"results/real_eval/scale_sim_{name}.json")
+          for name, _, weights in _SCALE_NETS),
+        ("figure", "scale", *(arg for data, name, label in _SCALE_SETS for r in SCALE_RADII
+                              for arg in ("--scores", f"{label}=results/real_eval/scale_{name}_{r}_scores.json")),
+         "--out", "results/figures/lusnet_scale.png")),
+        {"results/figures/lusnet_scale.png": "docs/figures/lusnet_scale.png",
+         "results/figures/lusnet_scale.md": "docs/results/lusnet_scale.md",
+         **{f"results/real_eval/scale_{name}{ext}": f"docs/results/lusnet_scale_{name}{ext}"
+            for name in ("validation_50", "more_clips_50", "test") for ext in (".md", "_scores.json")},
+         **{f"results/real_eval/scale_sim_{name}.json": f"docs/results/lusnet_scale_sim_{name}.json"
+            for name, _, _ in _SCALE_NETS}},
+        long=True, requires={STAGE4: STAGE4_SHA256, STAGE6: STAGE6_SHA256}),
     Job("lusnet_selftrain", (
         ("label", "build", "--splits", REAL_SPLITS_0, "--out", "results/real_labels"),
         # the simulator-only model's data (src/sipnav/data/lusnet_sim.safetensors was trained on them)
