@@ -357,6 +357,8 @@ def test_scale_figure_weights_each_set_by_its_frames_and_reads_the_radius_from_t
     assert drawn["summary"]["old"]["off_default"] == pytest.approx((30 * (0.65 + 0.75) + 10 * (0.6 + 0.7)) / 80)
     assert drawn["summary"]["new"]["default"] == pytest.approx(0.85)
     assert "| new | 0.7750 | 0.8500 |" in (tmp_path / "s.md").read_text()
+    _, again = scale_figure(files, tmp_path / "s.png", table=tmp_path / "t" / "tol.md")
+    assert again["table_path"].read_text() == (tmp_path / "s.md").read_text()
     with pytest.raises(ValueError, match="given twice"):
         scale_figure(files + [files[0]], tmp_path / "s.png")
     with pytest.raises(ValueError, match="same radii"):

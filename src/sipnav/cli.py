@@ -425,12 +425,12 @@ def cmd_figure_scale(args: argparse.Namespace) -> int:
     from .eval.figures import scale_figure
 
     try:
-        path, _ = scale_figure([_named_file(item, "--scores", "SET=FILE with an existing file") for item in args.scores],
-                               Path(args.out), default_mm=args.default_mm)
+        path, drawn = scale_figure([_named_file(item, "--scores", "SET=FILE with an existing file") for item in args.scores],
+                               Path(args.out), default_mm=args.default_mm, table=args.table)
     except ValueError as exc:
         raise CliError(str(exc)) from exc
-    print(path.with_suffix(".md").read_text())
-    print(f"wrote {path} and {path.with_suffix('.md')}")
+    print(drawn["table_path"].read_text())
+    print(f"wrote {path} and {drawn['table_path']}")
     return 0
 
 
@@ -1108,6 +1108,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="SET=SCORES_JSON (repeatable, a set once per radius): sipnav evaluate-real --compare [--radius-mm R] --out")
     p.add_argument("--default-mm", type=float, default=50.0, help="the radius a file without --radius-mm was read at")
     p.add_argument("--out", default="docs/figures/lusnet_scale.png")
+    p.add_argument("--table", default=None, help="where the scale-tolerance table goes (default: --out with .md)")
     p.set_defaults(func=cmd_figure_scale)
     p = fig.add_parser("interpolation", help="networks along a path in weight space: simulated against real scores")
     p.add_argument("--point", action="append", required=True,

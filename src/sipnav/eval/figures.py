@@ -217,11 +217,12 @@ def interpolation_figure(points: list[tuple[str, Path]], scores: list[tuple[str,
     return out, {"sim_pl": sim, "limit": limit, "tags": tags, "real": real}
 
 
-def scale_figure(scores: list[tuple[str, Path]], out: Path, default_mm: float = 50.0) -> tuple[Path, dict]:
+def scale_figure(scores: list[tuple[str, Path]], out: Path, default_mm: float = 50.0,
+                 table: Path | None = None) -> tuple[Path, dict]:
     """How the networks' real-frame Dice depends on the face radius the frames' scale is taken from (a scanner
     whose radius is not known): PL and RS Dice (two panels) against the assumed radius, a line per model and real
-    set; and ``out`` with ``.md``: per model the frame-weighted mean of (PL + RS) / 2 over every radius but
-    ``default_mm`` (the scale tolerance) and at ``default_mm``.
+    set; and ``table`` (default: ``out`` with ``.md``): per model the frame-weighted mean of (PL + RS) / 2 over every
+    radius but ``default_mm`` (the scale tolerance) and at ``default_mm``.
 
     ``scores`` (``--scores SET=FILE``): ``(set name, *_scores.json of sipnav evaluate-real --compare [--radius-mm
     R] --out)``, a set once per radius; the radius is the file's ``radius_mm`` (``default_mm`` where it is None;
@@ -231,7 +232,7 @@ def scale_figure(scores: list[tuple[str, Path]], out: Path, default_mm: float = 
 
     if not scores:
         raise ValueError("--scores: expected SET=SCORES_JSON files, got none")
-    table: dict[str, dict[float, dict]] = {}
+    scores_by_set: dict[str, dict[float, dict]] = {}
     names = None
     for name, path in scores:
         try:
@@ -250,17 +251,17 @@ def scale_figure(scores: list[tuple[str, Path]], out: Path, default_mm: float = 
             names = here
         elif here != names:
             raise ValueError(f"--scores {name} {str(path)!r} holds models {here}, the first file {names}")
-        if radius in table.setdefault(name, {}):
+        if radius in scores_by_set.setdefault(name, {}):
             raise ValueError(f"--scores: set {name!r} at {radius:g} mm given twice")
-        table[name][radius] = {"frames": d["frames"], "models": {m["model"]: m["net"] for m in models}}
-    radii = sorted({r for per in table.values() for r in per})
-    if any(sorted(per) != radii for per in table.values()):
+        scores_by_set[name][radius] = {"frames": d["frames"], "models": {m["model"]: m["net"] for m in models}}
+    radii = sorted({r for per in scores_by_set.values() for r in per})
+    if any(sorted(per) != radii for per in scores_by_set.values()):
         raise ValueError(f"--scores: every set needs the same radii {radii}, got "
-                         f"{ {n: sorted(per) for n, per in table.items()} }")
+                         f"{ {n: sorted(per) for n, per in scores_by_set.items()} }")
 
     def mean(model: str, which: list[float]) -> float:
         num = den = 0.0
-        for per in table.values():
+        for per in scores_by_set.values():
             for r in which:
                 net, n = per[r]["models"][model], per[r]["frames"]
                 num += n * 0.5 * (net["dice_pl"] + net["dice_rs"])
@@ -280,7 +281,7 @@ def scale_figure(scores: list[tuple[str, Path]], out: Path, default_mm: float = 
     styles = ["-", "--", ":", "-."]
     for ax, key, title in zip(axes, ("dice_pl", "dice_rs"), ("real PL Dice", "real RS Dice")):
         for i, model in enumerate(names):
-            for j, (name, per) in enumerate(table.items()):
+            for j, (name, per) in enumerate(scores_by_set.items()):
                 ax.plot(radii, [per[r]["models"][model][key] for r in radii], styles[j % 4], marker="o", ms=3,
                         color=f"C{i}", label=f"{model} ({name})")
         ax.axvline(default_mm, color="grey", lw=1)
@@ -294,14 +295,16 @@ def scale_figure(scores: list[tuple[str, Path]], out: Path, default_mm: float = 
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=100)
     plt.close(fig)
-    sets = ", ".join(f"{n} ({next(iter(per.values()))['frames']} frames)" for n, per in table.items())
+    sets = ", ".join(f"{n} ({next(iter(per.values()))['frames']} frames)" for n, per in scores_by_set.items())
     lines = [f"| model | mean (PL + RS) / 2 at {', '.join(f'{r:g}' for r in off)} mm | at {default_mm:g} mm |",
              "|---|---|---|"]
     lines += [f"| {m} | " + " | ".join("-" if x is None else f"{x:.4f}" for x in (v["off_default"], v["default"])) + " |"
               for m, v in summary.items()]
     lines += ["", f"frame-weighted over {sets}"]
-    out.with_suffix(".md").write_text("\n".join(lines) + "\n")
-    return out, {"radii": radii, "summary": summary, "table": table}
+    table_path = Path(table) if table is not None else out.with_suffix(".md")
+    table_path.parent.mkdir(parents=True, exist_ok=True)
+    table_path.write_text("\n".join(lines) + "\n")
+    return out, {"radii": radii, "summary": summary, "scores": scores_by_set, "table_path": table_path}
 
 
 def real_segmentation_figure(data_dir: Path, out: Path, weights: str | None = None) -> tuple[Path, dict]:

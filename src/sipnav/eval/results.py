@@ -393,9 +393,9 @@ JOBS: tuple[Job, ...] = (
           for name, _, weights in _SCALE_NETS),
         ("figure", "scale", *(arg for data, name, label in _SCALE_SETS for r in SCALE_RADII
                               for arg in ("--scores", f"{label}=results/real_eval/scale_{name}_{r}_scores.json")),
-         "--out", "results/figures/lusnet_scale.png")),
+         "--out", "results/figures/lusnet_scale.png", "--table", "results/real_eval/scale_tolerance.md")),
         {"results/figures/lusnet_scale.png": "docs/figures/lusnet_scale.png",
-         "results/figures/lusnet_scale.md": "docs/results/lusnet_scale.md",
+         "results/real_eval/scale_tolerance.md": "docs/results/lusnet_scale.md",
          **{f"results/real_eval/scale_{name}{ext}": f"docs/results/lusnet_scale_{name}{ext}"
             for name in ("validation_50", "more_clips_50", "test") for ext in (".md", "_scores.json")},
          **{f"results/real_eval/scale_sim_{name}.json": f"docs/results/lusnet_scale_sim_{name}.json"
