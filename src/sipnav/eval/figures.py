@@ -277,7 +277,7 @@ def scale_figure(scores: list[tuple[str, Path]], out: Path, default_mm: float = 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2 + 0.14 * len(names) * len(scores_by_set)))
     styles = ["-", "--", ":", "-."]
     for ax, key, title in zip(axes, ("dice_pl", "dice_rs"), ("real PL Dice", "real RS Dice")):
         for i, model in enumerate(names):
@@ -288,9 +288,10 @@ def scale_figure(scores: list[tuple[str, Path]], out: Path, default_mm: float = 
         ax.set_xlabel("face radius the scale is taken from [mm] (the frames' default: 50)")
         ax.set_title(title, fontsize=10)
         ax.grid(alpha=0.3)
-    axes[1].legend(fontsize=7)
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=2, fontsize=7, frameon=False)
     fig.suptitle("Real frames read at a scale that is off: Dice against the assumed probe radius")
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.02 + 0.026 * ((len(labels) + 1) // 2), 1, 1))
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=100)

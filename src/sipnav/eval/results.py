@@ -94,8 +94,7 @@ SCALE_RADII = ("40", "45", "50", "55", "60")
 _SCALE_NETS = (("start", "start: 0.25 x four stages + 0.75 x sixth", SCALE_START),
                *((run, f"+ seventh stage, {label}", f"runs/{run}/model.safetensors") for run, _, label in SCALE_RUNS),
                ("s7z_zoom_0.5", "0.5 x start + 0.5 x zoom 0.7-1.4", "results/scale/s7z_zoom_0.5.safetensors"))
-_SCALE_SETS = (("results/real_labels", "validation", "validation (56 frames)"),
-               ("results/real_labels_more", "more_clips", "later clips (20 frames)"))
+_SCALE_SETS = (("results/real_labels", "validation", "validation"), ("results/real_labels_more", "more_clips", "later clips"))
 
 
 def _scale_eval(data: str, split: str, name: str, radius: str | None, prior: bool = False) -> tuple[str, ...]:
@@ -398,6 +397,8 @@ JOBS: tuple[Job, ...] = (
          "results/real_eval/scale_tolerance.md": "docs/results/lusnet_scale.md",
          **{f"results/real_eval/scale_{name}{ext}": f"docs/results/lusnet_scale_{name}{ext}"
             for name in ("validation_50", "more_clips_50", "test") for ext in (".md", "_scores.json")},
+         **{f"results/real_eval/scale_{name}_{r}_scores.json": f"docs/results/lusnet_scale_{name}_{r}_scores.json"
+            for _, name, _ in _SCALE_SETS for r in SCALE_RADII if r != "50"},
          **{f"results/real_eval/scale_sim_{name}.json": f"docs/results/lusnet_scale_sim_{name}.json"
             for name, _, _ in _SCALE_NETS}},
         long=True, requires={STAGE4: STAGE4_SHA256, STAGE6: STAGE6_SHA256}),
