@@ -11,12 +11,12 @@ import pytest
 import torch
 
 from sipnav.cli import main
+from sipnav.eval.fan_marks import synthetic_scan
 from sipnav.lusnet.data import network_grid
 from sipnav.lusnet.infer import Segmenter, export_onnx
 from sipnav.lusnet.model import LUSNet, LUSNetConfig
 from sipnav.lusnet.weights import save_lusnet
 from sipnav.perception.fan import Fan, covering_grid, mm_per_px
-from test_fan import synthetic_frame
 
 #: A 160 mm deep, 80 deg wide fan: deeper and (at depth) wider than the network's 100 mm / 70 deg grid.
 DEEP = Fan(apex_x=240.0, apex_y=-120.0, theta_left=math.radians(-40), theta_right=math.radians(40),
@@ -50,7 +50,7 @@ def test_covering_grid_keeps_the_pixel_size_and_holds_the_whole_fan():
 
 
 def test_a_deep_wide_scan_is_segmented_to_its_bottom_and_edges_only_with_the_covering_grid(weights):
-    frame = synthetic_frame(DEEP, ui=False)
+    frame = synthetic_scan(DEEP, ui=False)
     r, a = DEEP.polar(*np.meshgrid(np.arange(480), np.arange(420)))
     s = mm_per_px(DEEP, DEPTH_MM)
     z_mm = r * s * np.cos(a) - DEEP.r_inner * s  # the probe frame's depth below the face's centre
@@ -70,7 +70,7 @@ def test_a_deep_wide_scan_is_segmented_to_its_bottom_and_edges_only_with_the_cov
 
 def test_mirrored_test_time_augmentation_averages_the_frame_and_its_mirror(weights):
     seg = Segmenter(weights, backend="torch", threads=1)
-    frame = synthetic_frame(DEEP, seed=3, ui=False)
+    frame = synthetic_scan(DEEP, seed=3, ui=False)
     mirror_fan = Fan(DEEP.shape[1] - 1 - DEEP.apex_x, DEEP.apex_y, -DEEP.theta_right, -DEEP.theta_left,
                      DEEP.r_inner, DEEP.r_outer, DEEP.shape)
     both = seg.predict_physical(frame, fan=DEEP, depth_mm=DEPTH_MM, flip=True).prob
@@ -85,7 +85,7 @@ def test_mirrored_test_time_augmentation_averages_the_frame_and_its_mirror(weigh
 def _clip(path, n=8):
     vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10, (DEEP.shape[1], DEEP.shape[0]))
     for k in range(n):
-        vw.write(cv2.cvtColor(synthetic_frame(DEEP, seed=k), cv2.COLOR_GRAY2BGR))
+        vw.write(cv2.cvtColor(synthetic_scan(DEEP, seed=k), cv2.COLOR_GRAY2BGR))
     vw.release()
 
 
@@ -277,7 +277,7 @@ def test_an_onnx_export_of_fixed_size_still_segments_cropped_to_the_grid(tmp_pat
     fixed = tmp_path / "fixed.onnx"
     torch.onnx.export(model.eval(), (torch.zeros(1, 1, 256, 256),), str(fixed), input_names=["image"],
                       output_names=["logits"], opset_version=17, dynamo=False)
-    frame = synthetic_frame(DEEP, ui=False)
+    frame = synthetic_scan(DEEP, ui=False)
     old = Segmenter(weights, backend="onnx", onnx_path=fixed, threads=1)
     assert old.fixed_size == (256, 256) and Segmenter(weights, backend="onnx", threads=1).fixed_size is None
     got = old.predict_physical(frame, fan=DEEP, depth_mm=DEPTH_MM).prob
