@@ -356,7 +356,7 @@ def test_scale_figure_weights_each_set_by_its_frames_and_reads_the_radius_from_t
     # old, away from 50 mm: big (30 frames) 0.65 and 0.75, small (10) 0.6 and 0.7 -> (30 * 1.4 + 10 * 1.3) / 80
     assert drawn["summary"]["old"]["off_default"] == pytest.approx((30 * (0.65 + 0.75) + 10 * (0.6 + 0.7)) / 80)
     assert drawn["summary"]["new"]["default"] == pytest.approx(0.85)
-    assert "| new | 0.7750 | 0.8500 |" in (tmp_path / "s.md").read_text()
+    assert "| new | 0.77500 | 0.85000 |" in (tmp_path / "s.md").read_text()
     _, again = scale_figure(files, tmp_path / "s.png", table=tmp_path / "t" / "tol.md")
     assert again["table_path"].read_text() == (tmp_path / "s.md").read_text()
     with pytest.raises(ValueError, match="given twice"):
@@ -370,6 +370,22 @@ def test_scale_figure_weights_each_set_by_its_frames_and_reads_the_radius_from_t
     deep.write_text(json.dumps({"radius_mm": None, "depth_mm": 120, "frames": 3, "models": []}))
     with pytest.raises(ValueError, match="from a depth"):
         scale_figure([("d", deep)], tmp_path / "s.png")
+    old = tmp_path / "old.json"  # written before the scores named their scale: which radius is unknown
+    old.write_text(json.dumps({"frames": 3, "models": []}))
+    with pytest.raises(ValueError, match="'depth_mm' and 'radius_mm'"):
+        scale_figure([("o", old)], tmp_path / "s.png")
+    twice = write("twice", 40, 5, {"old": (0.1, 0.1)})
+    data = json.loads(twice.read_text())
+    twice.write_text(json.dumps(data | {"models": data["models"] * 2}))
+    with pytest.raises(ValueError, match="names a model twice"):
+        scale_figure([("t", twice)], tmp_path / "s.png")
+    fewer = write("big", 45, 29, {"old": (0.6, 0.7), "new": (0.7, 0.8)})
+    with pytest.raises(ValueError, match="29 frames, the set's other files 30"):
+        scale_figure(files + [("big", fewer)], tmp_path / "s.png")
+    # the reference radius is only left out of the tolerance: files without a radius were still read at 50 mm
+    _, at40 = scale_figure(files, tmp_path / "s.png", default_mm=40.0, table=tmp_path / "r40.md")
+    assert at40["radii"] == [40.0, 50.0, 60.0]
+    assert at40["summary"]["new"]["default"] == pytest.approx(0.75)  # (0.7 + 0.8) / 2 at 40 mm
     assert main(["figure", "scale", "--scores", f"big={files[0][1]}", "--scores", "big=/nope.json",
                  "--out", str(tmp_path / "t.png")]) == 2
     assert "--scores 'big=/nope.json'" in capsys.readouterr().err and not (tmp_path / "t.png").exists()

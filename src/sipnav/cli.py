@@ -1106,7 +1106,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = fig.add_parser("scale", help="real-frame Dice against the probe radius the frames' scale is taken from")
     p.add_argument("--scores", action="append", required=True,
                    help="SET=SCORES_JSON (repeatable, a set once per radius): sipnav evaluate-real --compare [--radius-mm R] --out")
-    p.add_argument("--default-mm", type=float, default=50.0, help="the radius a file without --radius-mm was read at")
+    p.add_argument("--default-mm", type=float, default=50.0,
+                   help="the reference radius, left out of the tolerance (files without --radius-mm were read at 50)")
     p.add_argument("--out", default="docs/figures/lusnet_scale.png")
     p.add_argument("--table", default=None, help="where the scale-tolerance table goes (default: --out with .md)")
     p.set_defaults(func=cmd_figure_scale)

@@ -225,10 +225,14 @@ def scale_figure(scores: list[tuple[str, Path]], out: Path, default_mm: float = 
     radius but ``default_mm`` (the scale tolerance) and at ``default_mm``.
 
     ``scores`` (``--scores SET=FILE``): ``(set name, *_scores.json of sipnav evaluate-real --compare [--radius-mm
-    R] --out)``, a set once per radius; the radius is the file's ``radius_mm`` (``default_mm`` where it is None;
-    a file scaled from ``depth_mm`` is refused). Every file must hold the same models. Returns ``(out, the data)``.
+    R] --out)``, a set once per radius, its frames the same in each; the radius is the file's ``radius_mm``
+    (:data:`~sipnav.perception.fan.DEFAULT_FACE_RADIUS_MM` where it is None, as evaluate-real read them; a file
+    scaled from ``depth_mm`` is refused). Every file must hold the same models, each once. ``default_mm``: the
+    reference radius, left out of the tolerance. Returns ``(out, the data)``.
     """
     import json
+
+    from ..perception.fan import DEFAULT_FACE_RADIUS_MM
 
     if not scores:
         raise ValueError("--scores: expected SET=SCORES_JSON files, got none")
@@ -240,20 +244,27 @@ def scale_figure(scores: list[tuple[str, Path]], out: Path, default_mm: float = 
         except (OSError, ValueError) as exc:
             raise ValueError(f"--scores {name} {str(path)!r} is not a readable JSON file: {exc}") from exc
         models = d.get("models") if isinstance(d, dict) else None
-        if not isinstance(models, list) or not isinstance(d.get("frames"), int):
-            raise ValueError(f"--scores {name} {str(path)!r}: expected 'models' and 'frames' (sipnav evaluate-real "
-                             f"--compare --out)")
-        if d.get("depth_mm") is not None:
+        if not isinstance(models, list) or not isinstance(d.get("frames"), int) or not {"depth_mm", "radius_mm"} <= d.keys():
+            raise ValueError(f"--scores {name} {str(path)!r}: expected 'models', 'frames', 'depth_mm' and 'radius_mm' "
+                             f"(sipnav evaluate-real --compare --out; files written before they named their scale: "
+                             f"score again)")
+        if d["depth_mm"] is not None:
             raise ValueError(f"--scores {name} {str(path)!r} was scaled from a depth ({d['depth_mm']} mm), not a radius")
-        radius = float(d.get("radius_mm") or default_mm)
+        radius = float(DEFAULT_FACE_RADIUS_MM if d["radius_mm"] is None else d["radius_mm"])
         here = [m["model"] for m in models]
+        if len(set(here)) != len(here):
+            raise ValueError(f"--scores {name} {str(path)!r} names a model twice: {here}")
         if names is None:
             names = here
         elif here != names:
             raise ValueError(f"--scores {name} {str(path)!r} holds models {here}, the first file {names}")
-        if radius in scores_by_set.setdefault(name, {}):
+        per = scores_by_set.setdefault(name, {})
+        if radius in per:
             raise ValueError(f"--scores: set {name!r} at {radius:g} mm given twice")
-        scores_by_set[name][radius] = {"frames": d["frames"], "models": {m["model"]: m["net"] for m in models}}
+        if per and next(iter(per.values()))["frames"] != d["frames"]:
+            raise ValueError(f"--scores {name} {str(path)!r}: {d['frames']} frames, the set's other files "
+                             f"{next(iter(per.values()))['frames']}")
+        per[radius] = {"frames": d["frames"], "models": {m["model"]: m["net"] for m in models}}
     radii = sorted({r for per in scores_by_set.values() for r in per})
     if any(sorted(per) != radii for per in scores_by_set.values()):
         raise ValueError(f"--scores: every set needs the same radii {radii}, got "
@@ -285,7 +296,7 @@ def scale_figure(scores: list[tuple[str, Path]], out: Path, default_mm: float = 
                 ax.plot(radii, [per[r]["models"][model][key] for r in radii], styles[j % 4], marker="o", ms=3,
                         color=f"C{i}", label=f"{model} ({name})")
         ax.axvline(default_mm, color="grey", lw=1)
-        ax.set_xlabel("face radius the scale is taken from [mm] (the frames' default: 50)")
+        ax.set_xlabel(f"face radius the scale is taken from [mm] (reference: {default_mm:g})")
         ax.set_title(title, fontsize=10)
         ax.grid(alpha=0.3)
     handles, labels = axes[0].get_legend_handles_labels()
@@ -299,7 +310,7 @@ def scale_figure(scores: list[tuple[str, Path]], out: Path, default_mm: float = 
     sets = ", ".join(f"{n} ({next(iter(per.values()))['frames']} frames)" for n, per in scores_by_set.items())
     lines = [f"| model | mean (PL + RS) / 2 at {', '.join(f'{r:g}' for r in off)} mm | at {default_mm:g} mm |",
              "|---|---|---|"]
-    lines += [f"| {m} | " + " | ".join("-" if x is None else f"{x:.4f}" for x in (v["off_default"], v["default"])) + " |"
+    lines += [f"| {m} | " + " | ".join("-" if x is None else f"{x:.5f}" for x in (v["off_default"], v["default"])) + " |"
               for m, v in summary.items()]
     lines += ["", f"frame-weighted over {sets}"]
     table_path = Path(table) if table is not None else out.with_suffix(".md")

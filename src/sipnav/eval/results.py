@@ -386,13 +386,14 @@ JOBS: tuple[Job, ...] = (
         ("interpolate-weights", "--base", SCALE_START, "--tuned", "runs/s7z_zoom/model.safetensors", "--alpha", "0.5",
          "--out", "results/scale/s7z_zoom_0.5.safetensors"),
         *(_scale_eval(data, "validation", f"{name}_{r}", r) for data, name, _ in _SCALE_SETS for r in SCALE_RADII),
-        _scale_eval("results/real_labels", "test", "test", None, prior=True),
         ("dataset", "generate", "--subjects", HUMANS, "--per-subject", "60", "--seed", "7", "--out", "results/dataset_eval"),
         *(("evaluate", "--weights", weights, "--data", "results/dataset_eval", "--out", f"results/real_eval/scale_sim_{name}.json")
           for name, _, weights in _SCALE_NETS),
         ("figure", "scale", *(arg for data, name, label in _SCALE_SETS for r in SCALE_RADII
                               for arg in ("--scores", f"{label}=results/real_eval/scale_{name}_{r}_scores.json")),
-         "--out", "results/figures/lusnet_scale.png", "--table", "results/real_eval/scale_tolerance.md")),
+         "--out", "results/figures/lusnet_scale.png", "--table", "results/real_eval/scale_tolerance.md"),
+        # last, and only reported: everything the rule decides on is written above
+        _scale_eval("results/real_labels", "test", "test", None, prior=True)),
         {"results/figures/lusnet_scale.png": "docs/figures/lusnet_scale.png",
          "results/real_eval/scale_tolerance.md": "docs/results/lusnet_scale.md",
          **{f"results/real_eval/scale_{name}{ext}": f"docs/results/lusnet_scale_{name}{ext}"
