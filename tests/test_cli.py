@@ -21,6 +21,10 @@ def test_bad_arguments_exit_2_with_a_reason(tmp_path, capsys):
     assert "unknown subject(s) ['nobody']" in capsys.readouterr().err
     assert main(["evaluate", "--weights", str(tmp_path / "none.safetensors"), "--data", str(tmp_path)]) == 2
     assert "does not exist" in capsys.readouterr().err
+    for zoom, said in (("1.2,0.9", "zoom=(1.2, 0.9) must be (low, high) with 0 < low <= high"),
+                       ("abc", "--zoom='abc': expected LOW,HIGH")):
+        assert main(["train", "--zoom", zoom, "--out", str(tmp_path / "run")]) == 2
+        assert said in capsys.readouterr().err and not (tmp_path / "run").exists()
 
 
 def test_bench_control_prints_json_last(capsys):

@@ -123,9 +123,7 @@ def _zoom(text: str) -> tuple[float, float]:
         lo, hi = (float(v) for v in text.split(","))
     except ValueError:
         raise CliError(f"--zoom={text!r}: expected LOW,HIGH (e.g. 0.85,1.35)") from None
-    if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo <= hi):
-        raise CliError(f"--zoom={text!r}: expected 0 < LOW <= HIGH")
-    return lo, hi
+    return lo, hi  # the range itself is TrainConfig's to check (0 < LOW <= HIGH)
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -388,8 +386,6 @@ def cmd_export_onnx(args: argparse.Namespace) -> int:
 
 def cmd_interpolate_weights(args: argparse.Namespace) -> int:
     from .lusnet.weights import interpolate_lusnet, save_lusnet
-
-    import math
 
     if not math.isfinite(args.alpha) or not 0.0 <= args.alpha <= 1.0:
         raise CliError(f"--alpha={args.alpha!r}: expected a number in [0, 1] (0 = the --base weights, 1 = --tuned)")

@@ -136,6 +136,19 @@ REAL_SIP_STEMS = (
 )
 
 
+def _read_json_object(path: Path, what: str) -> dict:
+    """The JSON object in ``path``; a ValueError naming ``what`` (the option it came from) and the file otherwise."""
+    import json
+
+    try:
+        d = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"{what} {str(path)!r} is not a readable JSON file: {exc}") from exc
+    if not isinstance(d, dict):
+        raise ValueError(f"{what} {str(path)!r}: expected a JSON object, got {type(d).__name__}")
+    return d
+
+
 def interpolation_figure(points: list[tuple[str, Path]], scores: list[tuple[str, Path]], out: Path,
                          full: Path | None = None, margin: float = 0.01,
                          tags: list[str] | None = None) -> tuple[Path, dict]:
@@ -148,19 +161,8 @@ def interpolation_figure(points: list[tuple[str, Path]], scores: list[tuple[str,
     that the speed issue allows. ``tags`` (``--tags``): a short name per point written beside it (default: the
     labels). Returns ``(out, the plotted data)``.
     """
-    import json
-
-    def read(path: Path, what: str) -> dict:
-        try:
-            d = json.loads(Path(path).read_text())
-        except (OSError, ValueError) as exc:
-            raise ValueError(f"{what} {str(path)!r} is not a readable JSON file: {exc}") from exc
-        if not isinstance(d, dict):
-            raise ValueError(f"{what} {str(path)!r}: expected a JSON object, got {type(d).__name__}")
-        return d
-
     def sim_pl(path: Path, what: str) -> float:
-        d = read(path, what)
+        d = _read_json_object(path, what)
         if not {"dice_pl", "dice_rs"} <= d.keys():
             raise ValueError(f"{what} {str(path)!r}: expected 'dice_pl' and 'dice_rs' (sipnav evaluate --out), "
                              f"got keys {sorted(d)}")
@@ -177,7 +179,7 @@ def interpolation_figure(points: list[tuple[str, Path]], scores: list[tuple[str,
     limit = None if full is None else sim_pl(full, "--full") - margin
     real = {}
     for name, path in scores:
-        models = read(path, f"--scores {name!r}").get("models")
+        models = _read_json_object(path, f"--scores {name!r}").get("models")
         if not isinstance(models, list):
             raise ValueError(f"--scores {name!r} {str(path)!r}: expected a 'models' list (sipnav evaluate-real "
                              f"--compare --out), got {type(models).__name__}")
@@ -230,8 +232,6 @@ def scale_figure(scores: list[tuple[str, Path]], out: Path, default_mm: float = 
     scaled from ``depth_mm`` is refused). Every file must hold the same models, each once. ``default_mm``: the
     reference radius, left out of the tolerance. Returns ``(out, the data)``.
     """
-    import json
-
     from ..perception.fan import DEFAULT_FACE_RADIUS_MM
 
     if not scores:
@@ -239,11 +239,8 @@ def scale_figure(scores: list[tuple[str, Path]], out: Path, default_mm: float = 
     scores_by_set: dict[str, dict[float, dict]] = {}
     names = None
     for name, path in scores:
-        try:
-            d = json.loads(Path(path).read_text())
-        except (OSError, ValueError) as exc:
-            raise ValueError(f"--scores {name} {str(path)!r} is not a readable JSON file: {exc}") from exc
-        models = d.get("models") if isinstance(d, dict) else None
+        d = _read_json_object(path, f"--scores {name}")
+        models = d.get("models")
         if not isinstance(models, list) or not isinstance(d.get("frames"), int) or not {"depth_mm", "radius_mm"} <= d.keys():
             raise ValueError(f"--scores {name} {str(path)!r}: expected 'models', 'frames', 'depth_mm' and 'radius_mm' "
                              f"(sipnav evaluate-real --compare --out; files written before they named their scale: "
