@@ -97,6 +97,25 @@ _SCALE_NETS = (("start", "start: 0.25 x four stages + 0.75 x sixth", SCALE_START
 _SCALE_SETS = (("results/real_labels", "validation", "validation"), ("results/real_labels_more", "more_clips", "later clips"))
 
 
+#: The real labelled sets, the simulated training set and the teacher's pseudo-labels that the sixth and seventh
+#: stages build before they train.
+_BUILD_REAL = ("label", "build", "--splits", REAL_SPLITS, "--out", "results/real_labels")
+_BUILD_MORE = ("label", "build", "--annotations", MORE_CLIPS, "--splits", REAL_SPLITS, "--out", "results/real_labels_more")
+_DR2 = ("dataset", "generate", "--randomise", "--per-subject", "300", "--seed", "11", "--out", "results/dataset_dr2")
+_PSEUDO_R2 = ("pseudo-label", "--weights", "src/sipnav/data/lusnet_full.safetensors", "--every", "5", "--exclude-people",
+              REAL_TEST, "--threads", "1", "--out", "results/pseudo_r2", "--force")
+
+
+def _stage_train(init: str, distill: str, mix: str, seed: str, threads: str, run: str, *extra: str) -> tuple[str, ...]:
+    """The sixth stage's recipe (the full model teaching on the simulated frames, the labelled and pseudo-labelled
+    real frames on their labels; 8 epochs at lr 5e-5), from ``init`` into ``runs/<run>``; ``extra`` options
+    before ``--out``."""
+    return ("train", "--data", "results/dataset_dr2", "--init", init, "--teacher",
+            "src/sipnav/data/lusnet_full.safetensors", "--distill", distill, "--distill-on", "sim", "--mix", mix,
+            "--mix-subjects", REAL_VALIDATION, "--mix-repeat", "8", "--pseudo", "results/pseudo_r2", "--epochs", "8",
+            "--lr", "5e-5", "--seed", seed, "--threads", threads, *extra, "--out", f"runs/{run}", "--resume")
+
+
 def _scale_eval(data: str, split: str, name: str, radius: str | None, prior: bool = False) -> tuple[str, ...]:
     return ("evaluate-real", "--data", data, "--split", split, *(() if prior else ("--prior-split", "")),
             *(() if radius in (None, "50") else ("--radius-mm", radius)), "--threads", "1",
@@ -303,18 +322,13 @@ JOBS: tuple[Job, ...] = (
         # each once with the labelled set the four-stage network was trained on and once with the later clips'
         # frames added; judged as the fifth stage was, and on the later clips' frames where a network never
         # trained on their labels; the test frames only reported
-        ("label", "build", "--splits", REAL_SPLITS, "--out", "results/real_labels"),
-        ("label", "build", "--annotations", MORE_CLIPS, "--splits", REAL_SPLITS, "--out", "results/real_labels_more"),
+        _BUILD_REAL,
+        _BUILD_MORE,
         ("label", "build", "--annotations", "data/lus_real_labels/annotations", "--annotations", MORE_CLIPS,
          "--splits", REAL_SPLITS, "--out", "results/real_labels_all"),
-        ("dataset", "generate", "--randomise", "--per-subject", "300", "--seed", "11", "--out", "results/dataset_dr2"),
-        ("pseudo-label", "--weights", "src/sipnav/data/lusnet_full.safetensors", "--every", "5", "--exclude-people",
-         REAL_TEST, "--threads", "1", "--out", "results/pseudo_r2", "--force"),
-        *(("train", "--data", "results/dataset_dr2", "--init", STAGE4, "--teacher",
-           "src/sipnav/data/lusnet_full.safetensors", "--distill", distill, "--distill-on", "sim", "--mix", mix,
-           "--mix-subjects", REAL_VALIDATION, "--mix-repeat", "8", "--pseudo", "results/pseudo_r2", "--epochs", "8",
-           "--lr", "5e-5", "--seed", "4", "--threads", threads, "--out", f"runs/{run}", "--resume")
-          for run, distill, mix, threads, _ in STAGE6_RUNS),
+        _DR2,
+        _PSEUDO_R2,
+        *(_stage_train(STAGE4, distill, mix, "4", threads, run) for run, distill, mix, threads, _ in STAGE6_RUNS),
         *(("evaluate-real", "--data", data, "--split", split, *extra, "--threads", "1",
            "--compare", "full model (8, 16, 32, 48)=src/sipnav/data/lusnet_full.safetensors",
            "--compare", f"four stages (4, 8, 16, 24)={STAGE4}",
@@ -339,8 +353,8 @@ JOBS: tuple[Job, ...] = (
         # labels at the weight chosen; chosen by the rule of the fifth and sixth stages (the simulated humans within
         # 0.01 of the full model, both validation sets no worse than the four-stage network), the largest weight that
         # passes; the test frames only reported. The shipped network is the one at 0.75 (tests/test_lusnet.py)
-        ("label", "build", "--splits", REAL_SPLITS, "--out", "results/real_labels"),
-        ("label", "build", "--annotations", MORE_CLIPS, "--splits", REAL_SPLITS, "--out", "results/real_labels_more"),
+        _BUILD_REAL,
+        _BUILD_MORE,
         *(("interpolate-weights", "--base", STAGE4, "--tuned", tuned, "--alpha", a, "--out", weights)
           for _, _, weights, _, (tuned, a) in _WISE_MIXES),
         *(("evaluate-real", "--data", data, "--split", split, *extra, "--threads", "1",
@@ -372,17 +386,13 @@ JOBS: tuple[Job, ...] = (
         # estimate spans 13 %, fan_marks): a seventh stage with the zoom augmentation widened, against a control
         # with the zoom of before, scored at five assumed radii on both validation sets (figure scale), on the
         # simulated humans, and (only reported) on the test frames at the default radius
-        ("label", "build", "--splits", REAL_SPLITS, "--out", "results/real_labels"),
-        ("label", "build", "--annotations", MORE_CLIPS, "--splits", REAL_SPLITS, "--out", "results/real_labels_more"),
-        ("dataset", "generate", "--randomise", "--per-subject", "300", "--seed", "11", "--out", "results/dataset_dr2"),
-        ("pseudo-label", "--weights", "src/sipnav/data/lusnet_full.safetensors", "--every", "5", "--exclude-people",
-         REAL_TEST, "--threads", "1", "--out", "results/pseudo_r2", "--force"),
+        _BUILD_REAL,
+        _BUILD_MORE,
+        _DR2,
+        _PSEUDO_R2,
         ("interpolate-weights", "--base", STAGE4, "--tuned", STAGE6, "--alpha", "0.75", "--out", SCALE_START),
-        *(("train", "--data", "results/dataset_dr2", "--init", SCALE_START, "--teacher",
-           "src/sipnav/data/lusnet_full.safetensors", "--distill", "1.0", "--distill-on", "sim", "--mix",
-           "results/real_labels", "--mix-subjects", REAL_VALIDATION, "--mix-repeat", "8", "--pseudo",
-           "results/pseudo_r2", "--epochs", "8", "--lr", "5e-5", "--seed", "5", "--threads", "1", "--zoom", zoom,
-           "--out", f"runs/{run}", "--resume") for run, zoom, _ in SCALE_RUNS),
+        *(_stage_train(SCALE_START, "1.0", "results/real_labels", "5", "1", run, "--zoom", zoom)
+          for run, zoom, _ in SCALE_RUNS),
         ("interpolate-weights", "--base", SCALE_START, "--tuned", "runs/s7z_zoom/model.safetensors", "--alpha", "0.5",
          "--out", "results/scale/s7z_zoom_0.5.safetensors"),
         *(_scale_eval(data, "validation", f"{name}_{r}", r) for data, name, _ in _SCALE_SETS for r in SCALE_RADII),
