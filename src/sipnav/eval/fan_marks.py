@@ -154,9 +154,9 @@ def fan_mark_study(seeds: int = 3, kinds: tuple[str, ...] = MARKS,
     keys = ("apex_px", "edge_deg", "scale_face_pct", "scale_depth_pct")
     summary = {}
     for kind in kinds:
-        ok = [r for r in rows if r["kind"] == kind and "failed" not in r]
-        summary[kind] = {"frames": sum(r["kind"] == kind for r in rows),
-                         "failed": sum(r["kind"] == kind and "failed" in r for r in rows)}
+        mine = [r for r in rows if r["kind"] == kind]
+        ok = [r for r in mine if "failed" not in r]
+        summary[kind] = {"frames": len(mine), "failed": len(mine) - len(ok)}
         for k in keys:
             v = np.abs([r[k] for r in ok])
             summary[kind][k] = ({"median": float(np.median(v)), "max": float(np.max(v))} if ok
@@ -165,12 +165,12 @@ def fan_mark_study(seeds: int = 3, kinds: tuple[str, ...] = MARKS,
 
 
 def clip_fans(clips_dir: str | Path, pattern: str = "*", frames: int = 12) -> dict:
-    """The fan of ``frames`` frames spread through each video in ``clips_dir`` whose name matches ``pattern``
+    """The fan of ``frames`` frames spread through each video in ``clips_dir`` (:func:`~sipnav.lusnet.video.spread_frames`) whose name matches ``pattern``
     (a glob): per clip the median face radius ``r_inner`` and depth ``r_outer - r_inner`` in px and how many
     frames showed a fan, and over the clips the range of those medians. Raises ``ValueError`` when no clip
     matches or none shows a fan."""
-    from ..lusnet.segment_files import VIDEO_SUFFIXES, iter_frames
-    from ..lusnet.video import frame_count
+    from ..lusnet.segment_files import VIDEO_SUFFIXES
+    from ..lusnet.video import spread_frames
 
     if isinstance(frames, bool) or not isinstance(frames, int) or frames < 1:
         raise ValueError(f"frames={frames!r}: expected an integer >= 1")
@@ -179,13 +179,15 @@ def clip_fans(clips_dir: str | Path, pattern: str = "*", frames: int = 12) -> di
         raise ValueError(f"clips_dir={str(clips_dir)!r}: no video matches {pattern!r}")
     clips = {}
     for path in paths:
-        every = max(1, frame_count(path) // frames)
         found = []
-        for _, img in iter_frames([path], every):
-            try:
-                found.append(detect_fan(img))
-            except FanError:
-                continue
+        try:
+            for img in spread_frames(path, frames):
+                try:
+                    found.append(detect_fan(img))
+                except FanError:
+                    continue
+        except ValueError:  # no decodable frame: a clip without a fan, as one whose frames show none
+            pass
         if found:
             clips[path.name] = {"frames": len(found), "r_inner_px": float(np.median([f.r_inner for f in found])),
                                 "depth_px": float(np.median([f.depth_px for f in found]))}

@@ -4,12 +4,13 @@ happens to hide its border)."""
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-__all__ = ["brightest_frame", "frame_count"]
+__all__ = ["brightest_frame", "frame_count", "spread_frames"]
 
 
 def frame_count(clip: str | Path) -> int:
@@ -22,15 +23,15 @@ def frame_count(clip: str | Path) -> int:
     return n
 
 
-def brightest_frame(clip: str | Path, samples: int = 24) -> np.ndarray:
-    """Grey ``(H, W)`` uint8: the brightest value of each pixel over ``samples`` frames spread evenly through
-    ``clip``. Raises ``ValueError`` naming the clip when it decodes no frame."""
+def spread_frames(clip: str | Path, samples: int = 24) -> Iterator[np.ndarray]:
+    """Grey ``(H, W)`` uint8 frames: ``samples`` of them spread evenly through ``clip`` (all, if it has fewer),
+    in order; the frames between are only demuxed, not decoded. Raises ``ValueError`` naming the clip when it
+    decodes no frame."""
     n = frame_count(clip)
     if n == 0:
         raise ValueError(f"clip {str(clip)!r}: no decodable frames")
     want = set(np.linspace(0, n - 1, min(samples, n)).astype(int).tolist())
     cap = cv2.VideoCapture(str(clip))
-    acc = None
     try:
         for k in range(n):
             if k not in want:  # skipped frames are only demuxed, not decoded
@@ -40,10 +41,17 @@ def brightest_frame(clip: str | Path, samples: int = 24) -> np.ndarray:
             ok, f = cap.read()
             if not ok:
                 break
-            g = cv2.cvtColor(f, cv2.COLOR_BGR2GRAY)
-            acc = g if acc is None else np.maximum(acc, g)
+            yield cv2.cvtColor(f, cv2.COLOR_BGR2GRAY)
     finally:
         cap.release()
+
+
+def brightest_frame(clip: str | Path, samples: int = 24) -> np.ndarray:
+    """Grey ``(H, W)`` uint8: the brightest value of each pixel over ``samples`` frames spread evenly through
+    ``clip`` (:func:`spread_frames`). Raises ``ValueError`` naming the clip when it decodes no frame."""
+    acc = None
+    for g in spread_frames(clip, samples):
+        acc = g if acc is None else np.maximum(acc, g)
     if acc is None:
         raise ValueError(f"clip {str(clip)!r}: no decodable frames")
     return acc
