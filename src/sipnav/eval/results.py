@@ -383,7 +383,7 @@ JOBS: tuple[Job, ...] = (
         long=True, requires={STAGE4: STAGE4_SHA256, STAGE6: STAGE6_SHA256, STAGE6_ALL: STAGE6_ALL_SHA256}),
     Job("lusnet_scale", (
         # real frames reach the network at a scale that is off (the face radius is assumed; within one scanner its
-        # estimate spans 13 %, fan_marks): a seventh stage with the zoom augmentation widened, against a control
+        # estimate spans 12.5 %, fan_marks): a seventh stage with the zoom augmentation widened, against a control
         # with the zoom of before, scored at five assumed radii on both validation sets (figure scale), on the
         # simulated humans, and (only reported) on the test frames at the default radius
         _BUILD_REAL,
