@@ -102,7 +102,8 @@ def cmd_dataset_generate(args: argparse.Namespace) -> int:
 
     manifest = generate_dataset(subjects, Path(args.out), args.per_subject, seed=args.seed,
                                 sampling=PoseSampling.randomised() if args.randomise and args.views == "turned" else None,
-                                scanner=ScannerSampling() if args.randomise else None)
+                                scanner=(ScannerSampling.varied() if args.shadows == "varied" else ScannerSampling())
+                                if args.randomise else None)
     print(f"wrote {args.per_subject * len(subjects)} samples; manifest {manifest}")
     return 0
 
@@ -197,6 +198,26 @@ def cmd_capacity(args: argparse.Namespace) -> int:
     print((Path(args.out) / "capacity.md").read_text())
     print(json.dumps({r["variant"]: {k: r[k] for k in ("dice_pl", "dice_rs", "pl_line_mm", "onnx_ms_1_thread")}
                       for r in res["rows"]}))
+    return 0
+
+
+def cmd_source_study(args: argparse.Namespace) -> int:
+    from .lusnet.data import DatasetError
+    from .lusnet.sources import SourceStudyConfig, source_study
+
+    for flag, value in (("--data", args.data), ("--real", args.real)):
+        if not (Path(value) / "manifest.csv").is_file():
+            raise CliError(f"{flag}={value!r} is not a data set folder (no manifest.csv)")
+    ks = tuple(int(k) for k in _names(args.ks)) if args.ks else (1, 2)
+    cfg = _config(SourceStudyConfig, widths=_widths(args.widths), base_epochs=args.base_epochs,
+                  adapt_epochs=args.adapt_epochs, mix_repeat=args.mix_repeat, adapt_sim_frames=args.adapt_sim_frames,
+                  ks=ks, max_rotations=args.max_rotations, threads=args.threads, seed=args.seed)
+    try:
+        source_study(Path(args.data), Path(args.real), Path(args.out), _names(args.sources) if args.sources else None,
+                     cfg, final_people=tuple(_names(args.final_people)) if args.final_people else (), final=args.final)
+    except (ValueError, DatasetError) as exc:
+        raise CliError(str(exc)) from exc
+    print((Path(args.out) / "sources.md").read_text())
     return 0
 
 
@@ -920,6 +941,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--views", choices=("turned", "paper"), default="turned",
                    help="with --randomise: turned (default: turned about the beam, 15%% transverse) or paper "
                         "(the paper's longitudinal views only, as the randomised sets before them)")
+    p.add_argument("--shadows", choices=("strong", "varied"), default="strong",
+                   help="with --randomise: strong (default: the subjects' own rib shadows) or varied (faint, "
+                        "partly transmitting shadows under thick, bright chest walls at high gain, and 10%% more "
+                        "views without a rib in the sector)")
     p.set_defaults(func=cmd_dataset_generate)
     p = ds.add_parser("import", help="import an image folder and one mask folder per class into sipnav's layout")
     p.add_argument("--images", required=True, type=Path)
@@ -1067,6 +1092,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", default="results/capacity")
     p.set_defaults(func=cmd_capacity)
+
+    p = sub.add_parser("source-study", help="leave-one-source-out: out of the box on an unseen scanner, then adapted "
+                                            "on k of its people, bootstrap intervals over people")
+    p.add_argument("--data", required=True, help="simulated training set (sipnav dataset generate)")
+    p.add_argument("--real", default="results/real_labels", help="labelled real set (sipnav label build)")
+    p.add_argument("--sources", default=None, help="held-out sources, comma-separated (default: every source)")
+    p.add_argument("--final-people", default=None,
+                   help="the frozen final test people: in no fit and no score unless --final")
+    p.add_argument("--final", action="store_true",
+                   help="score the final people once (adapted on the source's other people); after every choice")
+    p.add_argument("--widths", default="16,32,64,128,256", help="channels per level of the network trained (default: %(default)s)")
+    p.add_argument("--base-epochs", type=int, default=4, help="epochs of the out-of-the-box training (default: %(default)s)")
+    p.add_argument("--adapt-epochs", type=int, default=4, help="epochs of each adaptation (default: %(default)s)")
+    p.add_argument("--mix-repeat", type=int, default=6, help="draws of each real frame per epoch (default: %(default)s)")
+    p.add_argument("--adapt-sim-frames", type=int, default=200,
+                   help="simulated frames mixed into each adaptation (default: %(default)s)")
+    p.add_argument("--ks", default="1,2", help="numbers of the held-out source's people to adapt on (default: %(default)s)")
+    p.add_argument("--max-rotations", type=int, default=2, help="choices of the k people per k (default: %(default)s)")
+    p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=0, help="seed of every fit (default: %(default)s)")
+    p.add_argument("--out", default="results/source_study", help="output folder, resumable (default: %(default)s)")
+    p.set_defaults(func=cmd_source_study)
 
     p = sub.add_parser("pseudo-label", help="a teacher's surest masks on unlabelled clips, for train --pseudo")
     p.add_argument("--clips", default="../shared/data/lus-real-cc-by/clips", help="folder of unlabelled clips")

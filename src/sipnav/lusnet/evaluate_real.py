@@ -84,7 +84,8 @@ def location_prior(samples, geometry, clips_dir=None, depth_mm: float | None = N
 
 def _scores(pred_pl, pred_rs, masks, s_mm) -> dict:
     d = dice(np.stack([pred_pl, pred_rs]), masks.astype(bool))
-    return {"dice_pl": float(d[0]), "dice_rs": float(d[1]), "pl_line_mm": line_distance_mm(pred_pl, masks[0], s_mm)}
+    return {"dice_pl": float(d[0]), "dice_rs": float(d[1]), "pl_line_mm": line_distance_mm(pred_pl, masks[0], s_mm),
+            "rs_share": float(np.count_nonzero(pred_rs)) / pred_rs.size}  # of the frame painted as shadow
 
 
 def _summary(rows: list[dict], key: str) -> dict:

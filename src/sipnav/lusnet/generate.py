@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import csv
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -86,6 +86,13 @@ class ScannerSampling:
     gain_db, tgc, dynamic_range_db, focus_mm, bandwidth, speckle_reduction, clutter, near_field_reverb,
         display_gamma: the scanner.
     fat_fraction, pleura_irregularity_mm, comet_tails_per_cm, b_lines: the tissue (b_lines: how many).
+    rib_shadow, chest_wall_extra_mm, soft_tissue_echo: the shadows' strength (1 blocks all sound below a rib;
+        lower values let part through, so the shadow holds dim speckle), mm added to the subject's chest wall,
+        and the chest wall's echogenicity; ``None`` keeps the subject's own (the defaults). :meth:`varied`
+        draws faint shadows under thick, bright chest walls at high gain, as some scanners show them.
+    p_rib_free: share of extra views placed so that no rib lies in the sector: a narrow, shallow-angled
+        sector centred in an intercostal space (``None``: none beyond the transverse views of
+        :class:`PoseSampling`), so the network meets frames without any shadow.
     p_default: probability that a chunk keeps the simulator's own probe, scanner and tissue look
         (what the navigation sees), so randomisation widens the training domain without leaving it.
     p_crop, p_text, p_jpeg: probability of each export effect per frame.
@@ -108,16 +115,39 @@ class ScannerSampling:
     pleura_irregularity_mm: tuple[float, float] = (0.1, 1.0)
     comet_tails_per_cm: tuple[float, float] = (0.0, 1.5)
     b_lines: tuple[int, int] = (0, 3)
+    rib_shadow: tuple[float, float] | None = None
+    chest_wall_extra_mm: tuple[float, float] | None = None
+    soft_tissue_echo: tuple[float, float] | None = None
+    p_rib_free: float = 0.0
     chunk: int = 10
     p_default: float = 0.25
     p_crop: float = 0.4
     p_text: float = 0.3
     p_jpeg: float = 0.4
 
+    def __post_init__(self) -> None:
+        for key in ("rib_shadow", "chest_wall_extra_mm", "soft_tissue_echo"):
+            r = getattr(self, key)
+            if r is not None and not (len(r) == 2 and all(math.isfinite(v) for v in r) and 0 <= r[0] <= r[1]):
+                raise ValueError(f"ScannerSampling: {key}={r!r} must be None or (low, high) with 0 <= low <= high")
+        if self.rib_shadow is not None and self.rib_shadow[1] > 1:
+            raise ValueError(f"ScannerSampling: rib_shadow={self.rib_shadow!r} must lie in [0, 1]")
+        if not 0.0 <= self.p_rib_free <= 1.0:
+            raise ValueError(f"ScannerSampling: p_rib_free={self.p_rib_free!r} must be in [0, 1]")
+
+    @classmethod
+    def varied(cls) -> "ScannerSampling":
+        """The randomisation with faint shadows (partial transmission), thick echogenic chest walls, high gain
+        and more clutter, and 10 % views without a rib in the sector (``dataset generate --shadows varied``)."""
+        return cls(gain_db=(-8.0, 12.0), clutter=(0.08, 0.6), rib_shadow=(0.5, 0.97),
+                   chest_wall_extra_mm=(0.0, 18.0), soft_tissue_echo=(0.8, 2.2), p_rib_free=0.1)
+
+    def rib_free(self, rng: np.random.Generator) -> bool:
+        """Whether this chunk's views are placed with no rib in the sector (drawn per chunk)."""
+        return self.p_rib_free > 0 and rng.uniform() < self.p_rib_free
+
     def draw(self, subject: Subject, rng: np.random.Generator) -> tuple[Subject, WorldConfig]:
         """A subject with another tissue look and a world config with another probe and scanner."""
-        from dataclasses import replace
-
         def u(r):
             return float(rng.uniform(*r))
 
@@ -136,6 +166,15 @@ class ScannerSampling:
         sub = replace(subject, fat_fraction=u(self.fat_fraction), pleura_irregularity_mm=u(self.pleura_irregularity_mm),
                       comet_tails_per_cm=u(self.comet_tails_per_cm), dynamic_range_db=u(self.dynamic_range_db),
                       b_lines_mm=b_lines)
+        extra = {}
+        if self.rib_shadow is not None:
+            extra["rib_shadow"] = u(self.rib_shadow)
+        if self.chest_wall_extra_mm is not None:
+            extra["chest_wall_thickness_mm"] = subject.chest_wall_thickness_mm + u(self.chest_wall_extra_mm)
+        if self.soft_tissue_echo is not None:
+            extra["soft_tissue_echo"] = u(self.soft_tissue_echo)
+        if extra:
+            sub = replace(sub, **extra)
         return sub, WorldConfig(probe=probe, bmode=bmode, geometry=network_grid())
 
     def export(self, image: np.ndarray, masks: tuple[np.ndarray, np.ndarray], rng: np.random.Generator):
@@ -199,11 +238,14 @@ def generate_dataset(
         phase = float(rng.uniform(0, 2 * math.pi))
         world = UltrasoundWorld(subject, seed=seed * 1000 + si, breathing_phase=phase)
         look = subject
+        poses = sampling
         for i in range(per_subject):
             if scanner is not None and i % scanner.chunk == 0:
                 look, cfg = scanner.draw(subject, rng)
                 world = UltrasoundWorld(look, config=cfg, seed=seed * 1000 + si, breathing_phase=phase)
-            u, v, yaw = sampling.draw(subject, rng)
+                # a chunk without ribs in the sector: the beam plane along the middle of an intercostal space
+                poses = replace(sampling, p_transverse=1.0, transverse_offset=0.1) if scanner.rib_free(rng) else sampling
+            u, v, yaw = poses.draw(subject, rng)
             tx, ty = np.radians(rng.uniform(-sampling.tilt_deg, sampling.tilt_deg, 2))
             force = rng.uniform(*sampling.force_n)
             t = rng.uniform(0, 1.0 / subject.breathing_rate_hz)
