@@ -316,11 +316,30 @@ def cmd_evaluate_real(args: argparse.Namespace) -> int:
         print(f"  {name.replace('_', ' '):13s} ({r['frames']} frames) Dice PL {r['dice_pl']:.3f}  RS {r['dice_rs']:.3f}  "
               f"PL line {r['pl_line_mm']:.2f} mm")
     print(f"on {result['frames']} frames of {result['clips']} clips, split {result['split']!r}, geometry {result['geometry']}")
+    if args.servo:
+        from .lusnet.servo_metric import servo_metric
+
+        try:
+            servo = servo_metric(seg, Path(args.data), split, people, **scale)
+        except (FanError, DatasetError) as exc:
+            raise CliError(str(exc)) from exc
+        result["servo"] = servo
+        print(_servo_line(servo["summary"]))
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(result, indent=1))
-    print(json.dumps({k: v for k, v in result.items() if k != "rows"}))
+    brief = {k: v for k, v in result.items() if k not in ("rows", "servo")}
+    if "servo" in result:
+        brief["servo"] = result["servo"]["summary"]
+    print(json.dumps(brief))
     return 0
+
+
+def _servo_line(v: dict) -> str:
+    return (f"servo  direction agrees on {100 * v['direction_agrees']:.0f} % of {v['frames_with_label_feature']} frames "
+            f"(holds on {v['holds']}); |dx| median {v['dx_median_mm']:.1f} mm, p90 {v['dx_p90_mm']:.1f} mm; "
+            f"rib-shadow count right on {100 * v['rs_count_right']:.0f} % of {v['frames']} frames "
+            f"(labels' |x error| median {v['label_x_error_median_mm']:.1f} mm)")
 
 
 def cmd_realism(args: argparse.Namespace) -> int:
@@ -1038,6 +1057,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--compare", action="append", default=None,
                    help="NAME=WEIGHTS (repeatable): a markdown table of these models and the prior")
     p.add_argument("--subjects", default=None, help="only these people's frames of the split (comma-separated)")
+    p.add_argument("--servo", action="store_true",
+                   help="also what the robot would do on each frame: the IBVS x feature error from the network's masks "
+                        "against the labels' (direction agreement, |dx| median and p90, rib-shadow count)")
     _add_shadow_rule(p)
     p.set_defaults(func=cmd_evaluate_real)
 
