@@ -112,9 +112,11 @@ def cmd_dataset_import(args: argparse.Namespace) -> int:
     from .lusnet.importer import import_dataset
 
     rows = import_dataset(args.images, args.out, args.pl_masks, args.rs_masks, args.pl_suffix, args.rs_suffix,
-                          args.subject_pattern, args.subject)
+                          args.subject_pattern, args.subject, args.mask_threshold)
     subjects = sorted({r["subject"] for r in rows})
-    print(f"imported {len(rows)} images of {len(subjects)} subject(s) {subjects[:8]} to {args.out}")
+    grey = sum(r["mask_grey_px"] for r in rows)
+    print(f"imported {len(rows)} images of {len(subjects)} subject(s) {subjects[:8]} to {args.out}"
+          + (f"; {grey} grey mask pixels decided by --mask-threshold {args.mask_threshold}" if grey else ""))
     return 0
 
 
@@ -198,6 +200,45 @@ def cmd_capacity(args: argparse.Namespace) -> int:
     print((Path(args.out) / "capacity.md").read_text())
     print(json.dumps({r["variant"]: {k: r[k] for k in ("dice_pl", "dice_rs", "pl_line_mm", "onnx_ms_1_thread")}
                       for r in res["rows"]}))
+    return 0
+
+
+def cmd_adapt(args: argparse.Namespace) -> int:
+    from .lusnet.adapt import AdaptConfig, adapt
+    from .lusnet.data import DatasetError
+    from .lusnet.importer import import_dataset
+    from .perception.fan import FanError
+
+    if args.depth_mm is not None and args.radius_mm is not None:
+        raise CliError("--depth-mm and --radius-mm: give one (the scale comes from the depth where it is known)")
+    for flag, value in (("--depth-mm", args.depth_mm), ("--radius-mm", args.radius_mm)):
+        if value is not None and not (math.isfinite(value) and value > 0):
+            raise CliError(f"{flag}={value!r}: expected a positive number of mm")
+    if (args.data is None) == (args.images is None):
+        raise CliError("adapt: give --data (a set in sipnav's layout) or --images with --pl-masks / --rs-masks")
+    for flag, value in (("--init", args.init), ("--sim", args.sim)):
+        if value is not None and not Path(value).exists():
+            raise CliError(f"{flag}={str(value)!r} does not exist")
+    cfg = _config(AdaptConfig, epochs=args.epochs, lr=args.lr, mix_repeat=args.mix_repeat, sim_frames=args.sim_frames,
+                  nav_check=not args.no_nav_check, threads=args.threads, seed=args.seed)
+    out = Path(args.out)
+    try:
+        data = Path(args.data) if args.data else None
+        if data is None:
+            scale = {k: v for k, v in (("depth_mm", args.depth_mm), ("face_radius_mm", args.radius_mm)) if v is not None}
+            rows = import_dataset(args.images, out / "data", args.pl_masks, args.rs_masks, args.pl_suffix,
+                                  args.rs_suffix, args.subject_pattern, "imported", args.mask_threshold, scale)
+            grey = sum(r["mask_grey_px"] for r in rows)
+            print(f"imported {len(rows)} frames of {len({r['subject'] for r in rows})} people to {out / 'data'}"
+                  + (f"; {grey} grey mask pixels decided by --mask-threshold {args.mask_threshold}" if grey else ""))
+            data = out / "data"
+        report = adapt(data, out, _names(args.hold_out) if args.hold_out else None, args.init, args.sim, cfg,
+                       depth_mm=args.depth_mm, face_radius_mm=args.radius_mm)
+    except (DatasetError, FanError, ValueError) as exc:
+        raise CliError(str(exc)) from exc
+    from .lusnet.adapt import report_text
+
+    print(report_text(report))
     return 0
 
 
@@ -973,6 +1014,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rs-suffix", default="")
     p.add_argument("--subject-pattern", default=None, help="regex on the image stem; its first group is the subject")
     p.add_argument("--subject", default="imported", help="subject of every image without --subject-pattern")
+    p.add_argument("--mask-threshold", type=int, default=None,
+                   help="binarise masks with more than two grey levels (JPEG) at value > this (default: refuse them)")
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_dataset_import)
 
@@ -1114,6 +1157,34 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", default="results/capacity")
     p.set_defaults(func=cmd_capacity)
+
+    p = sub.add_parser("adapt", help="fine-tune LUS-Net on labelled frames of your scanner; before/after scores on "
+                                     "held-out people, weights and ONNX export")
+    p.add_argument("--data", default=None, help="a labelled set in sipnav's layout (sipnav dataset import / label build)")
+    p.add_argument("--images", type=Path, default=None, help="or: a folder of images, imported with the mask folders")
+    p.add_argument("--pl-masks", type=Path, default=None, help="folder of pleural-line masks (with --images)")
+    p.add_argument("--rs-masks", type=Path, default=None, help="folder of rib-shadow masks (with --images)")
+    p.add_argument("--pl-suffix", default="", help="PL mask stem = image stem + this (default: none)")
+    p.add_argument("--rs-suffix", default="", help="RS mask stem = image stem + this (default: none)")
+    p.add_argument("--subject-pattern", default=None,
+                   help="regex on the image stem whose first group names the person (needed: people are held out)")
+    p.add_argument("--mask-threshold", type=int, default=None,
+                   help="binarise masks with more than two grey levels (JPEG) at value > this (default: refuse them)")
+    p.add_argument("--depth-mm", type=float, default=None, help="imaging depth of the frames, if known")
+    p.add_argument("--radius-mm", type=float, default=None, help="probe face radius when the depth is not known "
+                                                                  "(default: 50 mm)")
+    p.add_argument("--hold-out", default=None, help="people scored and never trained on (default: the last one)")
+    p.add_argument("--init", type=Path, default=None, help="weights to start from (default: the accurate network)")
+    p.add_argument("--sim", type=Path, default=None, help="simulated set to mix in (default: generate --sim-frames)")
+    p.add_argument("--sim-frames", type=int, default=200, help="simulated frames mixed in (default: %(default)s)")
+    p.add_argument("--epochs", type=int, default=6, help="fine-tuning epochs (default: %(default)s)")
+    p.add_argument("--lr", type=float, default=1e-4, help="learning rate (default: %(default)s)")
+    p.add_argument("--mix-repeat", type=int, default=4, help="draws of each real frame per epoch (default: %(default)s)")
+    p.add_argument("--no-nav-check", action="store_true", help="skip the simulated navigation with the adapted network")
+    p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=0, help="seed (default: %(default)s)")
+    p.add_argument("--out", default="runs/adapt", help="output folder, resumable (default: %(default)s)")
+    p.set_defaults(func=cmd_adapt)
 
     p = sub.add_parser("source-study", help="leave-one-source-out: out of the box on an unseen scanner, then adapted "
                                             "on k of its people, bootstrap intervals over people")

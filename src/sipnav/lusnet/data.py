@@ -23,7 +23,7 @@ import numpy as np
 
 from ..sim.probe import ConvexProbe, ImageGeometry
 
-__all__ = ["network_grid", "DatasetError", "Sample", "read_manifest", "load_sample", "SegmentationDataset", "REQUIRED_COLUMNS"]
+__all__ = ["network_grid", "row_scale", "DatasetError", "Sample", "read_manifest", "load_sample", "SegmentationDataset", "REQUIRED_COLUMNS"]
 
 REQUIRED_COLUMNS = ("id", "subject", "image", "pl", "rs")
 
@@ -160,6 +160,28 @@ def _to_network_grid(img: np.ndarray, masks: np.ndarray, size: tuple[int, int], 
         fan = Fan.from_row(sample.meta, img.shape) or detect_fan(img)
     except FanError as exc:
         raise DatasetError(f"{str(sample.image)!r}: {exc}") from exc
-    grid, _ = resample_to_grid(img, fan, geometry)
-    out = [resample_to_grid(m * 255, fan, geometry)[0] > 127 for m in masks]
+    scale = row_scale(sample)
+    grid, _ = resample_to_grid(img, fan, geometry, **scale)
+    out = [resample_to_grid(m * 255, fan, geometry, **scale)[0] > 127 for m in masks]
     return grid, np.stack(out).astype(np.uint8)
+
+
+def row_scale(sample: Sample) -> dict[str, float]:
+    """The scale a manifest row gives its frame: ``{"depth_mm": ...}`` or ``{"face_radius_mm": ...}`` from its
+    ``depth_mm`` / ``face_radius_mm`` columns (``sipnav dataset import --depth-mm``), else ``{}`` (the fan's
+    default scale)."""
+    out = {}
+    for key in ("depth_mm", "face_radius_mm"):
+        raw = sample.meta.get(key, "")
+        if raw in ("", None):
+            continue
+        try:
+            value = float(raw)
+        except ValueError:
+            raise DatasetError(f"{sample.id}: {key}={raw!r} is not a number") from None
+        if not (np.isfinite(value) and value > 0):
+            raise DatasetError(f"{sample.id}: {key}={raw!r}, expected a positive number of mm")
+        out[key] = value
+    if len(out) == 2:
+        raise DatasetError(f"{sample.id}: both depth_mm and face_radius_mm are given; the scale comes from one")
+    return out

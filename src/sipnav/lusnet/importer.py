@@ -61,18 +61,29 @@ def import_dataset(
     rs_suffix: str = "",
     subject_pattern: str | None = None,
     default_subject: str = "imported",
+    mask_threshold: int | None = None,
+    scale: dict[str, float] | None = None,
 ) -> list[dict]:
     """Write ``out/images``, ``out/masks`` and ``out/manifest.csv`` from a labelled folder; returns the rows.
 
+    ``mask_threshold``: masks with more than two grey levels (JPEG, anti-aliased drawings) are binarised at
+    ``value > mask_threshold``; each row's ``mask_grey_px`` counts the pixels that were neither black nor the
+    mask's brightest level (the ones the threshold decided). Without it such a mask is an error.
+    ``scale``: ``{"depth_mm": ...}`` or ``{"face_radius_mm": ...}`` written to every row, so that training and
+    evaluation read the frames at that scale.
+
     Raises :class:`DatasetError` naming the file and the problem: an empty image folder, a
-    corrupt file, a mask of another size or not binary, a mask folder of which no file matches
-    any image (the layout or suffix does not match), a subject pattern that does not match."""
+    corrupt file, a mask of another size or not binary (without a threshold), a mask folder of which no file
+    matches any image (the layout or suffix does not match), a subject pattern that does not match."""
     images, out = Path(images), Path(out)
     imgs = _files(images, "images")
     if not imgs:
         raise DatasetError(f"images: {str(images)!r} holds no images ({', '.join(IMAGE_SUFFIXES)})")
     if pl_masks is None and rs_masks is None:
         raise DatasetError("import: give at least one mask folder (pl_masks or rs_masks)")
+    if mask_threshold is not None and (isinstance(mask_threshold, bool) or not isinstance(mask_threshold, int)
+                                       or not 0 <= mask_threshold < 255):
+        raise DatasetError(f"mask_threshold={mask_threshold!r}: expected an integer grey level in [0, 254]")
     pattern = None
     if subject_pattern:
         try:
@@ -115,6 +126,7 @@ def import_dataset(
         ids[sid] = path.name
         row = {"id": sid, "subject": subject, "image": f"images/{sid}.png"}
         cv2.imwrite(str(out / row["image"]), img)
+        grey = 0
         for name in ("pl", "rs"):
             mask = np.zeros_like(img)
             if stem in masks[name]:
@@ -123,13 +135,20 @@ def import_dataset(
                     raise DatasetError(f"{name} mask {str(masks[name][stem])!r} is {m.shape[1]} x {m.shape[0]}, "
                                        f"its image {path.name!r} is {img.shape[1]} x {img.shape[0]}")
                 values = np.unique(m)
-                if len(values) > 2:
-                    raise DatasetError(f"{name} mask {str(masks[name][stem])!r} is not binary "
-                                       f"({len(values)} grey levels)")
-                mask = (m > 0).astype(np.uint8) * 255
+                if len(values) > 2 or (mask_threshold is not None and len(values) == 2 and values[0] != 0):
+                    if mask_threshold is None:
+                        raise DatasetError(f"{name} mask {str(masks[name][stem])!r} is not binary "
+                                           f"({len(values)} grey levels, e.g. a JPEG): give a threshold "
+                                           "(--mask-threshold, e.g. 127)")
+                    grey += int(np.count_nonzero((m > 0) & (m < m.max())))
+                    mask = (m > mask_threshold).astype(np.uint8) * 255
+                else:
+                    mask = (m > 0).astype(np.uint8) * 255
             row[name] = f"masks/{row['id']}_{name}.png"
             cv2.imwrite(str(out / row[name]), mask)
-        row["source"] = str(path)
+        row["source_file"] = str(path)
+        row["mask_grey_px"] = grey
+        row |= dict(scale or {})
         rows.append(row)
     with (out / "manifest.csv").open("w", newline="") as fh:
         wr = csv.DictWriter(fh, fieldnames=list(rows[0]))
