@@ -27,7 +27,8 @@ DEFAULT_SHADOW_RULE = ShadowRule()
 #: centre at z = 0 (the grid is that probe's fan, :func:`~sipnav.lusnet.data.network_grid`).
 NETWORK_APEX_MM = -ConvexProbe().radius_mm
 
-__all__ = ["Segmenter", "Segmentation", "default_weights_path", "default_onnx_path", "export_onnx", "fan_bbox"]
+__all__ = ["DEVICES", "Segmenter", "Segmentation", "accurate_weights_path", "cuda_available", "default_onnx_path",
+           "default_weights_path", "export_onnx", "fan_bbox", "perception_segmenter"]
 
 
 def default_weights_path() -> Path:
@@ -137,6 +138,52 @@ class Segmentation:
     prob: np.ndarray
 
 
+#: Where a :class:`Segmenter` runs.
+DEVICES = ("cpu", "cuda")
+
+
+def cuda_available(backend: str = "torch") -> bool:
+    """Whether ``backend`` (``"torch"`` or ``"onnx"``) can run on a CUDA device here."""
+    if backend == "torch":
+        import torch
+
+        return bool(torch.cuda.is_available())
+    import onnxruntime as ort
+
+    return "CUDAExecutionProvider" in ort.get_available_providers()
+
+
+def accurate_weights_path() -> Path:
+    """The accurate network (the paper's widths, 16-32-64-128-256), the one to run where a GPU is and the one
+    ``sipnav adapt`` starts from; the CPU default (:func:`default_weights_path`) is the fast student."""
+    return Path(str(resources.files("sipnav") / "data" / "lusnet_accurate.safetensors"))
+
+
+def perception_segmenter(device: str = "auto", threads: int = 2, weights: str | Path | None = None) -> "Segmenter":
+    """The network the loop runs, chosen by hardware, with one log line that says which and where.
+
+    ``device="auto"``: the accurate network on a CUDA GPU where torch sees one, else the CPU default on ONNX
+    Runtime; ``"cuda"``: the accurate network on the GPU, an error where there is none (never a silent fallback);
+    ``"cpu"``: the CPU default. ``weights``: these weights instead (on the chosen device)."""
+    import logging
+
+    log = logging.getLogger(__name__)
+    if device not in ("auto", *DEVICES):
+        raise ValueError(f"device={device!r}, expected 'auto' or one of {DEVICES}")
+    asked = device
+    if device == "auto":
+        device = "cuda" if cuda_available("torch") else "cpu"
+    if device == "cuda":
+        path = Path(weights) if weights is not None else accurate_weights_path()
+        seg = Segmenter(path, backend="torch", threads=threads, device="cuda")
+        log.info("perception: LUS-Net %s (%s) on CUDA (torch)", path.name, seg.model.config.features)
+        return seg
+    seg = Segmenter(weights, backend="onnx", threads=threads) if weights is not None else Segmenter(threads=threads)
+    log.info("perception: LUS-Net %s (%s) on the CPU (ONNX Runtime, %d threads)%s", seg.weights.name,
+             seg.model.config.features, threads, "" if asked == "cpu" else "; no CUDA GPU found")
+    return seg
+
+
 class Segmenter:
     """Runs LUS-Net on grey or colour frames of any size.
 
@@ -159,6 +206,9 @@ class Segmenter:
         choice; ``None`` with the torch backend). Measured with ``sipnav bench seg`` on a 2-core AVX-512
         Xeon, one thread: the shipped (4, 8, 16, 24) network 5.3 ms plain against 5.8 ms blocked, the full
         (8, 16, 32, 48) one 12.6 against 10.4 ms. The two layouts' logits differ by rounding (about 1e-5).
+    device: ``"cpu"`` (default) or ``"cuda"`` (torch on the GPU, or ONNX Runtime's CUDA provider); a CUDA
+        device that is not there is an error, never a fallback to the CPU (:func:`perception_segmenter` chooses
+        by hardware).
     shadow_rule: a :class:`~sipnav.perception.plausibility.ShadowRule` (default: its defaults) or None. Where
         the frame's millimetres are known (:meth:`predict_physical`, :meth:`predict_on_geometry`, and
         :meth:`predict` of an uncropped frame at the network's input size, which the network reads at its own
@@ -179,8 +229,18 @@ class Segmenter:
         branches: str = "auto",
         layout: str = "auto",
         shadow_rule: "ShadowRule | None" = DEFAULT_SHADOW_RULE,
+        device: str = "cpu",
     ) -> None:
         from .weights import load_lusnet
+
+        if device not in DEVICES:
+            raise ValueError(f"device={device!r}, expected one of {DEVICES}")
+        if device == "cuda" and not cuda_available(backend):
+            raise RuntimeError(f"device='cuda' with backend={backend!r}: no CUDA device is usable here "
+                               + ("(torch.cuda.is_available() is False)" if backend == "torch" else
+                                  "(ONNX Runtime lists no CUDAExecutionProvider: install onnxruntime-gpu)")
+                               + "; sipnav does not fall back to the CPU silently: ask for device='cpu'")
+        self.device = device
 
         if backend not in ("onnx", "torch"):
             raise ValueError(f"backend={backend!r}, expected 'onnx' or 'torch'")
@@ -237,9 +297,11 @@ class Segmenter:
             import torch
 
             torch.set_num_threads(threads)
+            if device == "cuda":
+                self.model = self.model.to("cuda")
 
     def _session_kwargs(self) -> dict:
-        kwargs = {"providers": ["CPUExecutionProvider"]}
+        kwargs = {"providers": ["CUDAExecutionProvider"] if self.device == "cuda" else ["CPUExecutionProvider"]}
         if self.layout == "plain":
             kwargs["disabled_optimizers"] = ["NchwcTransformer"]
         return kwargs
@@ -271,7 +333,10 @@ class Segmenter:
         import torch
 
         with torch.inference_mode():
-            return self.model(torch.from_numpy(batch.astype(np.float32))).numpy()
+            x = torch.from_numpy(batch.astype(np.float32))
+            if self.device == "cuda":
+                return self.model(x.to("cuda")).cpu().numpy()
+            return self.model(x).numpy()
 
     def predict(self, image: np.ndarray, crop_fan: bool = True) -> Segmentation:
         """Segment one frame; masks come back at the frame's size.

@@ -41,16 +41,20 @@ __all__ = [
 ]
 
 
-def make_perception(kind: str, segmenter=None, threads: int = 2) -> FeatureSource:
-    """The perception of a run: LUS-Net (the default, ``threads`` CPU threads) or the ``"oracle"`` ablation."""
+def make_perception(kind: str, segmenter=None, threads: int = 2, device: str = "auto") -> FeatureSource:
+    """The perception of a run: LUS-Net (the default) or the ``"oracle"`` ablation.
+
+    ``device``: where the network runs (:func:`~sipnav.lusnet.infer.perception_segmenter`: ``"auto"`` takes the
+    accurate network on a CUDA GPU where there is one, else the CPU default on ``threads`` threads, and logs
+    which)."""
     if kind == "oracle":
         return OraclePerception()
     if kind != "lusnet":
         raise ValueError(f"make_perception: kind={kind!r}, expected 'lusnet' or 'oracle'")
     if segmenter is None:
-        from ..lusnet.infer import Segmenter
+        from ..lusnet.infer import perception_segmenter
 
-        segmenter = Segmenter(threads=threads)
+        segmenter = perception_segmenter(device, threads=threads)
     return LUSNetPerception(segmenter)
 
 
@@ -94,7 +98,7 @@ def make_resources(
 ) -> Resources:
     """Build the shared parts for navigations with this perception spec (or with a given ``perception``)."""
     spec = spec or PerceptionSpec()
-    perception = perception or make_perception(spec.kind, threads=spec.threads)
+    perception = perception or make_perception(spec.kind, threads=spec.threads, device=spec.device)
     template, image = make_template(perception, spec.template_space, spec.template_seed, spec.tie_mm, force_n)
     return Resources(perception, template, image, kin or PandaKinematics())
 

@@ -172,6 +172,8 @@ class PerceptionSpec:
     template_space: intercostal space of the phantom's SIP that gives the template (0: the SIP's own).
     template_seed: speckle seed of the phantom's template image.
     threads: CPU threads of the network.
+    device: where the network runs: ``"auto"`` (a CUDA GPU where there is one, with the accurate network; else
+        the CPU default), ``"cpu"`` or ``"cuda"`` (an error where there is none).
     """
 
     kind: str = "lusnet"
@@ -179,6 +181,7 @@ class PerceptionSpec:
     template_space: int = TEMPLATE_SPACE
     template_seed: int = 0
     threads: int = 2
+    device: str = "auto"
 
     def __post_init__(self) -> None:
         if self.kind not in PERCEPTION_KINDS:
@@ -189,6 +192,8 @@ class PerceptionSpec:
             raise ValueError(f"PerceptionSpec: template_space={self.template_space!r} must be an integer")
         _int_at_least("PerceptionSpec", "template_seed", self.template_seed, 0)
         _int_at_least("PerceptionSpec", "threads", self.threads, 1)
+        if self.device not in ("auto", "cpu", "cuda"):
+            raise ValueError(f"PerceptionSpec: device={self.device!r}, expected 'auto', 'cpu' or 'cuda'")
 
 
 @dataclass(frozen=True)
