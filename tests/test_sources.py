@@ -194,3 +194,43 @@ def test_varied_randomisation_draws_faint_shadows_thick_walls_and_rib_free_views
         ScannerSampling(rib_shadow=(0.5, 1.2))
     with pytest.raises(ValueError, match="p_rib_free"):
         ScannerSampling(p_rib_free=2.0)
+
+
+def test_a_hand_fitted_fan_in_an_annotation_is_the_one_its_masks_are_drawn_in(tmp_path):
+    from sipnav.lusnet.labels import FAN_KEYS, LabelError, annotation_fan, load_annotation
+
+    ann = {"clip": "x.mpeg", "frame": 0, "pl": [[[150.0, 60.0], [260.0, 60.0]]], "rs": [],
+           "fan": {"apex_x": 190.0, "apex_y": -150.0, "theta_left": -0.52, "theta_right": 0.52, "r_inner": 155.0,
+                   "r_outer": 515.0}}
+    p = tmp_path / "a.json"
+    p.write_text(json.dumps(ann))
+    a = load_annotation(p)
+    fan = annotation_fan(a, tmp_path / "no_clips", (380, 380))  # no clip needed: the file gives the fan
+    assert fan.apex_x == 190.0 and fan.r_inner == 155.0 and fan.shape == (380, 380)
+    for bad in ({"apex_x": 1.0}, {k: "wide" for k in FAN_KEYS}, [1, 2]):
+        p.write_text(json.dumps(ann | {"fan": bad}))
+        with pytest.raises(LabelError, match="fan="):
+            load_annotation(p)
+
+
+def test_agreement_of_two_annotators_is_one_for_the_same_labels_and_falls_with_a_shifted_line(tmp_path, monkeypatch):
+    from sipnav.lusnet import labels
+
+    frame = synthetic_scan(Fan(190.0, -150.0, math.radians(-30), math.radians(30), 155.0, 515.0, (380, 380)),
+                           seed=0, ui=False)
+    monkeypatch.setattr(labels, "decode_frame", lambda clip, index: frame)
+    geometry = {"apex_x": 190.0, "apex_y": -150.0, "theta_left": math.radians(-30), "theta_right": math.radians(30),
+                "r_inner": 155.0, "r_outer": 515.0}
+    base = {"clip": "x.mpeg", "frame": 0, "rs": [[[60, 40], [120, 40], [120, 600], [-50, 600]]], "fan": geometry}
+    for name, y in (("a", 100.0), ("same", 100.0), ("moved", 112.0)):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "f.json").write_text(json.dumps(base | {"pl": [[[150.0, y], [260.0, y]]], "annotator": name}))
+    same = labels.label_agreement(tmp_path / "a", tmp_path / "same", tmp_path)
+    assert same["dice_pl"] == 1.0 and same["dice_rs"] == 1.0 and same["frames_with_ribs"] == 1
+    moved = labels.label_agreement(tmp_path / "a", tmp_path / "moved", tmp_path)
+    assert moved["dice_pl"] < 0.2 and moved["dice_rs"] == 1.0
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "g.json").write_text(json.dumps(base | {"frame": 5, "pl": []}))
+    with pytest.raises(labels.LabelError, match="has no annotation"):
+        labels.label_agreement(tmp_path / "a", tmp_path / "other", tmp_path)
+    assert main(["label", "agreement", str(tmp_path / "a"), str(tmp_path / "empty")]) == 2

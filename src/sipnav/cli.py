@@ -875,7 +875,7 @@ def cmd_label_check(args: argparse.Namespace) -> int:
     """Overlay of each annotation's rasterised masks on its frame (to check what was drawn)."""
     import cv2
 
-    from .lusnet.labels import clip_fan, decode_frame, load_annotation, overlay, rasterise
+    from .lusnet.labels import annotation_fan, decode_frame, load_annotation, overlay, rasterise
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -883,13 +883,34 @@ def cmd_label_check(args: argparse.Namespace) -> int:
         for a in args.annotations:
             ann = load_annotation(a)
             frame = decode_frame(Path(args.clips) / ann.clip, ann.frame)
-            pl, rs, s = rasterise(ann, frame, clip_fan(Path(args.clips) / ann.clip))
+            pl, rs, s = rasterise(ann, frame, annotation_fan(ann, args.clips, frame.shape))
             img = overlay(frame, pl, rs)
             img = cv2.resize(img, (img.shape[1] * 2, img.shape[0] * 2), interpolation=cv2.INTER_NEAREST)
             cv2.imwrite(str(out / f"{ann.id}_check.png"), img)
             print(f"{out / (ann.id + '_check.png')}: PL {int(pl.sum())} px, RS {int(rs.sum())} px, {s:.3f} mm/px")
     except _label_errors() as exc:
         raise CliError(str(exc)) from exc
+    return 0
+
+
+def cmd_label_agreement(args: argparse.Namespace) -> int:
+    from .lusnet.labels import label_agreement
+
+    try:
+        r = label_agreement(args.first, args.second, args.clips)
+    except _label_errors() as exc:
+        raise CliError(str(exc)) from exc
+    lines = ["| frame | annotators | Dice PL | Dice RS |", "|---|---|---|---|"]
+    lines += [f"| {x['id']} | {' / '.join(x['annotators'])} | {x['dice_pl']:.3f} | {x['dice_rs']:.3f} |" for x in r["rows"]]
+    lines.append(f"| mean of {r['frames']} frames | | {r['dice_pl']:.3f} | {r['dice_rs']:.3f} |")
+    lines.append(f"| frames with a rib shadow ({r['frames_with_ribs']}) | | | {r['dice_rs_ribs']:.3f} |")
+    text = "\n".join(lines) + "\n"
+    print(text)
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "agreement.md").write_text(text)
+        (out / "agreement.json").write_text(json.dumps(r, indent=1))
     return 0
 
 
@@ -1030,6 +1051,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--clips", default="../shared/data/lus-real-cc-by/clips", help="folder of the clips the annotations name")
     p.add_argument("--out", default="results/label_check")
     p.set_defaults(func=cmd_label_check)
+    p = lab.add_parser("agreement", help="Dice between two annotators' labels of the same frames (the ceiling)")
+    p.add_argument("first", type=Path, help="folder of the first annotator's files")
+    p.add_argument("second", type=Path, help="folder of the second annotator's files (frames the first also drew)")
+    p.add_argument("--clips", default="../shared/data/lus-real-cc-by/clips", help="folder of the clips (default: %(default)s)")
+    p.add_argument("--out", default=None, help="folder to write agreement.md and agreement.json to")
+    p.set_defaults(func=cmd_label_agreement)
     p = lab.add_parser("build", help="write the labelled real data set (images, masks, manifest) from annotations")
     p.add_argument("--annotations", action="append", default=None,
                    help="folder of annotation files (repeatable: their frames together; default "

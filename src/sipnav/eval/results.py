@@ -42,6 +42,14 @@ REAL_PEOPLE = REAL_VALIDATION + "," + REAL_TEST
 LATER_PEOPLE = "volpicelli_v2,volpicelli_v3,volpicelli_v4"
 REAL_VALIDATION_0 = ",".join(p for p in REAL_VALIDATION.split(",") if p not in LATER_PEOPLE.split(","))
 REAL_SPLITS_0 = ",".join(f"{p}={'later' if p in LATER_PEOPLE.split(',') else split}" for p, split in _SPLIT_OF.items())
+#: People labelled for the evaluation by source (``data/lus_real_labels/annotations_new_people``): a fifth Neuruppin
+#: volunteer and two more people of the recommendations source, so that each source has at least three people.
+NEW_PEOPLE = "neuruppin_a,Reg_recommendations_alines_mov1,Cov_recommendations_likebutterfly_mov5"
+NEW_PEOPLE_CLIPS = "data/lus_real_labels/annotations_new_people"
+#: Every labelled person's split, the new people's included (the jobs of the evaluation by source build with it).
+SOURCE_SPLITS = REAL_SPLITS + "," + ",".join(f"{p}=validation" for p in NEW_PEOPLE.split(","))
+#: The frozen final test people: in no fit and no score of the source study but its one final job.
+FINAL_PEOPLE = "neuruppin_pat3,volpicelli_v5"
 #: Frames of more clips of the validation people, labelled after the shipped networks were trained (their own folder,
 #: so that the jobs that made those networks rebuild the set they were trained on).
 MORE_CLIPS = "data/lus_real_labels/annotations_more_clips"
@@ -104,6 +112,15 @@ _BUILD_MORE = ("label", "build", "--annotations", MORE_CLIPS, "--splits", REAL_S
 _DR2 = ("dataset", "generate", "--randomise", "--per-subject", "300", "--seed", "11", "--out", "results/dataset_dr2")
 _PSEUDO_R2 = ("pseudo-label", "--weights", "src/sipnav/data/lusnet_full.safetensors", "--every", "5", "--exclude-people",
               REAL_TEST, "--threads", "1", "--out", "results/pseudo_r2", "--force")
+
+
+#: The labelled set of every source (all three annotation folders) and the simulated set with varied shadows.
+_BUILD_SOURCES = ("label", "build", "--annotations", "data/lus_real_labels/annotations", "--annotations", MORE_CLIPS,
+                  "--annotations", NEW_PEOPLE_CLIPS, "--splits", SOURCE_SPLITS, "--out", "results/real_sources")
+_VARIED = ("dataset", "generate", "--randomise", "--shadows", "varied", "--per-subject", "300", "--seed", "21",
+           "--out", "results/dataset_varied")
+#: Every labelled person but the final test people: the accurate network's real training frames.
+SOURCE_TRAIN = ",".join(p.split("=")[0] for p in SOURCE_SPLITS.split(",") if p.split("=")[0] not in FINAL_PEOPLE.split(","))
 
 
 def _stage_train(init: str, distill: str, mix: str, seed: str, threads: str, run: str, *extra: str) -> tuple[str, ...]:
@@ -471,6 +488,26 @@ JOBS: tuple[Job, ...] = (
                         ("loso", "--data", "results/dataset_loso", "--epochs", "16", "--seed", "0", "--threads", "1",
                          "--out", "runs/loso")),
         {"runs/loso/table1.md": "docs/results/table1_loso.md"}, long=True),
+    Job("label_agreement", (("label", "agreement", "data/lus_real_labels/annotations",
+                             "data/lus_real_labels/second_annotator", "--out", "results/agreement"),),
+        {"results/agreement/agreement.md": "docs/results/label_agreement.md",
+         "results/agreement/agreement.json": "docs/results/label_agreement.json"}),
+    # Evaluation by unseen source: the accurate network (16-32-64-128-256) trained without the held-out source,
+    # out of the box on it and adapted on 1 and 2 of its people; the final people in no fit and no score.
+    Job("lusnet_sources", (
+        _BUILD_SOURCES,
+        _VARIED,
+        ("source-study", "--data", "results/dataset_varied", "--real", "results/real_sources", "--sources", "neuruppin",
+         "--final-people", FINAL_PEOPLE, "--base-epochs", "4", "--max-rotations", "2", "--out", "runs/source_study")),
+        {"runs/source_study/sources.md": "docs/results/lusnet_sources.md",
+         "runs/source_study/sources.json": "docs/results/lusnet_sources.json"}, long=True),
+    # The accurate network the package ships (lusnet_accurate.safetensors): every source's non-final people.
+    Job("lusnet_accurate", (
+        _BUILD_SOURCES,
+        _VARIED,
+        ("train", "--data", "results/dataset_varied", "--mix", "results/real_sources", "--mix-subjects", SOURCE_TRAIN,
+         "--mix-repeat", "6", "--widths", "16,32,64,128,256", "--epochs", "4", "--out", "runs/accurate", "--resume")),
+        {"runs/accurate/history.json": "docs/results/lusnet_accurate_history.json"}, long=True),
 )
 
 

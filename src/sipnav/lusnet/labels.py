@@ -5,7 +5,11 @@ An annotation is one JSON file per frame (pixel coordinates of the frame as deco
     {"clip": "Reg_pat1Image_132943.mpeg", "frame": 42,
      "pl": [[[x, y], [x, y], ...], ...],    # the pleural line: one centre polyline per visible piece
      "rs": [[[x, y], [x, y], ...], ...],    # one polygon per rib shadow (top = the rib's surface)
-     "annotator": "...", "notes": "..."}
+     "annotator": "...", "notes": "...",
+     "fan": {"apex_x": ..., "apex_y": ..., "theta_left": ..., "theta_right": ..., "r_inner": ..., "r_outer": ...}}
+
+``fan`` (optional): the fan's geometry fitted by hand (pixels, radians), for a clip whose fan cannot be found
+(its edges cut by the crop); without it the clip's fan is found (:func:`clip_fan`).
 
 The protocol (``data/lus_real_labels/README.md``): PL is the bright pleural line between
 the shadows, drawn as its centre line and rasterised as a band :data:`PL_BAND_MM` thick
@@ -26,12 +30,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..perception.fan import FanError, detect_fan, fan_region, mm_per_px
+from ..perception.fan import Fan, FanError, detect_fan, fan_region, mm_per_px
 from ..viz import overlay_masks
 from .video import brightest_frame, frame_count
 
-__all__ = ["PL_BAND_MM", "Annotation", "LabelError", "build_real_set", "clip_fan", "decode_frame", "frame_count",
+__all__ = ["FAN_KEYS", "PL_BAND_MM", "Annotation", "LabelError", "annotation_fan", "build_real_set", "clip_fan", "label_agreement", "decode_frame", "frame_count",
            "grid_image", "load_annotation", "people_clips", "rasterise", "subject_of_clip"]
+
+#: The keys of a hand-fitted fan in an annotation file (:class:`~sipnav.perception.fan.Fan`'s geometry).
+FAN_KEYS = ("apex_x", "apex_y", "theta_left", "theta_right", "r_inner", "r_outer")
 
 #: Thickness of the pleural-line band [mm] (the protocol: about 2-3 mm).
 PL_BAND_MM = 2.5
@@ -49,6 +56,7 @@ class Annotation:
     rs: list[np.ndarray] = field(default_factory=list)  # polygons (N, 2) in pixels
     annotator: str = ""
     notes: str = ""
+    fan: dict | None = None  # a fan geometry fitted by hand (FAN_KEYS, frame pixels) where none can be found
 
     @property
     def id(self) -> str:
@@ -80,6 +88,12 @@ def load_annotation(path: str | Path) -> Annotation:
     if raw["frame"] < 0:
         raise LabelError(f"annotation {str(path)!r}: frame={raw['frame']} must be >= 0")
     out = Annotation(raw["clip"], raw["frame"], annotator=str(raw.get("annotator", "")), notes=str(raw.get("notes", "")))
+    fan = raw.get("fan")
+    if fan is not None:
+        if not isinstance(fan, dict) or set(fan) != set(FAN_KEYS) or not all(
+                isinstance(fan[k], (int, float)) and not isinstance(fan[k], bool) and np.isfinite(fan[k]) for k in FAN_KEYS):
+            raise LabelError(f"annotation {str(path)!r}: fan={fan!r:.120}, expected an object of numbers {list(FAN_KEYS)}")
+        out.fan = {k: float(fan[k]) for k in FAN_KEYS}
     for key, min_points in (("pl", 2), ("rs", 3)):
         items = raw.get(key, [])
         if not isinstance(items, list):
@@ -119,6 +133,17 @@ def grid_image(frame: np.ndarray, step: int = 25, scale: int = 2) -> np.ndarray:
             cv2.line(big, (0, v * scale), (w * scale - 1, v * scale), colour, 1)
             cv2.putText(big, str(v), (2, v * scale - 2), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 255, 255), 1)
     return big
+
+
+def annotation_fan(ann: Annotation, clips: str | Path, shape: tuple[int, int]):
+    """The fan an annotation's masks are drawn in: the one fitted by hand in the file (``"fan"``), else its
+    clip's (:func:`clip_fan`). ``shape``: the frame's ``(H, W)``."""
+    if ann.fan is not None:
+        try:
+            return Fan(**ann.fan, shape=tuple(shape))
+        except FanError as exc:
+            raise LabelError(f"annotation {ann.id}: its fan: {exc}") from exc
+    return clip_fan(Path(clips) / ann.clip)
 
 
 @functools.lru_cache(maxsize=64)
@@ -220,7 +245,7 @@ def build_real_set(annotations: str | Path | Sequence[str | Path], clips: str | 
     rows = []
     for ann, subject in anns:
         frame = decode_frame(clips / ann.clip, ann.frame)
-        fan = clip_fan(clips / ann.clip)
+        fan = annotation_fan(ann, clips, frame.shape)
         pl, rs, s = rasterise(ann, frame, fan)
         cv2.imwrite(str(out / "images" / f"{ann.id}.png"), frame)
         cv2.imwrite(str(out / "masks" / f"{ann.id}_pl.png"), pl * 255)
@@ -265,3 +290,38 @@ def real_grid_frames(clips_dir: str | Path, geometry, every: int = 10, exclude_p
         for _, grey in iter_frames([clip], every):
             out.append((clip.name, resample_to_grid(grey, fan, geometry)[0]))
     return out
+
+
+def label_agreement(first: str | Path, second: str | Path, clips: str | Path) -> dict:
+    """Dice between two annotators' labels of the same frames: every annotation of ``second`` against the one of
+    ``first`` with its clip and frame (rasterised in the first's fan, so both are read at one scale). Returns
+    per-frame rows and the means per class, over all frames and over frames where either drew a rib shadow.
+    A frame of ``second`` that ``first`` lacks is an error."""
+    from .metrics import dice
+
+    first_by_id = {}
+    for f in sorted(Path(first).glob("*.json")):
+        ann = load_annotation(f)
+        first_by_id[ann.id] = ann
+    found = sorted(Path(second).glob("*.json"))
+    if not found:
+        raise LabelError(f"annotations {str(second)!r}: no *.json files")
+    rows = []
+    for f in found:
+        b = load_annotation(f)
+        if b.id not in first_by_id:
+            raise LabelError(f"annotation {str(f)!r}: frame {b.id!r} has no annotation in {str(first)!r}")
+        a = first_by_id[b.id]
+        frame = decode_frame(Path(clips) / a.clip, a.frame)
+        fan = annotation_fan(a, clips, frame.shape)
+        pa, ra, _ = rasterise(a, frame, fan)
+        pb, rb, _ = rasterise(b, frame, fan)
+        d = dice(np.stack([pb, rb]).astype(bool), np.stack([pa, ra]).astype(bool))
+        rows.append({"id": b.id, "annotators": [a.annotator, b.annotator], "dice_pl": float(d[0]),
+                     "dice_rs": float(d[1]), "ribs": bool(ra.any() or rb.any())})
+    ribs = [r for r in rows if r["ribs"]]
+    return {"frames": len(rows), "rows": rows,
+            "dice_pl": float(np.mean([r["dice_pl"] for r in rows])),
+            "dice_rs": float(np.mean([r["dice_rs"] for r in rows])),
+            "dice_rs_ribs": float(np.mean([r["dice_rs"] for r in ribs])) if ribs else float("nan"),
+            "frames_with_ribs": len(ribs)}
