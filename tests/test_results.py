@@ -77,9 +77,19 @@ def test_a_job_refuses_to_run_on_an_input_that_is_not_the_one_it_was_made_from(t
 
 
 def test_every_docs_result_has_a_job():
-    docs = Path(__file__).resolve().parents[1] / "docs" / "results"
-    kept = {Path(d).name for j in JOBS for d in [*j.files.values(), j.stdout_json] if d and d.startswith("docs/results")}
-    assert {p.name for p in docs.iterdir()} - {"MANIFEST.json"} <= kept, "a file in docs/results that no job writes"
+    root = Path(__file__).resolve().parents[1]
+    kept = {d for j in JOBS for d in [*j.files.values(), j.stdout_json] if d and d.startswith("docs/")}
+    on_disk = {str(p.relative_to(root)) for top in ("docs/results", "docs/figures") for p in (root / top).rglob("*")
+               if p.is_file()}
+    assert on_disk - {"docs/results/MANIFEST.json", "docs/results/README.md"} <= kept, \
+        "a file in docs/results or docs/figures that no job writes"
+    # the model-selection record and ablations are apart from the user's results
+    from sipnav.eval.results import LAB_JOBS
+
+    for j in JOBS:
+        for d in [*j.files.values(), j.stdout_json]:
+            if d and d.startswith("docs/"):
+                assert "/lab/" in d or j.name not in LAB_JOBS, (j.name, d)
 
 
 def test_every_file_a_job_keeps_is_written_by_one_of_its_commands():

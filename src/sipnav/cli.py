@@ -1271,7 +1271,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="SET=SCORES_JSON (repeatable, a set once per radius): sipnav evaluate-real --compare [--radius-mm R] --out")
     p.add_argument("--default-mm", type=float, default=50.0,
                    help="the reference radius, left out of the tolerance (files without --radius-mm were read at 50)")
-    p.add_argument("--out", default="docs/figures/lusnet_scale.png")
+    p.add_argument("--out", default="docs/figures/lab/lusnet_scale.png")
     p.add_argument("--table", default=None, help="where the scale-tolerance table goes (default: --out with .md)")
     p.set_defaults(func=cmd_figure_scale)
     p = fig.add_parser("interpolation", help="networks along a path in weight space: simulated against real scores")
@@ -1282,7 +1282,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="SET=SCORES_JSON (repeatable): the _scores.json of sipnav evaluate-real --compare on one real set")
     p.add_argument("--full", default=None, help="the full model's sipnav evaluate --out (the speed issue's 0.01 line)")
     p.add_argument("--tags", default=None, help="comma-separated short names of the points, in order (default: labels)")
-    p.add_argument("--out", default="docs/figures/lusnet_wise.png")
+    p.add_argument("--out", default="docs/figures/lab/lusnet_wise.png")
     p.set_defaults(func=cmd_figure_interpolation)
 
     def profile_arg(p: argparse.ArgumentParser) -> None:

@@ -20,7 +20,7 @@ import shutil
 import subprocess
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 __all__ = ["JOBS", "Job", "run_results", "stamp"]
@@ -164,6 +164,19 @@ class Job:
     long: bool = False
     requires: dict[str, str] = field(default_factory=dict)
 
+    def in_lab(self) -> "Job":
+        """The job with its kept files under ``docs/results/lab/`` and ``docs/figures/lab/``: the record of model
+        selection and ablations, apart from the results a user reads."""
+        def lab(path: str | None) -> str | None:
+            if path is None or "/lab/" in path:
+                return path
+            for top in ("docs/results/", "docs/figures/"):
+                if path.startswith(top):
+                    return top + "lab/" + path[len(top):]
+            return path
+
+        return replace(self, files={k: lab(v) for k, v in self.files.items()}, stdout_json=lab(self.stdout_json))
+
 
 def _exp(out: str, *extra: str) -> tuple[str, ...]:
     return ("experiment", "--seed", "0", "--out", out, *extra)
@@ -241,10 +254,10 @@ JOBS: tuple[Job, ...] = (
         {"results/real_eval/more_clips.json": "docs/results/lusnet_real_more_clips.json",
          "results/real_eval/more_clips.md": "docs/results/lusnet_real_more_clips.md",
          "results/real_eval/test.json": "docs/results/lusnet_real_test.json",
-         "results/real_eval/test_no_shadow_rule.json": "docs/results/lusnet_real_test_no_shadow_rule.json",
+         "results/real_eval/test_no_shadow_rule.json": "docs/results/lab/lusnet_real_test_no_shadow_rule.json",
          "results/real_eval/validation.json": "docs/results/lusnet_real_validation.json",
-         "results/real_eval/validation_no_shadow_rule.json": "docs/results/lusnet_real_validation_no_shadow_rule.json"},
-        stdout_json="docs/results/lusnet_real_test_bbox.json"),
+         "results/real_eval/validation_no_shadow_rule.json": "docs/results/lab/lusnet_real_validation_no_shadow_rule.json"},
+        stdout_json="docs/results/lab/lusnet_real_test_bbox.json"),
     Job("lusnet_real_compare", (
         # the shipped model's recipe (README, LUS-Net); every training resumes a finished run instead of repeating it
         ("label", "build", "--splits", REAL_SPLITS_0, "--out", "results/real_labels"),
@@ -509,6 +522,12 @@ JOBS: tuple[Job, ...] = (
          "--mix-repeat", "6", "--widths", "16,32,64,128,256", "--epochs", "4", "--out", "runs/accurate", "--resume")),
         {"runs/accurate/history.json": "docs/results/lusnet_accurate_history.json"}, long=True),
 )
+
+#: The jobs whose files are the model-selection record and ablations (``docs/results/lab/``): they stay runnable.
+LAB_JOBS = ("lusnet_real_compare", "lusnet_distill", "lusnet_stage5", "lusnet_stage6", "lusnet_wise", "lusnet_scale",
+            "lusnet_selftrain", "lusnet_capacity", "table2_drib_half_tie0", "table2_drib_half_prior",
+            "capture_range_no_wait", "fan_marks")
+JOBS = tuple(job.in_lab() if job.name in LAB_JOBS else job for job in JOBS)
 
 
 def _git(root: Path, *args: str) -> str:
