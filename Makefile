@@ -23,7 +23,7 @@ test: $(STAMP)
 	$(BIN)/python -m pytest -n 2 tests
 
 results: $(STAMP)
-	$(BIN)/sipnav results
+	$(BIN)/sipnav lab results
 
 bench: $(STAMP)
 	$(BIN)/sipnav bench sim

@@ -121,4 +121,4 @@ def test_corrupt_and_mismatched_weights_fail_before_any_motion(tmp_path):
 def test_subject_file_with_wrong_types_is_refused_before_any_run(tmp_path):
     bad = tmp_path / "s.toml"
     bad.write_text('[x]\nbmi = "heavy"\nchest_wall_thickness_mm = 15.0\nrib_spacing_mm = 30.0\nrib_width_mm = 15.0\n')
-    assert main(["experiment", "--subjects", str(bad), "--out", str(tmp_path / "o")]) == 2
+    assert main(["experiment", "--subjects-file", str(bad), "--out", str(tmp_path / "o")]) == 2

@@ -334,8 +334,8 @@ def test_confidence_navigation_rotates_only(oracle):
 # --- the comparison command ------------------------------------------------------------------
 def test_baselines_command_writes_the_table(tmp_path):
     out = tmp_path / "bl"
-    rc = main(["baselines", "--only", "human1", "--methods", "lusnet,no-asee,photometric,confidence", "--x-frac", "0.2",
-               "--duration", "0.3", "--workers", "1", "--perception", "oracle", "--out", str(out)])
+    rc = main(["baselines", "--subjects", "human1", "--methods", "lusnet,no-asee,photometric,confidence", "--x-frac", "0.2",
+               "--duration-s", "0.3", "--workers", "1", "--perception", "oracle", "--out", str(out)])
     assert rc == 0
     md = (out / "baselines.md").read_text()
     for m in ("lusnet", "no-asee", "photometric", "confidence"):

@@ -137,7 +137,7 @@ def test_targets_come_from_one_place():
 @pytest.mark.parametrize("subject", ["human1", "human4"])
 def test_demo_starts_at_the_chosen_subjects_own_half_rib_spacing(tmp_path, capsys, subject):
     out = tmp_path / subject
-    assert main(["demo", "--subject", subject, "--duration", "0.1", "--perception", "oracle", "--no-record",
+    assert main(["demo", "--subject", subject, "--duration-s", "0.1", "--perception", "oracle", "--no-record",
                  "--out", str(out)]) == 0
     half = 0.5 * get_subject(subject).rib_spacing_mm
     assert f"offset {half:.1f} mm (0.50 d_rib)" in capsys.readouterr().out

@@ -51,8 +51,8 @@ def test_the_star_design_varies_one_axis_at_a_time_around_the_nominal_start():
 
 def test_capture_range_command_runs_the_grid_and_reports_every_cell(tmp_path, capsys):
     out = tmp_path / "cap"
-    rc = main(["capture-range", "--only", "human1", "--x-frac", "0.3", "--inplane", "-8", "--outplane", "",
-               "--depth", "", "--perception", "oracle", "--duration", "2", "--workers", "1", "--out", str(out)])
+    rc = main(["capture-range", "--subjects", "human1", "--x-frac", "0.3", "--inplane-deg", "-8", "--outplane-deg", "",
+               "--depth-error-mm", "", "--perception", "oracle", "--duration-s", "2", "--workers", "1", "--out", str(out)])
     text = capsys.readouterr().out
     assert rc in (0, 1)
     assert "x 0.40 d_rib, in-plane -8 deg" in text and "x 0.30 d_rib |" in text
@@ -63,11 +63,11 @@ def test_capture_range_command_runs_the_grid_and_reports_every_cell(tmp_path, ca
     rows = json.loads((out / "capture_range.json").read_text())["rows"]
     assert len(rows) == 3 and {r["inplane_deg"] for r in rows} == {0.0, -8.0}
     assert rc == (0 if all(r["outcome"] == "reference SIP" for r in rows) else 1)
-    assert main(["capture-range", "--only", "human1", "--inplane", "a,b", "--out", str(out)]) == 2
+    assert main(["capture-range", "--subjects", "human1", "--inplane-deg", "a,b", "--out", str(out)]) == 2
 
 
 def test_demo_takes_a_start_perturbation(tmp_path, capsys):
-    assert main(["demo", "--subject", "human1", "--perception", "oracle", "--duration", "1", "--no-record",
+    assert main(["demo", "--subject", "human1", "--perception", "oracle", "--duration-s", "1", "--no-record",
                  "--offset-frac", "0.2", "--start", "inplane=-5,depth=-2", "--out", str(tmp_path / "d")]) == 0
     assert main(["demo", "--start", "roll=3", "--out", str(tmp_path / "d")]) == 2
 

@@ -61,7 +61,7 @@ def test_bench_seg_times_the_shipped_network_or_an_architecture(capsys):
 
 
 def test_bench_trial_splits_a_navigation_s_wall_time_by_component(capsys):
-    assert main(["bench", "trial", "--duration", "0.3"]) == 0
+    assert main(["bench", "trial", "--duration-s", "0.3"]) == 0
     r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert r["simulated_s"] == 0.3 and r["steps"] == 300 and r["frames"] == 10 and r["perception"] == "lusnet"
     parts = r["component_s"]
@@ -70,14 +70,14 @@ def test_bench_trial_splits_a_navigation_s_wall_time_by_component(capsys):
     assert abs(sum(parts.values()) - r["wall_s"]) < 0.01  # exclusive times: the parts add up to the whole
     assert parts["loop_other"] > -0.005
     assert r["realtime_factor"] == pytest.approx(r["simulated_s"] / r["wall_s"], rel=0.02)
-    assert main(["bench", "trial", "--duration", "-1"]) == 2
+    assert main(["bench", "trial", "--duration-s", "-1"]) == 2
 
 
 def test_demo_writes_its_report_and_recording(tmp_path, capsys):
     from sipnav.record import read_recording
 
     out = tmp_path / "demo"
-    assert main(["demo", "--duration", "0.4", "--perception", "oracle", "--out", str(out)]) == 0
+    assert main(["demo", "--duration-s", "0.4", "--perception", "oracle", "--out", str(out)]) == 0
     text = capsys.readouterr().out
     assert "ORACLE ablation" in text and "supervisor: " in text and "final pose error" in text
     metrics = json.loads((out / "metrics.json").read_text())
@@ -86,16 +86,16 @@ def test_demo_writes_its_report_and_recording(tmp_path, capsys):
     rec = read_recording(out / "session.mcap")
     assert rec.complete and rec.metadata["subject"] == "human4" and len(rec.images()) == 13
     out2 = tmp_path / "demo2"
-    assert main(["demo", "--duration", "0.4", "--perception", "oracle", "--out", str(out2), "--no-record"]) == 0
+    assert main(["demo", "--duration-s", "0.4", "--perception", "oracle", "--out", str(out2), "--no-record"]) == 0
     assert not (out2 / "session.mcap").exists()
 
 
 def test_bad_values_exit_2_and_bugs_are_not_called_bad_input(tmp_path, capsys, monkeypatch):
     assert main(["demo", "--offset-frac", "2", "--out", str(tmp_path)]) == 2
     assert "offset_frac=2.0" in capsys.readouterr().err
-    assert main(["faults", "--duration", "-1", "--out", str(tmp_path)]) == 2
+    assert main(["faults", "--duration-s", "-1", "--out", str(tmp_path)]) == 2
     for bad in ("fast", "-3", "2.5"):
-        assert main(["demo", "--perception-latency", bad, "--out", str(tmp_path)]) == 2
+        assert main(["demo", "--perception-latency-ms", bad, "--out", str(tmp_path)]) == 2
         assert f"--perception-latency={bad!r}" in capsys.readouterr().err
     import sipnav.eval.experiment as experiment
 
@@ -106,4 +106,4 @@ def test_bad_values_exit_2_and_bugs_are_not_called_bad_input(tmp_path, capsys, m
     import pytest
 
     with pytest.raises(KeyError, match="a programming error"):  # not turned into exit 2: the traceback shows
-        main(["demo", "--duration", "0.1", "--perception", "oracle", "--out", str(tmp_path)])
+        main(["demo", "--duration-s", "0.1", "--perception", "oracle", "--out", str(tmp_path)])

@@ -184,14 +184,14 @@ def test_clip_fans_gives_each_clips_fan_and_their_spread(tmp_path):
 def test_fan_marks_command_writes_its_table_and_names_a_bad_option(tmp_path, capsys):
     from sipnav.cli import main
 
-    assert main(["fan-marks", "--seeds", "1", "--kinds", "none, ticks on the edge,none", "--out", str(tmp_path)]) == 0
+    assert main(["lab", "fan-marks", "--seeds", "1", "--kinds", "none, ticks on the edge,none", "--out", str(tmp_path)]) == 0
     assert "| ticks on the edge |" in capsys.readouterr().out
     assert len(json.loads((tmp_path / "fan_marks.json").read_text())["rows"]) == 2 * len(GEOMETRIES)
     for args, said in ((["--kinds", "rulers"], "--kinds"), (["--kinds", " , "], "--kinds"),
                        (["--seeds", "0"], "--seeds=0"), (["--out", str(tmp_path / "fan_marks.md")], "is a file"),
                        (["--clips", str(tmp_path / "none")], "--clips"), (["--clips", str(tmp_path)], "no video matches")):
         out = args[1] if args[0] == "--out" else str(tmp_path / "x")
-        assert main(["fan-marks", *args] + ([] if args[0] == "--out" else ["--out", out])) == 2
+        assert main(["lab", "fan-marks", *args] + ([] if args[0] == "--out" else ["--out", out])) == 2
         assert said in capsys.readouterr().err and not (tmp_path / "x").exists()
 
 

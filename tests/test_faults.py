@@ -187,7 +187,7 @@ def test_audited_episodes_react_and_never_breach(oracle_resources, fault, expect
 
 def test_fault_campaign_command(tmp_path, capsys):
     out = tmp_path / "faults"
-    rc = main(["faults", "--episodes", "3", "--seed", "5", "--duration", "1.2", "--perception", "oracle", "--out", str(out),
+    rc = main(["faults", "--episodes", "3", "--seed", "5", "--duration-s", "1.2", "--perception", "oracle", "--out", str(out),
                "--record"])
     assert rc == 0
     assert sorted(p.name for p in (out / "recordings").iterdir()) == ["episode0000.mcap", "episode0001.mcap", "episode0002.mcap"]
@@ -266,7 +266,7 @@ def test_patient_moving_away_breaks_contact_and_the_supervisor_reapproaches(orac
 
 def test_episode_command_runs_the_named_faults(tmp_path, capsys):
     rec = tmp_path / "ep.mcap"
-    assert main(["episode", "--subject", "human3", "--perception", "oracle", "--duration", "1.0",
+    assert main(["episode", "--subject", "human3", "--perception", "oracle", "--duration-s", "1.0",
                  "--fault", "frame_drop:0.3:0.4", "--record", str(rec)]) == 0
     row = json.loads(capsys.readouterr().out.strip().splitlines()[0])
     assert row["fault_kinds"] == "frame_drop" and row["breaches"] == 0 and rec.is_file()

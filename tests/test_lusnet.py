@@ -281,15 +281,15 @@ def test_interpolate_weights_command_writes_a_loadable_net_and_never_over_its_so
     pb = save_lusnet(LUSNet(TINY), tmp_path / "b.safetensors")
     before = pa.read_bytes(), pb.read_bytes()
     for out, which in ((pa, "--base"), (pb, "--tuned")):
-        assert main(["interpolate-weights", "--base", str(pa), "--tuned", str(pb), "--alpha", "0.5", "--out", str(out)]) == 2
+        assert main(["lab", "interpolate-weights", "--base", str(pa), "--tuned", str(pb), "--alpha", "0.5", "--out", str(out)]) == 2
         assert f"is the {which} file" in capsys.readouterr().err
     for alpha in ("1.5", "nan", "-0.2"):
-        assert main(["interpolate-weights", "--base", str(pa), "--tuned", str(pb), "--alpha", alpha,
+        assert main(["lab", "interpolate-weights", "--base", str(pa), "--tuned", str(pb), "--alpha", alpha,
                      "--out", str(tmp_path / "x.safetensors")]) == 2
         assert f"--alpha={float(alpha)!r}: expected a number in [0, 1]" in capsys.readouterr().err
     assert (pa.read_bytes(), pb.read_bytes()) == before and not (tmp_path / "x.safetensors").exists()
     out = tmp_path / "mid.safetensors"
-    assert main(["interpolate-weights", "--base", str(pa), "--tuned", str(pb), "--alpha", "0.5", "--out", str(out)]) == 0
+    assert main(["lab", "interpolate-weights", "--base", str(pa), "--tuned", str(pb), "--alpha", "0.5", "--out", str(out)]) == 0
     assert json.loads(load_lusnet(out)[1]["interpolation"])["alpha"] == 0.5
     assert "0.5 x" in capsys.readouterr().out
 
@@ -330,7 +330,7 @@ def test_interpolation_figure_draws_the_path_and_names_what_it_cannot_find(tmp_p
             interpolation_figure([points[0], ("m1", tmp_path / bad)], val, out)
         with pytest.raises(ValueError, match="--full"):
             interpolation_figure(points, val, out, full=tmp_path / bad)
-    assert main(["figure", "interpolation", "--point", f"m0={points[0][1]}", "--point", "m1=/nope.json",
+    assert main(["lab", "figure", "interpolation", "--point", f"m0={points[0][1]}", "--point", "m1=/nope.json",
                  "--scores", f"val={tmp_path / 'val_scores.json'}", "--out", str(tmp_path / "g.png")]) == 2
     assert "--point 'm1=/nope.json'" in capsys.readouterr().err and not (tmp_path / "g.png").exists()
 
@@ -386,7 +386,7 @@ def test_scale_figure_weights_each_set_by_its_frames_and_reads_the_radius_from_t
     _, at40 = scale_figure(files, tmp_path / "s.png", default_mm=40.0, table=tmp_path / "r40.md")
     assert at40["radii"] == [40.0, 50.0, 60.0]
     assert at40["summary"]["new"]["default"] == pytest.approx(0.75)  # (0.7 + 0.8) / 2 at 40 mm
-    assert main(["figure", "scale", "--scores", f"big={files[0][1]}", "--scores", "big=/nope.json",
+    assert main(["lab", "figure", "scale", "--scores", f"big={files[0][1]}", "--scores", "big=/nope.json",
                  "--out", str(tmp_path / "t.png")]) == 2
     assert "--scores 'big=/nope.json'" in capsys.readouterr().err and not (tmp_path / "t.png").exists()
 

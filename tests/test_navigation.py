@@ -57,7 +57,7 @@ def test_experiment_command_writes_table2(tmp_path):
         "[tiny]\nbmi = 24.0\nchest_wall_thickness_mm = 15.0\nrib_spacing_mm = 30.0\nrib_width_mm = 15.0\n"
     )
     out = tmp_path / "exp"
-    rc = main(["experiment", "--subjects", str(subjects), "--trials", "2", "--duration", "0.6", "--out", str(out), "--perception", "oracle",
+    rc = main(["experiment", "--subjects-file", str(subjects), "--trials", "2", "--duration-s", "0.6", "--out", str(out), "--perception", "oracle",
                "--record"])
     assert rc == 0
     from sipnav.record import read_recording
@@ -71,7 +71,7 @@ def test_experiment_command_writes_table2(tmp_path):
     assert len(trials) == 2 and trials[0]["seed"] == 0
     assert (out / "tiny" / "curves.png").is_file() and (out / "tiny" / "image_strip.png").is_file()
     assert json.loads((out / "run.json").read_text())["simulated_s"] == pytest.approx(1.2)
-    assert main(["experiment", "--subjects", str(tmp_path / "nope.toml"), "--out", str(out)]) == 2
+    assert main(["experiment", "--subjects-file", str(tmp_path / "nope.toml"), "--out", str(out)]) == 2
     assert main(["experiment", "--trials", "0", "--out", str(out)]) == 2
     assert main(["experiment", "--workers", "0", "--out", str(out)]) == 2
     assert json.loads((out / "run.json").read_text())["workers"] == min(os.cpu_count() or 1, 2)

@@ -135,7 +135,7 @@ def test_pseudo_labels_keep_the_surest_frames_and_train_a_student(tmp_path, weig
     summary = json.loads((out / "history.json").read_text())
     assert summary["pseudo"] == {"data": str(tmp_path / "ps"), "repeat": 2}
     assert main(["train", "--data", str(tmp_path / "sim"), "--out", str(out), "--pseudo", str(tmp_path / "nope")]) == 2
-    assert main(["pseudo-label", "--clips", str(clips), "--out", str(tmp_path / "ps"), "--weights", str(weights)]) == 2
+    assert main(["lab", "pseudo-label", "--clips", str(clips), "--out", str(tmp_path / "ps"), "--weights", str(weights)]) == 2
 
 
 def test_randomised_views_include_transverse_intercostal_views_without_shadows():
@@ -242,7 +242,7 @@ def test_capacity_study_trains_each_variant_per_fold_and_reports_accuracy_agains
         capacity.capacity_study(tmp_path / "sim", tmp_path / "real", [["s0"], ["s1"]], tmp_path / "x", variants=["huge"])
     with pytest.raises(ValueError, match="two folds"):
         capacity.capacity_study(tmp_path / "sim", tmp_path / "real", [["s0"], ["s0"]], tmp_path / "x")
-    assert main(["capacity", "--data", str(tmp_path / "nope"), "--folds", "s0;s1"]) == 2
+    assert main(["lab", "capacity", "--data", str(tmp_path / "nope"), "--folds", "s0;s1"]) == 2
 
 
 def test_evaluate_real_on_some_people_of_a_split(tmp_path, weights, capsys):

@@ -157,8 +157,8 @@ def test_source_study_refuses_bad_input(study_data, tmp_path):
         SourceStudyConfig(base_epochs=0)
     assert people_by_source(study_data / "real", exclude=("siteB_p1",)) == {
         "siteA": ["siteA_p0", "siteA_p1", "siteA_p2", "siteA_p3"], "siteB": ["siteB_p0"]}
-    assert main(["source-study", "--data", str(tmp_path / "nope"), "--real", str(study_data / "real")]) == 2
-    assert main(["source-study", "--data", str(study_data / "sim"), "--real", str(study_data / "real"),
+    assert main(["lab", "source-study", "--data", str(tmp_path / "nope"), "--real", str(study_data / "real")]) == 2
+    assert main(["lab", "source-study", "--data", str(study_data / "sim"), "--real", str(study_data / "real"),
                  "--base-epochs", "0"]) == 2
 
 

@@ -15,7 +15,8 @@ import os
 import sys
 from pathlib import Path
 
-from .defaults import DESIRED_FORCE_N, NAVIGATION_S, OFFSET_FRAC, PERCEPTION_LATENCY_STEPS, TIE_MM, TRIALS_PER_SUBJECT
+from .defaults import (DEMO_OFFSET_FRAC, DESIRED_FORCE_N, NAVIGATION_S, OFFSET_FRAC, PERCEPTION_LATENCY_STEPS, TIE_MM,
+                       TRIALS_PER_SUBJECT)
 
 log = logging.getLogger("sipnav")
 
@@ -33,9 +34,10 @@ def _config(make, *args, **kwargs):
 
 
 def _add_subject_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--subject", default="human1", help="subject name (default: human1)")
-    p.add_argument("--subjects", type=Path, default=None, help="TOML file of subjects (default: packaged)")
-    p.add_argument("--seed", type=int, default=0, help="speckle and noise seed (default: 0)")
+    p.add_argument("--subject", default="human1", help="subject name")
+    p.add_argument("--subjects-file", dest="subjects", type=Path, default=None,
+                   help="TOML file of subjects (default: the packaged subjects)")
+    p.add_argument("--seed", type=int, default=0, help="speckle and noise seed")
 
 
 def _load_subject(args: argparse.Namespace):
@@ -216,7 +218,7 @@ def cmd_adapt(args: argparse.Namespace) -> int:
             raise CliError(f"{flag}={value!r}: expected a positive number of mm")
     if (args.data is None) == (args.images is None):
         raise CliError("adapt: give --data (a set in sipnav's layout) or --images with --pl-masks / --rs-masks")
-    for flag, value in (("--init", args.init), ("--sim", args.sim)):
+    for flag, value in (("--init", args.init), ("--sim-data", args.sim)):
         if value is not None and not Path(value).exists():
             raise CliError(f"{flag}={str(value)!r} does not exist")
     cfg = _config(AdaptConfig, epochs=args.epochs, lr=args.lr, mix_repeat=args.mix_repeat, sim_frames=args.sim_frames,
@@ -280,17 +282,17 @@ def cmd_pseudo_label(args: argparse.Namespace) -> int:
 
 
 def _shadow_rule(args: argparse.Namespace):
-    """The Segmenter's rib-shadow rule of ``--shadow-rule on|off``."""
+    """The Segmenter's rib-shadow rule of ``--shadow-rule / --no-shadow-rule``."""
     from .lusnet.infer import DEFAULT_SHADOW_RULE
 
-    return DEFAULT_SHADOW_RULE if args.shadow_rule == "on" else None
+    return DEFAULT_SHADOW_RULE if args.shadow_rule else None
 
 
 def _add_shadow_rule(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--shadow-rule", choices=("on", "off"), default="on",
-                   help="on: drop rib-shadow components that begin well below the pleural line, are a few mm^2 "
+    p.add_argument("--shadow-rule", action=argparse.BooleanOptionalAction, default=True,
+                   help="drop rib-shadow components that begin well below the pleural line, are a few mm^2 "
                         "small or lie right beneath the line (a rib hides the pleura; "
-                        "sipnav.perception.plausibility); off: the network's masks as they are")
+                        "sipnav.perception.plausibility); --no-shadow-rule: the network's masks as they are")
 
 
 def _named_file(item: str, arg: str, expected: str) -> tuple[str, Path]:
@@ -337,7 +339,7 @@ def cmd_evaluate_real(args: argparse.Namespace) -> int:
             out.write_text(text)
             out.with_name(out.stem + "_scores.json").write_text(json.dumps(
                 {"data": args.data, "split": args.split, "subjects": people, "prior_split": args.prior_split or None,
-                 "shadow_rule": args.shadow_rule, "geometry": args.geometry, "depth_mm": args.depth_mm,
+                 "shadow_rule": "on" if args.shadow_rule else "off", "geometry": args.geometry, "depth_mm": args.depth_mm,
                  "radius_mm": args.radius_mm, "frames": r["frames"], "clips": r["clips"],
                  "models": scores}, indent=1))
         return 0
@@ -535,7 +537,7 @@ def _experiment_config(args: argparse.Namespace):
         start=_start(getattr(args, "start", None)),
         plan_error_mm=args.target_prior,
         perception_latency_steps=_latency(getattr(args, "perception_latency", None)),
-        **({"settle_tilt_deg": None} if getattr(args, "no_tilt_wait", False) else {}),
+        **({"settle_tilt_deg": None} if not getattr(args, "tilt_wait", True) else {}),
     )
 
 
@@ -582,7 +584,11 @@ def _simulated_navigation(subject, seed: int, cfg, out: Path, record: bool = Tru
     m = write_trial_report(trial, out, f"SIP navigation on {subject.name} ({label}), {offset:.1f} mm offset")
     print(f"subject {subject.name} (d_rib {subject.rib_spacing_mm} mm), perception: {label}, offset {offset:.1f} mm "
           f"({how}), {cfg.duration_s} s navigation")
-    print(f"outcome: {m['outcome']}")
+    print(_outcome_line(m, subject))
+    if abs(abs(offset) / subject.rib_spacing_mm - 0.5) < 0.02:
+        print("note: a start at d_rib/2 lies on the watershed between two SIPs, as far from the reference as from its "
+              "neighbour: reaching either is a success in the paper's sense (--offset-frac 0.4 starts inside the "
+              "capture range)")
     print(
         f"final pose error vs the reference pose: {m['final_trans_mm_static']:.2f} mm, {m['final_rot_deg_static']:.2f} deg "
         f"(breathing-compensated: {m['final_trans_mm_breathing']:.2f} mm, {m['final_rot_deg_breathing']:.2f} deg)"
@@ -597,6 +603,18 @@ def _simulated_navigation(subject, seed: int, cfg, out: Path, record: bool = Tru
     rec_note = f", {session.name}" if record else ""
     print(f"report: {out}/ (curves.png, image_strip.png, metrics.json{rec_note}); wall time {time.perf_counter() - t0:.1f} s")
     return 0
+
+
+def _outcome_line(m: dict, subject) -> str:
+    """Which SIP a navigation reached and how far it ended from that SIP (the trial summary ``m``)."""
+    if m["outcome"] == "reference SIP":
+        return (f"reached: the reference SIP, {m['final_trans_mm_breathing']:.2f} mm / {m['final_rot_deg_breathing']:.2f} deg "
+                "from it (breathing-compensated)")
+    near = f"{m['final_trans_mm_neighbour']:.2f} mm / {m['final_rot_deg_neighbour']:.2f} deg"
+    if m["outcome"] == "neighbouring SIP":
+        return (f"reached: the neighbouring SIP, one rib space ({subject.rib_spacing_mm} mm) from the reference, {near} "
+                "from it (a SIP all the same: the success of the paper's Table II)")
+    return f"reached: no SIP; the nearest is {near} away"
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -641,10 +659,10 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         raise CliError(f"--workers={args.workers} must be >= 1")
     available = _subjects_file(args.subjects)
     names = _names(args.only) if args.only else [n for n in available if not n.startswith("train")]
-    subjects = _pick_subjects(names, available, "--only")
+    subjects = _pick_subjects(names, available, "--subjects")
     cfg = _experiment_config(args)
     out = Path(args.out)
-    result = run_experiment(subjects, cfg, args.trials, args.seed, args.workers, out / "recordings" if args.record else None)
+    result = run_experiment(subjects, cfg, args.trials, args.seed, args.workers, _record_dir(args.record, out))
     text = write_experiment(result, out)
     print(f"Table II ({_perception_label(cfg.perception)}; pose errors vs the static reference pose unless noted)")
     print(text)
@@ -652,6 +670,13 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     print(f"wall time {result.wall_s:.1f} s for {sim_s:.0f} s of navigation ({sim_s / result.wall_s:.2f}x real time, "
           f"{result.workers} worker{'s' if result.workers != 1 else ''}); results in {out}")
     return 0
+
+
+def _record_dir(value: str | None, out: Path) -> Path | None:
+    """``--record [PATH]``: None (no recording), '' (OUT/recordings) or the folder given."""
+    if value is None:
+        return None
+    return out / "recordings" if value == "" else Path(value)
 
 
 def _floats(text: str, option: str) -> tuple[float, ...]:
@@ -664,6 +689,9 @@ def _floats(text: str, option: str) -> tuple[float, ...]:
 #: command-line name -> start axis (:data:`sipnav.eval.capture.AXES`), for --start and capture-range's options
 _AXIS_OPTIONS = {"x_frac": "x_frac", "y": "y_mm", "depth": "depth_mm", "inplane": "inplane_deg",
                  "outplane": "outplane_deg", "yaw": "yaw_deg"}
+#: capture-range's option of each axis
+_AXIS_FLAGS = {"x_frac": "--x-frac", "y": "--y-mm", "depth": "--depth-error-mm", "inplane": "--inplane-deg",
+               "outplane": "--outplane-deg", "yaw": "--yaw-deg"}
 
 
 def _start(text: str | None):
@@ -689,12 +717,12 @@ def cmd_capture_range(args: argparse.Namespace) -> int:
 
     available = _subjects_file(None)
     names = _names(args.only) if args.only else [n for n in available if n.startswith("human")]
-    subjects = _pick_subjects(names, available, "--only")
+    subjects = _pick_subjects(names, available, "--subjects")
     values = {}
     for option, axis in _AXIS_OPTIONS.items():
         text = getattr(args, option)
         if text:
-            values[axis] = _floats(text, f"--{option.replace('_', '-')}")
+            values[axis] = _floats(text, _AXIS_FLAGS[option])
     grid = _config(CaptureGrid, values=values, nominal_x_frac=args.nominal_x_frac, design=args.design)
     cfg = _experiment_config(args)
     if args.workers < 1:
@@ -711,7 +739,7 @@ def cmd_baselines(args: argparse.Namespace) -> int:
 
     available = _subjects_file(args.subjects)
     names = _names(args.only) if args.only else [n for n in available if n.startswith("human")]
-    subjects = _pick_subjects(names, available, "--only")
+    subjects = _pick_subjects(names, available, "--subjects")
     methods = _names(args.methods) if args.methods else list(METHODS)
     unknown = [m for m in methods if m not in METHODS]
     if unknown:
@@ -781,11 +809,11 @@ def cmd_faults(args: argparse.Namespace) -> int:
     if args.workers < 1:
         raise CliError(f"--workers={args.workers} must be >= 1")
     if not (args.duration > 0):
-        raise CliError(f"--duration={args.duration} must be > 0 s")
+        raise CliError(f"--duration-s={args.duration} must be > 0")
     out = Path(args.out)
     result = run_campaign(args.episodes, args.seed, args.perception, args.workers,
                           _config(EpisodeConfig, duration_s=args.duration),
-                          record_dir=out / "recordings" if args.record else None)
+                          record_dir=_record_dir(args.record, out))
     print(write_campaign(result, out))
     print(f"wall time {result.wall_s:.1f} s ({result.workers} workers); results in {out}")
     return 0 if result.clean else 1
@@ -958,7 +986,7 @@ def cmd_bench_transport(args: argparse.Namespace) -> int:
     from .rig.transport import loopback_latency
 
     if not args.seconds > 0:
-        raise CliError(f"--seconds={args.seconds!r} must be > 0")
+        raise CliError(f"--duration-s={args.seconds!r} must be > 0")
     return _print_bench(loopback_latency(seconds=args.seconds))
 
 
@@ -989,11 +1017,118 @@ def _widths(text: str) -> tuple[int, ...]:
 
 
 # --- parser ------------------------------------------------------------------------------
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="sipnav", description=__doc__.splitlines()[0])
-    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
-    sub = parser.add_subparsers(dest="command", required=True)
+#: ``sipnav --help``: the commands by task (every command is in one group; a test checks it).
+COMMAND_GROUPS: dict[str, tuple[str, ...]] = {
+    "Navigate (simulator or rig)": ("demo", "experiment", "capture-range", "baselines", "episode", "faults", "run",
+                                    "replay", "env-score"),
+    "Perception (LUS-Net)": ("segment", "adapt", "train", "evaluate", "evaluate-real", "export-onnx", "dataset", "label"),
+    "Simulator": ("sim",),
+    "Benchmarks": ("bench",),
+    "Research and maintenance": ("lab",),
+}
 
+#: Commands that moved under ``sipnav lab``: their old top-level spelling still works one release, with a warning.
+LAB_COMMANDS = ("capacity", "source-study", "pseudo-label", "interpolate-weights", "fan-marks", "realism", "loso",
+                "figure", "results")
+
+#: Renamed options: ``{command: {old: new}}`` (a command is its words, e.g. ``"lab results"``); the old spelling
+#: still works one release, with a warning. ``--subjects FILE`` (a TOML file where ``--subjects`` meant one) is
+#: handled apart: it becomes ``--subjects-file FILE``.
+_NAV = {"--duration": "--duration-s", "--target-prior": "--target-prior-mm",
+        "--perception-latency": "--perception-latency-ms"}
+RENAMED_OPTIONS: dict[str, dict[str, str]] = {
+    "demo": _NAV, "experiment": _NAV | {"--only": "--subjects"}, "baselines": _NAV | {"--only": "--subjects"},
+    "capture-range": _NAV | {"--only": "--subjects", "--depth": "--depth-error-mm", "--inplane": "--inplane-deg",
+                             "--outplane": "--outplane-deg", "--y": "--y-mm", "--yaw": "--yaw-deg"},
+    "faults": {"--duration": "--duration-s"}, "episode": {"--duration": "--duration-s"},
+    "bench trial": {"--duration": "--duration-s"}, "bench transport": {"--seconds": "--duration-s"},
+    "sim render": {"--force": "--force-n"}, "lab pseudo-label": {"--force": "--overwrite", "--keep": "--keep-frac"},
+    "lab results": {"--only": "--jobs"},
+}
+#: Commands where ``--subjects`` was a TOML file.
+_SUBJECTS_WAS_FILE = ("sim render", "demo", "episode", "bench trial", "experiment", "baselines")
+
+
+def _warn(text: str) -> None:
+    print(f"sipnav: warning: {text}", file=sys.stderr)
+
+
+def _modernise(argv: list[str]) -> list[str]:
+    """Old spellings of commands and options -> the current ones, each with a warning."""
+    argv = list(argv)
+    i = 0
+    while i < len(argv) and argv[i].startswith("-"):
+        i += 1  # global options (-v)
+    if i < len(argv) and argv[i] in LAB_COMMANDS:
+        _warn(f"'sipnav {argv[i]}' is now 'sipnav lab {argv[i]}' (the old spelling goes in the next release)")
+        argv.insert(i, "lab")
+    words = []
+    for tok in argv[i:]:
+        if tok.startswith("-"):
+            break
+        words.append(tok)
+    command = next((" ".join(words[:k]) for k in (2, 1) if " ".join(words[:k]) in RENAMED_OPTIONS
+                    or " ".join(words[:k]) in _SUBJECTS_WAS_FILE), " ".join(words))
+    renamed = RENAMED_OPTIONS.get(command, {})
+    out = argv[:i + len(words)]
+    rest = argv[i + len(words):]
+    k = 0
+    while k < len(rest):
+        tok = rest[k]
+        name, eq, value = tok.partition("=")
+        if name in renamed:
+            _warn(f"{name} is now {renamed[name]} in 'sipnav {command}'")
+            tok = renamed[name] + (eq + value if eq else "")
+        elif name == "--subjects" and command in _SUBJECTS_WAS_FILE:
+            given = value if eq else (rest[k + 1] if k + 1 < len(rest) else "")
+            if given.endswith(".toml") or Path(given).is_file():
+                _warn("--subjects FILE is now --subjects-file FILE (--subjects takes subject names)")
+                tok = "--subjects-file" + (eq + value if eq else "")
+        elif name == "--shadow-rule" and (eq or (k + 1 < len(rest) and rest[k + 1] in ("on", "off"))):
+            flag = value if eq else rest[k + 1]
+            _warn(f"--shadow-rule {flag} is now {'--shadow-rule' if flag == 'on' else '--no-shadow-rule'}")
+            out.append("--shadow-rule" if flag == "on" else "--no-shadow-rule")
+            k += 1 if eq else 2
+            continue
+        out.append(tok)
+        k += 1
+    return out
+
+
+class _HelpFormatter(argparse.HelpFormatter):
+    """Every option's help ends with its default, where it has one and the text does not say it already."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if "default" in text or action.default in (None, False, argparse.SUPPRESS) or not action.option_strings:
+            return text
+        if isinstance(action.default, bool):  # a --x/--no-x switch
+            return f"{text} (default: {'--' + action.dest.replace('_', '-') if action.default else 'off'})"
+        return text + " (default: %(default)s)"
+
+
+def _grouped_help(sub: argparse._SubParsersAction) -> str:
+    helps = {a.dest: a.help for a in sub._choices_actions}
+    lines = ["commands:"]
+    for group, names in COMMAND_GROUPS.items():
+        lines.append(f"  {group}:")
+        lines += [f"    {n:15s} {helps.get(n, '')}" for n in names]
+    lines.append("\nRun 'sipnav COMMAND --help' for a command's options.")
+    return "\n".join(lines)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from . import __version__
+
+    parser = argparse.ArgumentParser(prog="sipnav", description="sipnav: anatomy-aware probe servoing to the "
+                                     "standardized imaging plane (SIP) in robotic lung ultrasound.",
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    parser.add_argument("--version", action="version", version=f"sipnav {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND", help="one of the commands below")
+
+    labsub = sub.add_parser("lab", help="research and maintenance tools: model selection, studies, figures, results"
+                            ).add_subparsers(dest="lab_command", required=True)
     sim = sub.add_parser("sim", help="the embedded simulator").add_subparsers(dest="sim_command", required=True)
     p = sim.add_parser("render", help="render a sweep of B-mode frames along the chest")
     _add_subject_args(p)
@@ -1001,7 +1136,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sweep-mm", type=float, default=40.0, help="sweep length along the cranio-caudal axis")
     p.add_argument("--frames", type=int, default=30, help="number of frames")
     p.add_argument("--fps", type=float, default=30.0, help="frame rate (sets breathing phase)")
-    p.add_argument("--force", type=float, default=DESIRED_FORCE_N, help=f"contact force [N] (default: {DESIRED_FORCE_N})")
+    p.add_argument("--force-n", dest="force", type=float, default=DESIRED_FORCE_N, help="contact force")
     p.set_defaults(func=cmd_sim_render)
     p = sim.add_parser("compare-real", help="figure: simulated frames beside real SIP frames (credited)")
     p.add_argument("--data", default="../shared/data/lus-real-cc-by", help="folder of the real CC BY clips")
@@ -1133,14 +1268,14 @@ def build_parser() -> argparse.ArgumentParser:
     _add_shadow_rule(p)
     p.set_defaults(func=cmd_evaluate_real)
 
-    p = sub.add_parser("fan-marks", help="how far marks beside a fan (depth ticks, digits) move the fan found and its scale")
+    p = labsub.add_parser("fan-marks", help="how far marks beside a fan (depth ticks, digits) move the fan found and its scale")
     p.add_argument("--seeds", type=int, default=3, help="speckle seeds per fan geometry")
     p.add_argument("--kinds", default="", help="comma-separated kinds of mark (default: all)")
     p.add_argument("--clips", default="", help="also: the fans of real clips in this folder (one scanner's share one)")
     p.add_argument("--clip-pattern", default="*", help="which clips of --clips (a glob, e.g. 'Reg_pat*')")
     p.add_argument("--out", default="results/fan_marks")
     p.set_defaults(func=cmd_fan_marks)
-    p = sub.add_parser("realism", help="statistics of simulated vs real frames and a sim-vs-real classifier")
+    p = labsub.add_parser("realism", help="statistics of simulated vs real frames and a sim-vs-real classifier")
     p.add_argument("--sim", action="append", required=True, help="NAME=DATASET_DIR of simulated frames (repeatable)")
     p.add_argument("--clips", default="../shared/data/lus-real-cc-by/clips")
     p.add_argument("--real-labels", default=None, help="the labelled real set (PL / shadow statistics)")
@@ -1149,7 +1284,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="results/realism")
     p.set_defaults(func=cmd_realism)
 
-    p = sub.add_parser("loso", help="leave-one-subject-out training and Table I")
+    p = labsub.add_parser("loso", help="leave-one-subject-out training and Table I")
     p.add_argument("--data", default="results/dataset")
     p.add_argument("--subjects", default="train1,train2,train3,train4")
     p.add_argument("--epochs", type=int, default=16)
@@ -1172,7 +1307,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_shadow_rule(p)
     p.set_defaults(func=cmd_segment)
 
-    p = sub.add_parser("capacity", help="width, depth and internal resolution against Dice on real frames "
+    p = labsub.add_parser("capacity", help="width, depth and internal resolution against Dice on real frames "
                                         "(leave-one-group-out over the labelled real people)")
     p.add_argument("--data", required=True, help="simulated training set (sipnav dataset generate)")
     p.add_argument("--real", default="results/real_labels", help="labelled real set (sipnav label build)")
@@ -1202,7 +1337,8 @@ def build_parser() -> argparse.ArgumentParser:
                                                                   "(default: 50 mm)")
     p.add_argument("--hold-out", default=None, help="people scored and never trained on (default: the last one)")
     p.add_argument("--init", type=Path, default=None, help="weights to start from (default: the accurate network)")
-    p.add_argument("--sim", type=Path, default=None, help="simulated set to mix in (default: generate --sim-frames)")
+    p.add_argument("--sim-data", dest="sim", type=Path, default=None,
+                   help="simulated set to mix in (default: generate --sim-frames)")
     p.add_argument("--sim-frames", type=int, default=200, help="simulated frames mixed in (default: %(default)s)")
     p.add_argument("--epochs", type=int, default=6, help="fine-tuning epochs (default: %(default)s)")
     p.add_argument("--lr", type=float, default=1e-4, help="learning rate (default: %(default)s)")
@@ -1213,7 +1349,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="runs/adapt", help="output folder, resumable (default: %(default)s)")
     p.set_defaults(func=cmd_adapt)
 
-    p = sub.add_parser("source-study", help="leave-one-source-out: out of the box on an unseen scanner, then adapted "
+    p = labsub.add_parser("source-study", help="leave-one-source-out: out of the box on an unseen scanner, then adapted "
                                             "on k of its people, bootstrap intervals over people")
     p.add_argument("--data", required=True, help="simulated training set (sipnav dataset generate)")
     p.add_argument("--real", default="results/real_labels", help="labelled real set (sipnav label build)")
@@ -1235,14 +1371,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="results/source_study", help="output folder, resumable (default: %(default)s)")
     p.set_defaults(func=cmd_source_study)
 
-    p = sub.add_parser("pseudo-label", help="a teacher's surest masks on unlabelled clips, for train --pseudo")
+    p = labsub.add_parser("pseudo-label", help="a teacher's surest masks on unlabelled clips, for train --pseudo")
     p.add_argument("--clips", default="../shared/data/lus-real-cc-by/clips", help="folder of unlabelled clips")
     p.add_argument("--weights", default=None, help="teacher weights (default: the shipped model)")
     p.add_argument("--every", type=int, default=10, help="every N-th frame of each clip")
     p.add_argument("--exclude-people", default=None,
                    help="comma-separated people whose clips are never read (the held-out test people, ...)")
-    p.add_argument("--keep", type=float, default=0.5, help="share of frames kept, the teacher's surest first")
-    p.add_argument("--force", action="store_true", help="replace a pseudo-labelled set already in --out")
+    p.add_argument("--keep-frac", dest="keep", type=float, default=0.5, help="share of frames kept, the teacher's surest first")
+    p.add_argument("--overwrite", dest="force", action="store_true", help="replace a pseudo-labelled set already in --out")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_pseudo_label)
@@ -1252,7 +1388,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None)
     p.set_defaults(func=cmd_export_onnx)
 
-    p = sub.add_parser("interpolate-weights",
+    p = labsub.add_parser("interpolate-weights",
                        help="(1 - alpha) x base + alpha x tuned: a fine-tuned LUS-Net pulled back towards its start (WiSE-FT)")
     p.add_argument("--base", required=True, help="the weights the fine-tuning started from")
     p.add_argument("--tuned", required=True, help="the fine-tuned weights (same architecture)")
@@ -1260,7 +1396,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_interpolate_weights)
 
-    fig = sub.add_parser("figure", help="figures").add_subparsers(dest="figure_command", required=True)
+    fig = labsub.add_parser("figure", help="figures of the results").add_subparsers(dest="figure_command", required=True)
     p = fig.add_parser("real-seg", help="LUS-Net on SIP frames of the real CC BY clips (credited)")
     p.add_argument("--data", default="../shared/data/lus-real-cc-by")
     p.add_argument("--out", default="docs/figures/lusnet_real.png")
@@ -1294,26 +1430,27 @@ def build_parser() -> argparse.ArgumentParser:
                        help="more start perturbation, e.g. 'inplane=-10,outplane=5,depth=-5,y=2,yaw=3' (deg, mm)")
 
     def nav_args(p: argparse.ArgumentParser) -> None:
-        p.add_argument("--duration", type=float, default=NAVIGATION_S, help=f"navigation time [s] (default: {NAVIGATION_S})")
+        p.add_argument("--duration-s", dest="duration", type=float, default=NAVIGATION_S, help="navigation time")
         p.add_argument("--perception", choices=("lusnet", "oracle"), default="lusnet",
                        help="lusnet (default) or oracle: ground-truth masks, an ablation")
         p.add_argument("--offset-sign", type=float, default=1.0, help="direction of the offset along probe x")
-        p.add_argument("--target-prior", type=float, default=None, metavar="SIGMA_MM",
+        p.add_argument("--target-prior-mm", dest="target_prior", type=float, default=None, metavar="SIGMA_MM",
                        help="a planned target breaks the matching's near-ties toward its space; its x error is drawn "
                             "from N(0, SIGMA_MM) per trial (default: off, the paper)")
         p.add_argument("--tie-mm", type=float, default=TIE_MM,
                        help="Eq. 5 near-ties within this cost [mm] go to the most rigid pairing (0: Eq. 5 as printed)")
-        p.add_argument("--perception-latency", default=None, metavar="MS|measured",
-                       help=f"capture-to-features delay in ms (default {PERCEPTION_LATENCY_STEPS}), or 'measured': "
+        p.add_argument("--perception-latency-ms", dest="perception_latency", default=str(PERCEPTION_LATENCY_STEPS),
+                       metavar="MS|measured", help="capture-to-features delay in ms, or 'measured': "
                             "each frame's perception wall time, charged to simulated time (machine-dependent)")
 
     p = sub.add_parser("demo", help="one simulated SIP navigation with a report (the main job)")
     _add_subject_args(p)
     p.set_defaults(subject="human4")
     p.add_argument("--offset-mm", type=float, default=None, help="deviation (default: --offset-frac x d_rib of --subject)")
-    p.add_argument("--offset-frac", type=float, default=OFFSET_FRAC,
-                   help=f"deviation as a fraction of the subject's rib spacing (default: {OFFSET_FRAC}, the paper's d_rib/2)")
-    p.add_argument("--out", default="results/demo")
+    p.add_argument("--offset-frac", type=float, default=DEMO_OFFSET_FRAC,
+                   help="deviation as a fraction of the subject's rib spacing (0.5: the paper's d_rib/2, the watershed "
+                        "between two SIPs)")
+    p.add_argument("--out", default="results/demo", help="report folder")
     p.add_argument("--no-record", action="store_true", help="do not record the session to OUT/session.mcap")
     profile_arg(p)
     start_arg(p)
@@ -1321,13 +1458,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("capture-range", help="success and final error over a grid of start perturbations")
-    p.add_argument("--only", default=None, help="comma-separated subjects (default: the humans)")
+    p.add_argument("--subjects", dest="only", default=None, help="comma-separated subjects (default: the humans)")
     p.add_argument("--x-frac", dest="x_frac", default="0.2,0.3,0.4,0.45", help="x offsets [rib spacings]")
-    p.add_argument("--inplane", default="-10,-5,5,10", help="in-plane tilts [deg] (write --inplane=-10,10; '' leaves the axis out)")
-    p.add_argument("--outplane", default="-10,-5,5,10", help="out-of-plane tilts [deg]")
-    p.add_argument("--depth", default="-5,-2.5,3", help="depth errors [mm], + into the body")
-    p.add_argument("--y", default="", help="offsets along probe y [mm]")
-    p.add_argument("--yaw", default="", help="yaw [deg]")
+    p.add_argument("--inplane-deg", dest="inplane", default="-10,-5,5,10",
+                   help="in-plane tilts (write --inplane-deg=-10,10; '' leaves the axis out)")
+    p.add_argument("--outplane-deg", dest="outplane", default="-10,-5,5,10", help="out-of-plane tilts")
+    p.add_argument("--depth-error-mm", dest="depth", default="-5,-2.5,3", help="depth errors, + into the body")
+    p.add_argument("--y-mm", dest="y", default="", help="offsets along probe y")
+    p.add_argument("--yaw-deg", dest="yaw", default="", help="yaw angles")
     p.add_argument("--nominal-x-frac", type=float, default=0.4, help="x of the cells that vary another axis")
     p.add_argument("--design", choices=("star", "full"), default="star",
                    help="star: one axis at a time around the nominal start; full: every combination")
@@ -1335,14 +1473,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     p.add_argument("--out", default="results/capture")
-    p.add_argument("--no-tilt-wait", action="store_true",
-                   help="IBVS does not wait for A-SEE after a large tilt (the behaviour before the fix, to compare)")
+    p.add_argument("--tilt-wait", action=argparse.BooleanOptionalAction, default=True,
+                   help="IBVS waits while A-SEE brings a large tilt back to the normal (--no-tilt-wait: it does not, "
+                        "to compare)")
     nav_args(p)
     p.set_defaults(func=cmd_capture_range)
 
     p = sub.add_parser("baselines", help="the method and its baselines on the same subjects, starts and metrics")
-    p.add_argument("--subjects", type=Path, default=None, help="TOML file of subjects (default: packaged)")
-    p.add_argument("--only", default=None, help="comma-separated subjects (default: the humans)")
+    p.add_argument("--subjects-file", dest="subjects", type=Path, default=None,
+                   help="TOML file of subjects (default: the packaged subjects)")
+    p.add_argument("--subjects", dest="only", default=None, help="comma-separated subjects (default: the humans)")
     p.add_argument("--methods", default=None, help="comma-separated methods (default: all; see sipnav.eval.baselines)")
     p.add_argument("--grid", choices=("star-x", "capture"), default="star-x",
                    help="star-x: the --x-frac offsets along probe x; capture: the capture range's star grid")
@@ -1378,8 +1518,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_replay)
 
     p = sub.add_parser("experiment", help="the paper's protocol: 5 trials per subject, Table II")
-    p.add_argument("--subjects", type=Path, default=None, help="TOML file of subjects (default: packaged)")
-    p.add_argument("--only", default=None, help="comma-separated subset (default: all but train*)")
+    p.add_argument("--subjects-file", dest="subjects", type=Path, default=None,
+                   help="TOML file of subjects (default: the packaged subjects)")
+    p.add_argument("--subjects", dest="only", default=None, help="comma-separated subjects (default: all but train*)")
     p.add_argument("--trials", type=int, default=TRIALS_PER_SUBJECT)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--offset-mm", type=float, default=None, help="deviation (default: --offset-frac x d_rib per subject)")
@@ -1389,7 +1530,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--workers", type=int, default=os.cpu_count() or 1, help="trials run in this many processes (default: one per core)"
     )
-    p.add_argument("--record", action="store_true", help="record every trial to OUT/recordings/<subject>_trial<k>.mcap")
+    p.add_argument("--record", nargs="?", const="", default=None, metavar="PATH",
+                   help="record every trial to PATH/<subject>_trial<k>.mcap (PATH left out: OUT/recordings)")
     start_arg(p)
     nav_args(p)
     p.set_defaults(func=cmd_experiment)
@@ -1397,27 +1539,29 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("faults", help="fault campaign: supervised navigations with random faults, audited")
     p.add_argument("--episodes", type=int, default=200)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--duration", type=float, default=NAVIGATION_S, help="navigation time per episode [s]")
+    p.add_argument("--duration-s", dest="duration", type=float, default=NAVIGATION_S, help="navigation time per episode")
     p.add_argument("--perception", choices=("lusnet", "oracle"), default="lusnet",
                    help="lusnet (default) or oracle: ground-truth masks, an ablation")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="episodes run in this many processes")
     p.add_argument("--out", default="results/faults")
-    p.add_argument("--record", action="store_true", help="record every episode to OUT/recordings/episode<k>.mcap")
+    p.add_argument("--record", nargs="?", const="", default=None, metavar="PATH",
+                   help="record every episode to PATH/episode<k>.mcap (PATH left out: OUT/recordings)")
     p.set_defaults(func=cmd_faults)
 
     p = sub.add_parser("episode", help="one audited, supervised navigation with the faults you name")
     _add_subject_args(p)
     p.add_argument("--offset-mm", type=float, default=8.0, help="start along probe x from the SIP")
     p.add_argument("--fault", action="append", default=[], help="KIND:T_START:DURATION[:MAGNITUDE[:INDEX]] (repeatable)")
-    p.add_argument("--duration", type=float, default=NAVIGATION_S)
-    p.add_argument("--perception", choices=("lusnet", "oracle"), default="lusnet")
-    p.add_argument("--record", default=None, help="record the episode to this MCAP file")
+    p.add_argument("--duration-s", dest="duration", type=float, default=NAVIGATION_S, help="navigation time")
+    p.add_argument("--perception", choices=("lusnet", "oracle"), default="lusnet",
+                   help="lusnet or oracle: ground-truth masks, an ablation")
+    p.add_argument("--record", default=None, metavar="PATH", help="record the episode to this MCAP file")
     profile_arg(p)
     p.set_defaults(func=cmd_episode)
 
-    p = sub.add_parser("results", help="regenerate docs/results and the README's figures, stamped (make results)")
-    p.add_argument("--root", default=".", help="the repository (default: here)")
-    p.add_argument("--only", default=None, help="comma-separated jobs (default: all)")
+    p = labsub.add_parser("results", help="regenerate docs/results and the README's figures, stamped (make results)")
+    p.add_argument("--root", default=".", help="the repository")
+    p.add_argument("--jobs", dest="only", default=None, help="comma-separated jobs (default: all)")
     p.add_argument("--skip-long", action="store_true", help="skip the jobs that take hours (LUS-Net training)")
     p.set_defaults(func=cmd_results)
 
@@ -1438,19 +1582,52 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_bench_seg)
     p = bench.add_parser("trial", help="one navigation's wall time by component (image, network, control, ...)")
     _add_subject_args(p)
-    p.add_argument("--duration", type=float, default=NAVIGATION_S)
-    p.add_argument("--perception", choices=("lusnet", "oracle"), default="lusnet")
-    p.add_argument("--threads", type=int, default=1, help="1 (default): every part on one core")
+    p.add_argument("--duration-s", dest="duration", type=float, default=NAVIGATION_S, help="navigation time")
+    p.add_argument("--perception", choices=("lusnet", "oracle"), default="lusnet",
+                   help="lusnet or oracle: ground-truth masks, an ablation")
+    p.add_argument("--threads", type=int, default=1, help="CPU threads (1: every part on one core)")
     p.set_defaults(func=cmd_bench_trial)
     p = bench.add_parser("transport", help="Zenoh round trip and loss between two processes: 30 Hz images, 1 kHz state")
-    p.add_argument("--seconds", type=float, default=10.0)
+    p.add_argument("--duration-s", dest="seconds", type=float, default=10.0, help="how long to measure")
     p.set_defaults(func=cmd_bench_transport)
+    parser.epilog = _grouped_help(sub)
+    sub._choices_actions = []  # the grouped list above stands for argparse's flat one
+
+    def every(parser):
+        yield parser
+        for action in parser._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                for child in action.choices.values():
+                    yield from every(child)
+
+    for each in every(parser):
+        if each is not parser:
+            each.formatter_class = _HelpFormatter
+            for action in each._actions:
+                if action.option_strings and action.help is None:
+                    action.help = _COMMON_HELP[action.option_strings[-1]]
     return parser
+
+
+#: The help of options that mean the same in every command that takes them (where a command says no more).
+_COMMON_HELP = {
+    "--out": "where the output is written", "--seed": "random seed (the same seed gives the same result)",
+    "--threads": "CPU threads", "--epochs": "passes over the training set",
+    "--mix-repeat": "draws of each labelled real frame per epoch", "--workers": "processes the trials run in",
+    "--trials": "trials per subject (and start)", "--episodes": "navigations to run", "--frames": "frames to time",
+    "--steps": "control steps to time", "--data": "data set folder (images/, masks/, manifest.csv)",
+    "--clips": "folder of the real CC BY clips", "--subjects": "comma-separated subject names",
+    "--weights": "LUS-Net weights, safetensors (default: the shipped network)", "--per-subject": "frames per subject",
+    "--images": "folder of images", "--rs-suffix": "RS mask stem = image stem + this", "--batch-size": "images per batch",
+    "--lr": "learning rate (Adam)", "--no-augment": "train without the geometric and ultrasound augmentation",
+    "--backend": "onnx (ONNX Runtime) or torch", "--perception": "lusnet or oracle: ground-truth masks, an ablation",
+    "--subject": "subject name",
+}
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(_modernise(sys.argv[1:] if argv is None else argv))
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     from .lusnet.data import DatasetError
     from .lusnet.weights import WeightsError

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 __all__ = [
     "CONTROL_DT_S",
+    "DEMO_OFFSET_FRAC",
     "DESIRED_FORCE_N",
     "IMAGE_EVERY_STEPS",
     "LASER_EVERY_STEPS",
@@ -41,6 +42,10 @@ PERCEPTION_LATENCY_STEPS = 10
 NAVIGATION_S = 5.0
 #: Start deviation along probe x as a fraction of the subject's rib spacing (Sec. III-B: d_rib / 2).
 OFFSET_FRAC = 0.5
+#: Start deviation of ``sipnav demo`` [rib spacings]: inside the capture range. At the paper's d_rib / 2 the probe
+#: is as far from the reference SIP as from its neighbour one rib space over (the watershed), so which of the two
+#: it reaches is close to a coin toss; 0.4 d_rib shows the navigation reaching the reference.
+DEMO_OFFSET_FRAC = 0.4
 #: Trials per subject (Table II).
 TRIALS_PER_SUBJECT = 5
 #: Intercostal space of the phantom's SIP used as the generic template (0 = the SIP's own space).

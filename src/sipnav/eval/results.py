@@ -110,8 +110,8 @@ _SCALE_SETS = (("results/real_labels", "validation", "validation"), ("results/re
 _BUILD_REAL = ("label", "build", "--splits", REAL_SPLITS, "--out", "results/real_labels")
 _BUILD_MORE = ("label", "build", "--annotations", MORE_CLIPS, "--splits", REAL_SPLITS, "--out", "results/real_labels_more")
 _DR2 = ("dataset", "generate", "--randomise", "--per-subject", "300", "--seed", "11", "--out", "results/dataset_dr2")
-_PSEUDO_R2 = ("pseudo-label", "--weights", "src/sipnav/data/lusnet_full.safetensors", "--every", "5", "--exclude-people",
-              REAL_TEST, "--threads", "1", "--out", "results/pseudo_r2", "--force")
+_PSEUDO_R2 = ("lab", "pseudo-label", "--weights", "src/sipnav/data/lusnet_full.safetensors", "--every", "5", "--exclude-people",
+              REAL_TEST, "--threads", "1", "--out", "results/pseudo_r2", "--overwrite")
 
 
 #: The labelled set of every source (all three annotation folders) and the simulated set with varied shadows.
@@ -193,7 +193,7 @@ JOBS: tuple[Job, ...] = (
          "results/exp_half/human1/image_strip.png": "docs/figures/experiment_human1_strip.png"}),
     Job("table2_drib_half_tie0", (_exp("results/exp_half_tie0", "--tie-mm", "0"),),
         {"results/exp_half_tie0/table2.txt": "docs/results/table2_drib_half_tie0.txt"}),
-    Job("table2_drib_half_prior", (_exp("results/exp_half_prior", "--target-prior", "2"),),
+    Job("table2_drib_half_prior", (_exp("results/exp_half_prior", "--target-prior-mm", "2"),),
         {"results/exp_half_prior/table2.txt": "docs/results/table2_drib_half_prior.txt"}),
     Job("capture_range", (("capture-range", "--seed", "0", "--out", "results/capture"),),
         {"results/capture/capture_range.md": "docs/results/capture_range.md",
@@ -205,11 +205,11 @@ JOBS: tuple[Job, ...] = (
          "results/baselines/baselines.png": "docs/figures/baselines.png"}),
     Job("env_reference", (("env-score", "--episodes", "10", "--offset-frac", "0.25", "--seed", "0"),),
         stdout_json="docs/results/env_reference.json"),
-    Job("fan_marks", (("fan-marks", "--seeds", "3", "--clips", "../shared/data/lus-real-cc-by/clips", "--clip-pattern",
+    Job("fan_marks", (("lab", "fan-marks", "--seeds", "3", "--clips", "../shared/data/lus-real-cc-by/clips", "--clip-pattern",
                        "Reg_pat*", "--out", "results/fan_marks"),),
         {"results/fan_marks/fan_marks.md": "docs/results/fan_marks.md",
          "results/fan_marks/fan_marks.json": "docs/results/fan_marks.json"}),
-    Job("capture_range_no_wait", (("capture-range", "--seed", "0", "--x-frac", "", "--depth", "", "--no-tilt-wait",
+    Job("capture_range_no_wait", (("capture-range", "--seed", "0", "--x-frac", "", "--depth-error-mm", "", "--no-tilt-wait",
                                    "--out", "results/capture_no_wait"),),
         {"results/capture_no_wait/capture_range.md": "docs/results/capture_range_no_tilt_wait.md"}),
     Job("table2_0p4drib", (_exp("results/exp_0p4", "--offset-frac", "0.4"),),
@@ -221,7 +221,7 @@ JOBS: tuple[Job, ...] = (
         stdout_json="docs/results/lusnet_eval.json"),
     Job("figures", (("sim", "render", "--subject", "human1", "--sweep-mm", "32", "--frames", "30", "--out", "results/sweep"),
                     ("sim", "compare-real", "--out", "results/figures/sim_vs_real.png"),
-                    ("figure", "real-seg", "--out", "results/figures/lusnet_real.png")),
+                    ("lab", "figure", "real-seg", "--out", "results/figures/lusnet_real.png")),
         {"results/sweep/strip.png": "docs/figures/sweep_human1.png",
          "results/figures/sim_vs_real.png": "docs/figures/sim_vs_real.png",
          "results/figures/lusnet_real.png": "docs/figures/lusnet_real.png"}),
@@ -232,12 +232,12 @@ JOBS: tuple[Job, ...] = (
     Job("lusnet_real", (("label", "build", "--splits", REAL_SPLITS, "--out", "results/real_labels"),
                         ("evaluate-real", "--data", "results/real_labels", "--split", "test",
                          "--out", "results/real_eval/test.json"),
-                        ("evaluate-real", "--data", "results/real_labels", "--split", "test", "--shadow-rule", "off",
+                        ("evaluate-real", "--data", "results/real_labels", "--split", "test", "--no-shadow-rule",
                          "--out", "results/real_eval/test_no_shadow_rule.json"),
                         ("evaluate-real", "--data", "results/real_labels", "--split", "validation", "--prior-split", "",
                          "--out", "results/real_eval/validation.json"),
                         ("evaluate-real", "--data", "results/real_labels", "--split", "validation", "--prior-split", "",
-                         "--shadow-rule", "off", "--out", "results/real_eval/validation_no_shadow_rule.json"),
+                         "--no-shadow-rule", "--out", "results/real_eval/validation_no_shadow_rule.json"),
                         # frames of more clips of the validation people, labelled later: no shipped network was
                         # trained on their labels (data/lus_real_labels/README.md)
                         ("label", "build", "--annotations", MORE_CLIPS, "--splits", REAL_SPLITS,
@@ -267,8 +267,8 @@ JOBS: tuple[Job, ...] = (
         ("train", "--data", "results/dataset_dr2", "--init", "runs/lusnet_dr2/model.safetensors", "--mix",
          "results/real_labels", "--mix-subjects", REAL_VALIDATION_0, "--mix-repeat", "8", "--epochs", "6", "--lr", "1e-4",
          "--seed", "0", "--threads", "1", "--out", "runs/mix2", "--resume"),
-        ("pseudo-label", "--weights", "runs/mix2/model.safetensors", "--every", "5", "--exclude-people",
-         REAL_TEST + "," + LATER_PEOPLE, "--out", "results/pseudo_final", "--force"),
+        ("lab", "pseudo-label", "--weights", "runs/mix2/model.safetensors", "--every", "5", "--exclude-people",
+         REAL_TEST + "," + LATER_PEOPLE, "--out", "results/pseudo_final", "--overwrite"),
         ("train", "--data", "results/dataset_dr2", "--init", "runs/lusnet_dr2/model.safetensors", "--mix",
          "results/real_labels", "--mix-subjects", REAL_VALIDATION_0, "--mix-repeat", "8", "--pseudo", "results/pseudo_final",
          "--epochs", "6", "--lr", "1e-4", "--seed", "0", "--threads", "1", "--out", "runs/student_final", "--resume"),
@@ -320,8 +320,8 @@ JOBS: tuple[Job, ...] = (
         # model's Dice), the test frames only reported
         ("label", "build", "--splits", REAL_SPLITS, "--out", "results/real_labels"),
         ("dataset", "generate", "--randomise", "--per-subject", "300", "--seed", "11", "--out", "results/dataset_dr2"),
-        ("pseudo-label", "--weights", "src/sipnav/data/lusnet_full.safetensors", "--every", "5", "--exclude-people",
-         REAL_TEST, "--threads", "1", "--out", "results/pseudo_r2", "--force"),
+        ("lab", "pseudo-label", "--weights", "src/sipnav/data/lusnet_full.safetensors", "--every", "5", "--exclude-people",
+         REAL_TEST, "--threads", "1", "--out", "results/pseudo_r2", "--overwrite"),
         *(("train", "--data", "results/dataset_dr2", "--init", STAGE4, *teacher,
            "--mix", "results/real_labels", "--mix-subjects", REAL_VALIDATION, "--mix-repeat", "8", "--pseudo",
            "results/pseudo_r2", "--epochs", "8", "--lr", "5e-5", "--seed", "4", "--threads", "2", "--out", out, "--resume")
@@ -385,7 +385,7 @@ JOBS: tuple[Job, ...] = (
         # passes; the test frames only reported. The shipped network is the one at 0.75 (tests/test_lusnet.py)
         _BUILD_REAL,
         _BUILD_MORE,
-        *(("interpolate-weights", "--base", STAGE4, "--tuned", tuned, "--alpha", a, "--out", weights)
+        *(("lab", "interpolate-weights", "--base", STAGE4, "--tuned", tuned, "--alpha", a, "--out", weights)
           for _, _, weights, _, (tuned, a) in _WISE_MIXES),
         *(("evaluate-real", "--data", data, "--split", split, *extra, "--threads", "1",
            *(arg for _, label, weights, _, _ in _WISE_NETS for arg in ("--compare", f"{label}={weights}")),
@@ -397,7 +397,7 @@ JOBS: tuple[Job, ...] = (
         *(("evaluate", "--weights", weights, "--data", "results/dataset_eval", "--out", f"results/real_eval/wise_sim_{name}.json")
           for name, _, weights, scored, _ in _WISE_NETS if scored),
         # the path from the four-stage network (a = 0) to the sixth stage (a = 1)
-        ("figure", "interpolation",
+        ("lab", "figure", "interpolation",
          *(arg for name in _WISE_PATH
            for arg in ("--point", f"{_WISE_LABEL[name]}=results/real_eval/wise_sim_{name}.json")),
          "--scores", "validation (56 frames)=results/real_eval/wise_validation_scores.json",
@@ -420,16 +420,16 @@ JOBS: tuple[Job, ...] = (
         _BUILD_MORE,
         _DR2,
         _PSEUDO_R2,
-        ("interpolate-weights", "--base", STAGE4, "--tuned", STAGE6, "--alpha", "0.75", "--out", SCALE_START),
+        ("lab", "interpolate-weights", "--base", STAGE4, "--tuned", STAGE6, "--alpha", "0.75", "--out", SCALE_START),
         *(_stage_train(SCALE_START, "1.0", "results/real_labels", "5", "1", run, "--zoom", zoom)
           for run, zoom, _ in SCALE_RUNS),
-        ("interpolate-weights", "--base", SCALE_START, "--tuned", "runs/s7z_zoom/model.safetensors", "--alpha", "0.5",
+        ("lab", "interpolate-weights", "--base", SCALE_START, "--tuned", "runs/s7z_zoom/model.safetensors", "--alpha", "0.5",
          "--out", "results/scale/s7z_zoom_0.5.safetensors"),
         *(_scale_eval(data, "validation", f"{name}_{r}", r) for data, name, _ in _SCALE_SETS for r in SCALE_RADII),
         ("dataset", "generate", "--subjects", HUMANS, "--per-subject", "60", "--seed", "7", "--out", "results/dataset_eval"),
         *(("evaluate", "--weights", weights, "--data", "results/dataset_eval", "--out", f"results/real_eval/scale_sim_{name}.json")
           for name, _, weights in _SCALE_NETS),
-        ("figure", "scale", *(arg for data, name, label in _SCALE_SETS for r in SCALE_RADII
+        ("lab", "figure", "scale", *(arg for data, name, label in _SCALE_SETS for r in SCALE_RADII
                               for arg in ("--scores", f"{label}=results/real_eval/scale_{name}_{r}_scores.json")),
          "--out", "results/figures/lusnet_scale.png", "--table", "results/real_eval/scale_tolerance.md"),
         # last, and only reported: everything the rule decides on is written above
@@ -449,8 +449,8 @@ JOBS: tuple[Job, ...] = (
         ("dataset", "generate", "--randomise", "--views", "paper", "--per-subject", "300", "--seed", "11",
          "--out", "results/dataset_dr"),
         # a teacher that never saw a real label: the simulator-only model, on the people outside both splits
-        ("pseudo-label", "--weights", "src/sipnav/data/lusnet_sim.safetensors", "--every", "3",
-         "--exclude-people", REAL_PEOPLE, "--out", "results/pseudo_e1", "--force"),
+        ("lab", "pseudo-label", "--weights", "src/sipnav/data/lusnet_sim.safetensors", "--every", "3",
+         "--exclude-people", REAL_PEOPLE, "--out", "results/pseudo_e1", "--overwrite"),
         ("train", "--data", "results/dataset_dr", "--init", "src/sipnav/data/lusnet_sim.safetensors", "--pseudo",
          "results/pseudo_e1", "--pseudo-repeat", "2", "--epochs", "4", "--lr", "1e-4", "--seed", "0", "--threads", "1",
          "--out", "runs/e1_pseudo", "--resume"),
@@ -465,8 +465,8 @@ JOBS: tuple[Job, ...] = (
         ("train", "--data", "results/dataset_dr", "--init", "src/sipnav/data/lusnet_sim.safetensors", "--mix",
          "results/real_labels", "--mix-subjects", SELFTRAIN_A, "--mix-repeat", "8", "--epochs", "6", "--lr", "1e-4",
          "--seed", "0", "--threads", "1", "--out", "runs/e2_teacher", "--resume"),
-        ("pseudo-label", "--weights", "runs/e2_teacher/model.safetensors", "--every", "5",
-         "--exclude-people", REAL_TEST + "," + SELFTRAIN_B + "," + LATER_PEOPLE, "--out", "results/pseudo_e2", "--force"),
+        ("lab", "pseudo-label", "--weights", "runs/e2_teacher/model.safetensors", "--every", "5",
+         "--exclude-people", REAL_TEST + "," + SELFTRAIN_B + "," + LATER_PEOPLE, "--out", "results/pseudo_e2", "--overwrite"),
         ("train", "--data", "results/dataset_dr", "--init", "src/sipnav/data/lusnet_sim.safetensors", "--mix",
          "results/real_labels", "--mix-subjects", SELFTRAIN_A, "--mix-repeat", "8", "--pseudo", "results/pseudo_e2",
          "--epochs", "6", "--lr", "1e-4", "--seed", "0", "--threads", "1", "--out", "runs/e2_student", "--resume"),
@@ -481,7 +481,7 @@ JOBS: tuple[Job, ...] = (
     Job("lusnet_capacity", (
         ("label", "build", "--splits", REAL_SPLITS_0, "--out", "results/real_labels"),
         ("dataset", "generate", "--randomise", "--per-subject", "80", "--seed", "13", "--out", "results/dataset_cap"),
-        ("capacity", "--data", "results/dataset_cap", "--real", "results/real_labels", "--folds", CAPACITY_FOLDS,
+        ("lab", "capacity", "--data", "results/dataset_cap", "--real", "results/real_labels", "--folds", CAPACITY_FOLDS,
          "--variants", "narrow,shipped,full-res", "--epochs", "6", "--mix-repeat", "8", "--seed", "0",
          "--threads", "1", "--out", "results/capacity")),
         {"results/capacity/capacity.md": "docs/results/lusnet_capacity.md",
@@ -491,14 +491,14 @@ JOBS: tuple[Job, ...] = (
                     ("dataset", "generate", "--subjects", HUMANS, "--per-subject", "60", "--seed", "7", "--randomise",
                      "--out", "results/realism/sim_randomised"),
                     ("label", "build", "--splits", REAL_SPLITS, "--out", "results/real_labels"),
-                    ("realism", "--sim", "sim=results/realism/sim", "--sim", "sim_randomised=results/realism/sim_randomised",
+                    ("lab", "realism", "--sim", "sim=results/realism/sim", "--sim", "sim_randomised=results/realism/sim_randomised",
                      "--real-labels", "results/real_labels", "--out", "results/realism/out")),
         {"results/realism/out/realism.md": "docs/results/realism.md",
          "results/realism/out/realism.json": "docs/results/realism.json",
          "results/realism/out/realism.png": "docs/figures/realism.png"}),
     Job("table1_loso", (("dataset", "generate", "--randomise", "--per-subject", "250", "--seed", "0",
                          "--out", "results/dataset_loso"),
-                        ("loso", "--data", "results/dataset_loso", "--epochs", "16", "--seed", "0", "--threads", "1",
+                        ("lab", "loso", "--data", "results/dataset_loso", "--epochs", "16", "--seed", "0", "--threads", "1",
                          "--out", "runs/loso")),
         {"runs/loso/table1.md": "docs/results/table1_loso.md"}, long=True),
     Job("label_agreement", (("label", "agreement", "data/lus_real_labels/annotations",
@@ -510,7 +510,7 @@ JOBS: tuple[Job, ...] = (
     Job("lusnet_sources", (
         _BUILD_SOURCES,
         _VARIED,
-        ("source-study", "--data", "results/dataset_varied", "--real", "results/real_sources", "--sources", "neuruppin",
+        ("lab", "source-study", "--data", "results/dataset_varied", "--real", "results/real_sources", "--sources", "neuruppin",
          "--final-people", FINAL_PEOPLE, "--base-epochs", "4", "--max-rotations", "2", "--out", "runs/source_study")),
         {"runs/source_study/sources.md": "docs/results/lusnet_sources.md",
          "runs/source_study/sources.json": "docs/results/lusnet_sources.json"}, long=True),
