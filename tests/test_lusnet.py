@@ -581,7 +581,8 @@ def test_shipped_model_is_small_safe_and_onnx_matches_pytorch(world):
 
     import hashlib
 
-    stage4, stage6 = (w.with_name(Path(p).name) for p in (STAGE4, STAGE6))
+    root = Path(__file__).resolve().parents[1]
+    stage4, stage6 = (root / p for p in (STAGE4, STAGE6))
     assert [hashlib.sha256(p.read_bytes()).hexdigest() for p in (stage4, stage6)] == [STAGE4_SHA256, STAGE6_SHA256]
     assert json.loads(load_lusnet(stage4)[1]["train"])["train_config"]["seed"] == 3
     assert json.loads(load_lusnet(stage6)[1]["train"])["train_config"]["seed"] == 4
@@ -593,7 +594,7 @@ def test_shipped_model_is_small_safe_and_onnx_matches_pytorch(world):
     shipped_state, remade_state = model.state_dict(), remade.state_dict()
     assert all(torch.equal(shipped_state[k], remade_state[k]) for k in shipped_state)
     assert model.config.features == (4, 8, 16, 24)
-    full, _ = load_lusnet(w.with_name("lusnet_full.safetensors"))
+    full, _ = load_lusnet(root / "data" / "weights" / "lusnet_full.safetensors")
     assert full.config.features == (8, 16, 32, 48)
     frame = world.render(world.sip_pose())
     a = Segmenter(backend="torch").predict(frame.image, crop_fan=False)

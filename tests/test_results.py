@@ -69,7 +69,7 @@ def test_a_job_refuses_to_run_on_an_input_that_is_not_the_one_it_was_made_from(t
 
     wise = next(j for j in JOBS if j.name == "lusnet_wise")
     assert wise.requires == {STAGE4: STAGE4_SHA256, STAGE6: STAGE6_SHA256, STAGE6_ALL: STAGE6_ALL_SHA256}
-    interpolations = [c for c in wise.commands if c[0] == "interpolate-weights"]
+    interpolations = [c for c in wise.commands if c[:2] == ("lab", "interpolate-weights")]
     assert len(interpolations) == 4 and all(c[c.index("--base") + 1] == STAGE4 for c in interpolations)
     root = Path(__file__).resolve().parents[1]
     for path, sha in ((STAGE4, STAGE4_SHA256), (STAGE6, STAGE6_SHA256)):
@@ -138,6 +138,22 @@ def test_every_labelled_person_has_a_split_and_the_recipes_name_the_jobs_people(
         built = [c[c.index("--splits") + 1] for c in job.commands if c[:2] == ("label", "build")]
         if REAL_VALIDATION_0 in trains_on or job.name in ("lusnet_selftrain", "lusnet_capacity"):
             assert built == [REAL_SPLITS_0], job.name
-    readme = (root / "README.md").read_text()
-    recipes = dict(re.findall(r"^(VAL\w*)=(\S+)$", readme, flags=re.M))
-    assert recipes.get("VAL") == REAL_VALIDATION_0, recipes
+    for page in [root / "README.md", *(root / "docs").rglob("*.md")]:  # a recipe in the docs names the jobs' people
+        recipes = dict(re.findall(r"^(VAL\w*)=(\S+)$", page.read_text(), flags=re.M))
+        if "VAL" in recipes:
+            assert recipes["VAL"] == REAL_VALIDATION_0, (page, recipes)
+
+
+def test_the_package_ships_only_the_runtime_weights_and_the_others_are_documented():
+    import hashlib
+    import re
+
+    root = Path(__file__).resolve().parents[1]
+    shipped = {p.name for p in (root / "src/sipnav/data").iterdir() if p.suffix in (".safetensors", ".onnx")}
+    assert shipped <= {"lusnet.safetensors", "lusnet.onnx", "lusnet_accurate.safetensors"}, shipped
+    table = (root / "data/weights/README.md").read_text()
+    listed = dict(re.findall(r"\| `([^`]+)` \|.*\| `([0-9a-f]{64})` \|", table))
+    kept = {p.name for p in (root / "data/weights").iterdir() if p.suffix in (".safetensors", ".onnx")}
+    assert set(listed) == kept
+    for name, sha in listed.items():
+        assert hashlib.sha256((root / "data/weights" / name).read_bytes()).hexdigest() == sha, name

@@ -1100,7 +1100,8 @@ class _HelpFormatter(argparse.HelpFormatter):
 
     def _get_help_string(self, action):
         text = action.help or ""
-        if "default" in text or action.default in (None, False, argparse.SUPPRESS) or not action.option_strings:
+        d = action.default
+        if "default" in text or d is None or d is False or d == "" or d == argparse.SUPPRESS or not action.option_strings:
             return text
         if isinstance(action.default, bool):  # a --x/--no-x switch
             return f"{text} (default: {'--' + action.dest.replace('_', '-') if action.default else 'off'})"

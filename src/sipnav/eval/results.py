@@ -34,7 +34,7 @@ _SPLIT_OF = dict(item.split("=") for item in REAL_SPLITS.split(","))
 REAL_VALIDATION = ",".join(s for s, split in _SPLIT_OF.items() if split == "validation")
 REAL_TEST = ",".join(s for s, split in _SPLIT_OF.items() if split == "test")
 REAL_PEOPLE = REAL_VALIDATION + "," + REAL_TEST
-#: People labelled later (their zoomed clips had no fan until 7e48bf9): the jobs that made the full model, the
+#: People whose labels came later (their zoomed clips needed the fan fit above a cut border): the jobs that made the full model, the
 #: first four distillation stages, the self-training and the capacity study never saw their clips, and keep them
 #: out so that they regenerate what they made: they train on REAL_VALIDATION_0, build the labelled set with
 #: REAL_SPLITS_0 (the later people in a split of their own, so that ``validation``, which they score and take the
@@ -53,13 +53,13 @@ FINAL_PEOPLE = "neuruppin_pat3,volpicelli_v5"
 #: Frames of more clips of the validation people, labelled after the shipped networks were trained (their own folder,
 #: so that the jobs that made those networks rebuild the set they were trained on).
 MORE_CLIPS = "data/lus_real_labels/annotations_more_clips"
-#: The network the fifth and sixth stages go on from: the four-stage distilled network (shipped as lusnet.safetensors
-#: from the eleventh to the thirteenth session, kept under its own name since; the jobs check its sha256).
-STAGE4 = "src/sipnav/data/lusnet_stage4.safetensors"
+#: The network the fifth and sixth stages go on from: the four-stage distilled network (kept under its own name; the
+#: jobs check its sha256).
+STAGE4 = "data/weights/lusnet_stage4.safetensors"
 STAGE4_SHA256 = "298c7769fac8bc852a8b9eb40be698cc05d2b99c06a4040360bea0320f614387"
 #: The sixth stage's run with teacher 1.0 (runs/s6d_simkd10/model.safetensors of lusnet_stage6), kept: the shipped
 #: network is 0.25 x STAGE4 + 0.75 x STAGE6 (lusnet_wise).
-STAGE6 = "src/sipnav/data/lusnet_stage6.safetensors"
+STAGE6 = "data/weights/lusnet_stage6.safetensors"
 STAGE6_SHA256 = "84ecb8b62fbe929628df9ead3debb39a645cd6026f13eaadcd7ca4f81d776789"
 #: The sixth stage's run with teacher 1.0 and the later clips' labels (not shipped; lusnet_stage6 trains it).
 STAGE6_ALL = "runs/s6e_simkd10_all/model.safetensors"
@@ -76,7 +76,7 @@ def _wise_mix(tuned: str, a: str, name: str, label: str) -> tuple:
 #: an interpolation (tuned, alpha) of STAGE4 with a sixth-stage run, else None).
 _WISE_MIXES = (*(_wise_mix(STAGE6, a, "stage6", "sixth") for a in WISE_ALPHAS),
                _wise_mix(STAGE6_ALL, WISE_ALPHAS[-1], "stage6_all", "that"))
-_WISE_NETS = (("full", "full model (8, 16, 32, 48)", "src/sipnav/data/lusnet_full.safetensors", True, None),
+_WISE_NETS = (("full", "full model (8, 16, 32, 48)", "data/weights/lusnet_full.safetensors", True, None),
               ("stage4", "four stages (4, 8, 16, 24)", STAGE4, True, None),
               ("stage6", "sixth stage, teacher 1.0", STAGE6, True, None),
               *_WISE_MIXES[:-1],
@@ -91,7 +91,7 @@ STAGE6_RUNS = (("s6a_simkd", "0.5", "results/real_labels", "2", "teacher 0.5 on 
                ("s6c_simkd08_all", "0.8", "results/real_labels_all", "1", "teacher 0.8, later clips' labels"),
                ("s6d_simkd10", "1.0", "results/real_labels", "1", "teacher 1.0"),
                ("s6e_simkd10_all", "1.0", "results/real_labels_all", "1", "teacher 1.0, later clips' labels"))
-#: The seventh stage (lusnet_scale): from the network shipped in the fourteenth session (0.25 x STAGE4 + 0.75 x STAGE6,
+#: The seventh stage (lusnet_scale): from the interpolated network (0.25 x STAGE4 + 0.75 x STAGE6,
 #: made again), trained on as the sixth stage was, with the augmentation's zoom widened to 0.7-1.4 and, as a control
 #: that tells the zoom from the extra epochs, the 0.85-1.35 of before: (run under runs/, --zoom, name in the tables).
 SCALE_START = "results/scale/start.safetensors"
@@ -110,7 +110,7 @@ _SCALE_SETS = (("results/real_labels", "validation", "validation"), ("results/re
 _BUILD_REAL = ("label", "build", "--splits", REAL_SPLITS, "--out", "results/real_labels")
 _BUILD_MORE = ("label", "build", "--annotations", MORE_CLIPS, "--splits", REAL_SPLITS, "--out", "results/real_labels_more")
 _DR2 = ("dataset", "generate", "--randomise", "--per-subject", "300", "--seed", "11", "--out", "results/dataset_dr2")
-_PSEUDO_R2 = ("lab", "pseudo-label", "--weights", "src/sipnav/data/lusnet_full.safetensors", "--every", "5", "--exclude-people",
+_PSEUDO_R2 = ("lab", "pseudo-label", "--weights", "data/weights/lusnet_full.safetensors", "--every", "5", "--exclude-people",
               REAL_TEST, "--threads", "1", "--out", "results/pseudo_r2", "--overwrite")
 
 
@@ -128,7 +128,7 @@ def _stage_train(init: str, distill: str, mix: str, seed: str, threads: str, run
     real frames on their labels; 8 epochs at lr 5e-5), from ``init`` into ``runs/<run>``; ``extra`` options
     before ``--out``."""
     return ("train", "--data", "results/dataset_dr2", "--init", init, "--teacher",
-            "src/sipnav/data/lusnet_full.safetensors", "--distill", distill, "--distill-on", "sim", "--mix", mix,
+            "data/weights/lusnet_full.safetensors", "--distill", distill, "--distill-on", "sim", "--mix", mix,
             "--mix-subjects", REAL_VALIDATION, "--mix-repeat", "8", "--pseudo", "results/pseudo_r2", "--epochs", "8",
             "--lr", "5e-5", "--seed", seed, "--threads", threads, *extra, "--out", f"runs/{run}", "--resume")
 
@@ -245,8 +245,8 @@ JOBS: tuple[Job, ...] = (
                         ("evaluate-real", "--data", "results/real_labels_more", "--split", "validation", "--prior-split",
                          "", "--out", "results/real_eval/more_clips.json"),
                         ("evaluate-real", "--data", "results/real_labels_more", "--split", "validation", "--prior-split",
-                         "", "--threads", "1", "--compare", "simulator + randomisation=src/sipnav/data/lusnet_sim.safetensors",
-                         "--compare", "full model (8, 16, 32, 48)=src/sipnav/data/lusnet_full.safetensors",
+                         "", "--threads", "1", "--compare", "simulator + randomisation=data/weights/lusnet_sim.safetensors",
+                         "--compare", "full model (8, 16, 32, 48)=data/weights/lusnet_full.safetensors",
                          "--compare", f"four stages (4, 8, 16, 24)={STAGE4}",
                          "--compare", "shipped (4, 8, 16, 24)=src/sipnav/data/lusnet.safetensors",
                          "--out", "results/real_eval/more_clips.md"),
@@ -273,14 +273,14 @@ JOBS: tuple[Job, ...] = (
          "results/real_labels", "--mix-subjects", REAL_VALIDATION_0, "--mix-repeat", "8", "--pseudo", "results/pseudo_final",
          "--epochs", "6", "--lr", "1e-4", "--seed", "0", "--threads", "1", "--out", "runs/student_final", "--resume"),
         ("train", "--data", "results/real_labels", "--subjects", REAL_VALIDATION_0, "--init",
-         "src/sipnav/data/lusnet_full.safetensors",
+         "data/weights/lusnet_full.safetensors",
          "--physical", "--epochs", "40", "--lr", "1e-4", "--seed", "0", "--threads", "1", "--out", "runs/ft_val"),
         ("evaluate-real", "--data", "results/real_labels", "--split", "test", "--threads", "1",
-         "--compare", "simulator + randomisation=src/sipnav/data/lusnet_sim.safetensors",
+         "--compare", "simulator + randomisation=data/weights/lusnet_sim.safetensors",
          "--compare", "+ views turned about the beam, transverse views=runs/lusnet_dr2/model.safetensors",
          "--compare", "+ validation frames mixed into training=runs/mix2/model.safetensors",
          "--compare", "+ self-training on the unlabelled clips=runs/student_final/model.safetensors",
-         "--compare", "full model (shipped before the distillation)=src/sipnav/data/lusnet_full.safetensors",
+         "--compare", "full model (the distillation's teacher)=data/weights/lusnet_full.safetensors",
          "--compare", "full model, fine-tuned on the validation frames alone=runs/ft_val/model.safetensors",
          "--out", "results/real_eval/compare_test.md")),
         {"results/real_eval/compare_test.md": "docs/results/lusnet_real_compare.md"}, long=True),
@@ -289,7 +289,7 @@ JOBS: tuple[Job, ...] = (
         # from the last with a lower learning rate, the last with more weight on the teacher; the data of
         # lusnet_real_compare (results/dataset_dr2, results/pseudo_final)
         ("label", "build", "--splits", REAL_SPLITS_0, "--out", "results/real_labels"),
-        *(("train", "--data", "results/dataset_dr2", *start, "--teacher", "src/sipnav/data/lusnet_full.safetensors",
+        *(("train", "--data", "results/dataset_dr2", *start, "--teacher", "data/weights/lusnet_full.safetensors",
            "--distill", distill, "--mix", "results/real_labels", "--mix-subjects", REAL_VALIDATION_0, "--mix-repeat", "8",
            "--pseudo", "results/pseudo_final", "--epochs", epochs, "--lr", lr, "--seed", seed, "--threads", "2",
            "--out", out, "--resume")
@@ -299,15 +299,15 @@ JOBS: tuple[Job, ...] = (
               (("--init", "runs/distill_b/model.safetensors"), "0.5", "10", "7e-5", "2", "runs/distill_c"),
               (("--init", "runs/distill_c/model.safetensors"), "0.8", "8", "5e-5", "3", "runs/distill_d"))),
         ("evaluate-real", "--data", "results/real_labels", "--split", "validation", "--threads", "1", "--prior-split", "",
-         "--compare", "full model (8, 16, 32, 48)=src/sipnav/data/lusnet_full.safetensors",
+         "--compare", "full model (8, 16, 32, 48)=data/weights/lusnet_full.safetensors",
          "--compare", f"distilled in four stages (4, 8, 16, 24)={STAGE4}",
          "--out", "results/real_eval/distill_validation.md"),
         ("evaluate-real", "--data", "results/real_labels", "--split", "test", "--threads", "1",
-         "--compare", "full model (8, 16, 32, 48)=src/sipnav/data/lusnet_full.safetensors",
+         "--compare", "full model (8, 16, 32, 48)=data/weights/lusnet_full.safetensors",
          "--compare", f"distilled in four stages (4, 8, 16, 24)={STAGE4}",
          "--out", "results/real_eval/distill_test.md"),
         ("dataset", "generate", "--subjects", HUMANS, "--per-subject", "60", "--seed", "7", "--out", "results/dataset_eval"),
-        ("evaluate", "--weights", "src/sipnav/data/lusnet_full.safetensors", "--data", "results/dataset_eval")),
+        ("evaluate", "--weights", "data/weights/lusnet_full.safetensors", "--data", "results/dataset_eval")),
         {"results/real_eval/distill_validation.md": "docs/results/lusnet_distill_validation.md",
          "results/real_eval/distill_test.md": "docs/results/lusnet_distill_test.md"},
         stdout_json="docs/results/lusnet_full_eval.json", long=True),
@@ -320,16 +320,16 @@ JOBS: tuple[Job, ...] = (
         # model's Dice), the test frames only reported
         ("label", "build", "--splits", REAL_SPLITS, "--out", "results/real_labels"),
         ("dataset", "generate", "--randomise", "--per-subject", "300", "--seed", "11", "--out", "results/dataset_dr2"),
-        ("lab", "pseudo-label", "--weights", "src/sipnav/data/lusnet_full.safetensors", "--every", "5", "--exclude-people",
+        ("lab", "pseudo-label", "--weights", "data/weights/lusnet_full.safetensors", "--every", "5", "--exclude-people",
          REAL_TEST, "--threads", "1", "--out", "results/pseudo_r2", "--overwrite"),
         *(("train", "--data", "results/dataset_dr2", "--init", STAGE4, *teacher,
            "--mix", "results/real_labels", "--mix-subjects", REAL_VALIDATION, "--mix-repeat", "8", "--pseudo",
            "results/pseudo_r2", "--epochs", "8", "--lr", "5e-5", "--seed", "4", "--threads", "2", "--out", out, "--resume")
           for teacher, out in (((), "runs/distill_e"),
-                               (("--teacher", "src/sipnav/data/lusnet_full.safetensors", "--distill", "0.5"),
+                               (("--teacher", "data/weights/lusnet_full.safetensors", "--distill", "0.5"),
                                 "runs/distill_e_kd"))),
         *(("evaluate-real", "--data", "results/real_labels", "--split", split, *extra, "--threads", "1",
-           "--compare", "full model (8, 16, 32, 48)=src/sipnav/data/lusnet_full.safetensors",
+           "--compare", "full model (8, 16, 32, 48)=data/weights/lusnet_full.safetensors",
            "--compare", f"four stages (4, 8, 16, 24)={STAGE4}",
            "--compare", "+ fifth stage, labels=runs/distill_e/model.safetensors",
            "--compare", "+ fifth stage, labels and teacher=runs/distill_e_kd/model.safetensors",
@@ -360,7 +360,7 @@ JOBS: tuple[Job, ...] = (
         _PSEUDO_R2,
         *(_stage_train(STAGE4, distill, mix, "4", threads, run) for run, distill, mix, threads, _ in STAGE6_RUNS),
         *(("evaluate-real", "--data", data, "--split", split, *extra, "--threads", "1",
-           "--compare", "full model (8, 16, 32, 48)=src/sipnav/data/lusnet_full.safetensors",
+           "--compare", "full model (8, 16, 32, 48)=data/weights/lusnet_full.safetensors",
            "--compare", f"four stages (4, 8, 16, 24)={STAGE4}",
            *(arg for run, *_, label in STAGE6_RUNS
              for arg in ("--compare", f"+ sixth stage, {label}=runs/{run}/model.safetensors")),
@@ -445,34 +445,34 @@ JOBS: tuple[Job, ...] = (
         long=True, requires={STAGE4: STAGE4_SHA256, STAGE6: STAGE6_SHA256}),
     Job("lusnet_selftrain", (
         ("label", "build", "--splits", REAL_SPLITS_0, "--out", "results/real_labels"),
-        # the simulator-only model's data (src/sipnav/data/lusnet_sim.safetensors was trained on them)
+        # the simulator-only model's data (data/weights/lusnet_sim.safetensors was trained on them)
         ("dataset", "generate", "--randomise", "--views", "paper", "--per-subject", "300", "--seed", "11",
          "--out", "results/dataset_dr"),
         # a teacher that never saw a real label: the simulator-only model, on the people outside both splits
-        ("lab", "pseudo-label", "--weights", "src/sipnav/data/lusnet_sim.safetensors", "--every", "3",
+        ("lab", "pseudo-label", "--weights", "data/weights/lusnet_sim.safetensors", "--every", "3",
          "--exclude-people", REAL_PEOPLE, "--out", "results/pseudo_e1", "--overwrite"),
-        ("train", "--data", "results/dataset_dr", "--init", "src/sipnav/data/lusnet_sim.safetensors", "--pseudo",
+        ("train", "--data", "results/dataset_dr", "--init", "data/weights/lusnet_sim.safetensors", "--pseudo",
          "results/pseudo_e1", "--pseudo-repeat", "2", "--epochs", "4", "--lr", "1e-4", "--seed", "0", "--threads", "1",
          "--out", "runs/e1_pseudo", "--resume"),
-        ("train", "--data", "results/dataset_dr", "--init", "src/sipnav/data/lusnet_sim.safetensors", "--epochs", "4",
+        ("train", "--data", "results/dataset_dr", "--init", "data/weights/lusnet_sim.safetensors", "--epochs", "4",
          "--lr", "1e-4", "--seed", "0", "--threads", "1", "--out", "runs/e1_ctrl", "--resume"),
         ("evaluate-real", "--data", "results/real_labels", "--split", "validation", "--threads", "1", "--prior-split", "",
-         "--compare", "simulator + randomisation=src/sipnav/data/lusnet_sim.safetensors",
+         "--compare", "simulator + randomisation=data/weights/lusnet_sim.safetensors",
          "--compare", "+ 4 epochs more (control)=runs/e1_ctrl/model.safetensors",
          "--compare", "+ 4 epochs with its own pseudo-labels=runs/e1_pseudo/model.safetensors",
          "--out", "results/real_eval/selftrain_sim_teacher.md"),
         # a teacher trained with real labels of validation group A, judged on group B (never trained on)
-        ("train", "--data", "results/dataset_dr", "--init", "src/sipnav/data/lusnet_sim.safetensors", "--mix",
+        ("train", "--data", "results/dataset_dr", "--init", "data/weights/lusnet_sim.safetensors", "--mix",
          "results/real_labels", "--mix-subjects", SELFTRAIN_A, "--mix-repeat", "8", "--epochs", "6", "--lr", "1e-4",
          "--seed", "0", "--threads", "1", "--out", "runs/e2_teacher", "--resume"),
         ("lab", "pseudo-label", "--weights", "runs/e2_teacher/model.safetensors", "--every", "5",
          "--exclude-people", REAL_TEST + "," + SELFTRAIN_B + "," + LATER_PEOPLE, "--out", "results/pseudo_e2", "--overwrite"),
-        ("train", "--data", "results/dataset_dr", "--init", "src/sipnav/data/lusnet_sim.safetensors", "--mix",
+        ("train", "--data", "results/dataset_dr", "--init", "data/weights/lusnet_sim.safetensors", "--mix",
          "results/real_labels", "--mix-subjects", SELFTRAIN_A, "--mix-repeat", "8", "--pseudo", "results/pseudo_e2",
          "--epochs", "6", "--lr", "1e-4", "--seed", "0", "--threads", "1", "--out", "runs/e2_student", "--resume"),
         ("evaluate-real", "--data", "results/real_labels", "--split", "validation", "--subjects", SELFTRAIN_B,
          "--threads", "1", "--prior-split", "",
-         "--compare", "simulator + randomisation=src/sipnav/data/lusnet_sim.safetensors",
+         "--compare", "simulator + randomisation=data/weights/lusnet_sim.safetensors",
          "--compare", "teacher: + group A's labelled frames mixed in=runs/e2_teacher/model.safetensors",
          "--compare", "student: + the teacher's pseudo-labels=runs/e2_student/model.safetensors",
          "--out", "results/real_eval/selftrain_real_teacher.md")),
