@@ -48,10 +48,15 @@ def test_auto_takes_the_accurate_network_on_cuda_where_a_gpu_is(monkeypatch, tmp
             self.weights = weights if weights is not None else infer.default_weights_path()
             self.model = type("M", (), {"config": type("C", (), {"features": (16, 32)})()})()
 
+    accurate = tmp_path / "lusnet_accurate.safetensors"
     monkeypatch.setattr(infer, "cuda_available", lambda backend="torch": True)
     monkeypatch.setattr(infer, "Segmenter", Recorder)
+    monkeypatch.setattr(infer, "accurate_weights_path", lambda: accurate)
+    perception_segmenter("auto")  # a GPU, but no accurate network in the package: the CPU default, said so
+    assert asked["device"] == "cpu"
+    accurate.write_bytes(b"weights")
     perception_segmenter("auto")
-    assert asked == {"weights": infer.accurate_weights_path(), "backend": "torch", "device": "cuda"}
+    assert asked == {"weights": accurate, "backend": "torch", "device": "cuda"}
     perception_segmenter("cpu")
     assert asked["device"] == "cpu" and asked["backend"] == "onnx"
 

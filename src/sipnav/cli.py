@@ -218,9 +218,12 @@ def cmd_adapt(args: argparse.Namespace) -> int:
             raise CliError(f"{flag}={value!r}: expected a positive number of mm")
     if (args.data is None) == (args.images is None):
         raise CliError("adapt: give --data (a set in sipnav's layout) or --images with --pl-masks / --rs-masks")
-    for flag, value in (("--init", args.init), ("--sim-data", args.sim)):
-        if value is not None and not Path(value).exists():
-            raise CliError(f"{flag}={str(value)!r} does not exist")
+    if args.init is not None and not Path(args.init).is_file():
+        raise CliError(f"--init={str(args.init)!r}: no such weights file")
+    if args.sim is not None and not (Path(args.sim) / "manifest.csv").is_file():
+        raise CliError(f"--sim-data={str(args.sim)!r}: not a data set folder (no manifest.csv)")
+    if args.data is not None and not (Path(args.data) / "manifest.csv").is_file():
+        raise CliError(f"--data={str(args.data)!r}: not a data set folder (no manifest.csv)")
     cfg = _config(AdaptConfig, epochs=args.epochs, lr=args.lr, mix_repeat=args.mix_repeat, sim_frames=args.sim_frames,
                   nav_check=not args.no_nav_check, threads=args.threads, seed=args.seed)
     out = Path(args.out)
@@ -393,6 +396,8 @@ def cmd_realism(args: argparse.Namespace) -> int:
         name, _, path = item.partition("=")
         if not name or not path:
             raise CliError(f"--sim {item!r}: expected NAME=DATASET_DIR")
+        if not (Path(path) / "manifest.csv").is_file():
+            raise CliError(f"--sim {item!r}: {path!r} is not a data set folder (no manifest.csv)")
         sets[name] = path
     if not Path(args.clips).is_dir():
         raise CliError(f"--clips={args.clips!r} is not a folder (expected the CC BY clips)")
@@ -450,8 +455,10 @@ def cmd_segment(args: argparse.Namespace) -> int:
     try:
         n = segment_paths([Path(p) for p in args.paths], Path(args.out), seg, every=args.every, geometry=args.geometry,
                           depth_mm=args.depth_mm, radius_mm=args.radius_mm)
-    except FanError as exc:
+    except (FanError, ValueError) as exc:
         raise CliError(str(exc)) from exc
+    if n == 0:
+        raise CliError(f"no frame segmented: {', '.join(args.paths)} hold no images or videos")
     print(f"segmented {n} frames into {args.out}")
     return 0
 
@@ -1005,6 +1012,8 @@ def cmd_bench_trial(args: argparse.Namespace) -> int:
 def cmd_bench_seg(args: argparse.Namespace) -> int:
     from .bench import bench_seg
 
+    if args.frames < 10:
+        raise CliError(f"--frames={args.frames}: expected >= 10 (a median of fewer is noise)")
     return _print_bench(bench_seg(n_frames=args.frames, weights=args.weights,
                                   widths=_widths(args.widths) if args.widths else None))
 

@@ -171,8 +171,8 @@ def perception_segmenter(device: str = "auto", threads: int = 2, weights: str | 
     if device not in ("auto", *DEVICES):
         raise ValueError(f"device={device!r}, expected 'auto' or one of {DEVICES}")
     asked = device
-    if device == "auto":
-        device = "cuda" if cuda_available("torch") else "cpu"
+    if device == "auto":  # the GPU runs the accurate network: with no GPU, or no accurate network, the CPU default
+        device = "cuda" if cuda_available("torch") and (weights is not None or accurate_weights_path().is_file()) else "cpu"
     if device == "cuda":
         path = Path(weights) if weights is not None else accurate_weights_path()
         seg = Segmenter(path, backend="torch", threads=threads, device="cuda")
@@ -180,7 +180,8 @@ def perception_segmenter(device: str = "auto", threads: int = 2, weights: str | 
         return seg
     seg = Segmenter(weights, backend="onnx", threads=threads) if weights is not None else Segmenter(threads=threads)
     log.info("perception: LUS-Net %s (%s) on the CPU (ONNX Runtime, %d threads)%s", seg.weights.name,
-             seg.model.config.features, threads, "" if asked == "cpu" else "; no CUDA GPU found")
+             seg.model.config.features, threads, "" if asked == "cpu" else
+             "; no CUDA GPU found" if not cuda_available("torch") else "; no accurate network in the package")
     return seg
 
 
@@ -276,7 +277,12 @@ class Segmenter:
                 raise FileNotFoundError(
                     f"ONNX file {str(path)!r} does not exist; export it with 'sipnav export-onnx' or use backend='torch'"
                 )
-            graphs = branch_graphs(path) if branches != "serial" and threads >= 2 else None
+            from .weights import WeightsError
+
+            try:
+                graphs = branch_graphs(path) if branches != "serial" and threads >= 2 else None
+            except Exception as exc:  # onnx's DecodeError and kin: the file is not an ONNX model
+                raise WeightsError(f"ONNX file {str(path)!r} is not a readable ONNX model ({type(exc).__name__})") from exc
             if graphs is None and branches == "parallel" and threads >= 2:
                 raise ValueError(f"branches='parallel': {str(path)!r} does not end in the two U-Nets' Concat")
             if graphs is not None:
@@ -288,8 +294,11 @@ class Segmenter:
                 self.branches = "parallel"
                 first = self._branch_sessions[0]
             else:  # the whole graph (a session per branch is all the parallel form needs)
-                self._session = first = ort.InferenceSession(str(path), _session_options(threads),
-                                                             **self._session_kwargs())
+                try:
+                    self._session = first = ort.InferenceSession(str(path), _session_options(threads),
+                                                                 **self._session_kwargs())
+                except Exception as exc:  # ONNX Runtime's InvalidProtobuf / Fail: not an ONNX model it can run
+                    raise WeightsError(f"ONNX file {str(path)!r} is not a readable ONNX model: {exc}") from exc
             dims = first.get_inputs()[0].shape[2:]
             # an export with a fixed input size (before the exports had dynamic height and width) runs only there
             self.fixed_size = tuple(dims) if all(isinstance(d, int) for d in dims) else None

@@ -78,7 +78,7 @@ def load_annotation(path: str | Path) -> Annotation:
     path = Path(path)
     try:
         raw = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise LabelError(f"annotation {str(path)!r}: not readable JSON ({exc})") from exc
     if not isinstance(raw, dict):
         raise LabelError(f"annotation {str(path)!r}: expected a JSON object")
@@ -299,10 +299,15 @@ def label_agreement(first: str | Path, second: str | Path, clips: str | Path) ->
     A frame of ``second`` that ``first`` lacks is an error."""
     from .metrics import dice
 
+    for where in (first, second):
+        if not Path(where).is_dir():
+            raise LabelError(f"annotations {str(where)!r}: not a folder")
     first_by_id = {}
     for f in sorted(Path(first).glob("*.json")):
         ann = load_annotation(f)
         first_by_id[ann.id] = ann
+    if not first_by_id:
+        raise LabelError(f"annotations {str(first)!r}: no *.json files")
     found = sorted(Path(second).glob("*.json"))
     if not found:
         raise LabelError(f"annotations {str(second)!r}: no *.json files")

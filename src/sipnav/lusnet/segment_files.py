@@ -89,36 +89,38 @@ def segment_paths(paths: list[Path], out: Path, segmenter: Segmenter, every: int
     out.mkdir(parents=True, exist_ok=True)
     n = 0
     bar = tqdm(desc="segment", unit="frame", disable=not progress)
-    for path in _expand(paths):
-        video_fan = None
-        if geometry == "physical" and path.suffix.lower() in VIDEO_SUFFIXES and path.is_file():
-            try:
-                video_fan = detect_fan(brightest_frame(path))
-            except (FanError, ValueError):
-                video_fan = None  # each frame's own, where it shows one (an unreadable video fails below)
-        for stem, frame in iter_frames([path], every):
-            fan_from = None
-            if geometry == "physical":
-                fan_from = "video" if video_fan is not None else "frame"
+    try:
+        for path in _expand(paths):
+            video_fan = None
+            if geometry == "physical" and path.suffix.lower() in VIDEO_SUFFIXES and path.is_file():
                 try:
-                    seg = segmenter.predict_physical(frame, fan=video_fan, depth_mm=depth_mm, face_radius_mm=radius_mm)
-                except FanError as exc:
-                    raise FanError(f"{stem}: {exc} (or use --geometry bbox)") from exc
-            else:
-                seg = segmenter.predict(frame)
-            cv2.imwrite(str(out / f"{stem}_pl.png"), seg.pl.astype(np.uint8) * 255)
-            cv2.imwrite(str(out / f"{stem}_rs.png"), seg.rs.astype(np.uint8) * 255)
-            cv2.imwrite(str(out / f"{stem}_overlay.png"), overlay_masks(frame, seg.pl, seg.rs))
-            min_area = max(int(frame.size * 30 / 65536), 1)  # 30 px at 256 x 256
-            cents = {
-                name: [list(ins.centroid_px) for ins in instances_from_mask(mask, min_area)]
-                for name, mask in (("pl", seg.pl), ("rs", seg.rs))
-            }
-            info = {"size": list(frame.shape), **cents} | ({"fan_from": fan_from} if fan_from else {})
-            (out / f"{stem}_centroids.json").write_text(json.dumps(info, indent=1))
-            n += 1
-            bar.update()
-    bar.close()
+                    video_fan = detect_fan(brightest_frame(path))
+                except (FanError, ValueError):
+                    video_fan = None  # each frame's own, where it shows one (an unreadable video fails below)
+            for stem, frame in iter_frames([path], every):
+                fan_from = None
+                if geometry == "physical":
+                    fan_from = "video" if video_fan is not None else "frame"
+                    try:
+                        seg = segmenter.predict_physical(frame, fan=video_fan, depth_mm=depth_mm, face_radius_mm=radius_mm)
+                    except FanError as exc:
+                        raise FanError(f"{stem}: {exc} (or use --geometry bbox)") from exc
+                else:
+                    seg = segmenter.predict(frame)
+                cv2.imwrite(str(out / f"{stem}_pl.png"), seg.pl.astype(np.uint8) * 255)
+                cv2.imwrite(str(out / f"{stem}_rs.png"), seg.rs.astype(np.uint8) * 255)
+                cv2.imwrite(str(out / f"{stem}_overlay.png"), overlay_masks(frame, seg.pl, seg.rs))
+                min_area = max(int(frame.size * 30 / 65536), 1)  # 30 px at 256 x 256
+                cents = {
+                    name: [list(ins.centroid_px) for ins in instances_from_mask(mask, min_area)]
+                    for name, mask in (("pl", seg.pl), ("rs", seg.rs))
+                }
+                info = {"size": list(frame.shape), **cents} | ({"fan_from": fan_from} if fan_from else {})
+                (out / f"{stem}_centroids.json").write_text(json.dumps(info, indent=1))
+                n += 1
+                bar.update()
+    finally:
+        bar.close()  # an error is reported on a line of its own, below the bar
     if n == 0:
         raise ValueError(f"no frames found in {[str(p) for p in paths]}")
     return n

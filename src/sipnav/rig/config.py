@@ -373,6 +373,8 @@ def load_rig(path: str | Path | None) -> RigConfig:
         raise RigError(f"--rig={str(path)!r}: no such file")
     try:
         data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise RigError(f"{path}: not valid TOML ({exc})") from exc
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise RigError(f"--rig={str(path)!r}: not valid TOML ({exc})") from exc
+    if not data:
+        raise RigError(f"--rig={str(path)!r}: the file is empty (leave --rig out for the all-simulated rig)")
     return parse_rig(data, path.parent)

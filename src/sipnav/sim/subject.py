@@ -224,8 +224,10 @@ def load_subjects(path: str | Path | None = None) -> dict[str, Subject]:
         raise SubjectError(f"subjects file {str(path)!r} does not exist")
     try:
         data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise SubjectError(f"subjects file {str(path)!r} is not valid TOML: {exc}") from exc
+    if not data:
+        raise SubjectError(f"subjects file {str(path)!r} is empty: expected [name] tables of subjects")
     return subjects_from_dict(data, source=str(path))
 
 
