@@ -544,6 +544,7 @@ def _experiment_config(args: argparse.Namespace):
         start=_start(getattr(args, "start", None)),
         plan_error_mm=args.target_prior,
         perception_latency_steps=_latency(getattr(args, "perception_latency", None)),
+        image_law=getattr(args, "law", "ibvs") if getattr(args, "func", None) is not cmd_baselines else "ibvs",
         **({"settle_tilt_deg": None} if not getattr(args, "tilt_wait", True) else {}),
     )
 
@@ -751,6 +752,14 @@ def cmd_baselines(args: argparse.Namespace) -> int:
     unknown = [m for m in methods if m not in METHODS]
     if unknown:
         raise CliError(f"--methods: unknown {', '.join(unknown)}; expected names from {', '.join(METHODS)}")
+    if args.law != "ibvs":
+        from .servo.laws import resolve_law
+
+        try:
+            resolve_law(args.law)
+        except ValueError as exc:
+            raise CliError(f"--law: {exc}") from exc
+        methods.append(args.law)
     for option, value in (("--trials", args.trials), ("--workers", args.workers)):
         if value < 1:
             raise CliError(f"{option}={value} must be >= 1")
@@ -1447,6 +1456,9 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--target-prior-mm", dest="target_prior", type=float, default=None, metavar="SIGMA_MM",
                        help="a planned target breaks the matching's near-ties toward its space; its x error is drawn "
                             "from N(0, SIGMA_MM) per trial (default: off, the paper)")
+        p.add_argument("--law", default="ibvs", metavar="NAME|module:Name|file.py:Name",
+                       help="the in-plane law in IBVS's slot: ibvs, photometric, confidence or your own "
+                            "(sipnav.servo.laws; baselines: a method row of its own)")
         p.add_argument("--tie-mm", type=float, default=TIE_MM,
                        help="Eq. 5 near-ties within this cost [mm] go to the most rigid pairing (0: Eq. 5 as printed)")
         p.add_argument("--perception-latency-ms", dest="perception_latency", default=str(PERCEPTION_LATENCY_STEPS),

@@ -79,7 +79,7 @@ class SipNavPolicy:
         self.control = control or ControlSpec()
         self.period_steps = period_steps
         #: sipnav's controller: its laws, gains and gates (its joint mapping is not used: the env does it).
-        self.controller = build_controller(resources.kin, self.control)
+        self.controller = build_controller(resources.kin, self.control, in_plane=self._in_plane())
         #: the law outputs of the last call (for logging and tests).
         self.laws: dict[str, LawOutput] = {}
         self.reset()
@@ -91,6 +91,17 @@ class SipNavPolicy:
         if not isinstance(base, SipNavEnv):
             raise ValueError(f"SipNavPolicy.for_env: env={env!r} is not a SipNavEnv")
         return cls(base.resources, base.geometry, control or base.control, base.timing.image_every_steps)
+
+    def _in_plane(self):
+        """The law in IBVS's slot: ``control.image_law`` (:mod:`sipnav.servo.laws`) on the observed grid."""
+        from ..servo.laws import LawContext, law_needs_reference, resolve_law
+
+        if self.control.image_law == "ibvs":
+            return None
+        if law_needs_reference(self.control.image_law):
+            raise ValueError(f"SipNavPolicy: image_law={self.control.image_law!r} servoes to a reference frame, which "
+                             "the environment does not observe")
+        return resolve_law(self.control.image_law)(LawContext(self.control, self.geometry))
 
     def reset(self) -> None:
         """A new episode: the laws' states and the clock start over."""

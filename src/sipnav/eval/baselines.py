@@ -42,6 +42,7 @@ from .capture import CaptureGrid, cell_config, cell_label
 from .experiment import ExperimentConfig, TrialResult, run_trial
 
 __all__ = [
+    "method_of",
     "DEFAULT_X_FRACS",
     "METHODS",
     "BaselineConfig",
@@ -99,6 +100,19 @@ METHODS: dict[str, Method] = {m.name: m for m in (
 )}
 
 
+def method_of(name: str) -> Method:
+    """A method of :data:`METHODS` by name, or a plug-in in-plane law (``"module:Name"`` / ``"file.py:Name"``,
+    :mod:`sipnav.servo.laws`) run in IBVS's slot with the method's perception, A-SEE and force loop."""
+    if name in METHODS:
+        return METHODS[name]
+    if isinstance(name, str) and ":" in name:
+        from ..servo.laws import resolve_law
+
+        resolve_law(name)  # a ValueError naming the law where it does not load
+        return Method(name, f"plug-in in-plane law {name} (LUS-Net features, A-SEE, force)", image_law=name)
+    raise ValueError(f"method={name!r}: expected one of {', '.join(METHODS)} or a plug-in law 'module:Name'")
+
+
 @dataclass(frozen=True)
 class BaselineConfig(ExperimentConfig):
     """The protocol of :class:`ExperimentConfig` run by one method of :data:`METHODS` (its perception and
@@ -108,15 +122,12 @@ class BaselineConfig(ExperimentConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if self.method not in METHODS:
-            raise ValueError(f"BaselineConfig: method={self.method!r}, expected one of {', '.join(METHODS)}")
+        method_of(self.method)  # a ValueError naming it where it is neither a method nor a law
 
     @classmethod
     def for_method(cls, base: ExperimentConfig, method: str) -> "BaselineConfig":
         """``base`` (the run's protocol) as ``method`` runs it."""
-        if method not in METHODS:
-            raise ValueError(f"BaselineConfig.for_method: method={method!r}, expected one of {', '.join(METHODS)}")
-        m = METHODS[method]
+        m = method_of(method)
         kw = {f.name: getattr(base, f.name) for f in fields(ExperimentConfig)}
         kw["perception"] = m.perception or base.perception
         kw["tie_mm"] = base.tie_mm if m.tie_mm is None else m.tie_mm
@@ -124,7 +135,7 @@ class BaselineConfig(ExperimentConfig):
 
     def navigation_spec(self, subject: Subject, trial: int, seed: int) -> NavigationSpec:
         spec = super().navigation_spec(subject, trial, seed)
-        return replace(spec, control=METHODS[self.method].control(spec.control))
+        return replace(spec, control=method_of(self.method).control(spec.control))
 
 
 def grid_cells(grid: str = "star-x", x_fracs: tuple[float, ...] = DEFAULT_X_FRACS) -> list[dict[str, float]]:
@@ -212,9 +223,10 @@ def run_baselines(
     base = config or ExperimentConfig()
     methods = list(METHODS) if methods is None else list(methods)
     cells = grid_cells("star-x") if cells is None else list(cells)
-    bad = [m for m in methods if m not in METHODS]
-    if bad or not methods:
-        raise ValueError(f"run_baselines: methods={methods!r}, expected names from {', '.join(METHODS)}")
+    if not methods:
+        raise ValueError(f"run_baselines: methods is empty, expected names from {', '.join(METHODS)}")
+    for m in methods:
+        method_of(m)
     if not subjects:
         raise ValueError("run_baselines: subjects is empty, expected at least one subject")
     if not cells:
@@ -296,7 +308,7 @@ def summarise_methods(rows: list[dict], methods: list[str]) -> list[dict]:
             "rms_force_n_max": _max([r["rms_true_force_error_n"] for r in rs]),
             "aborts": sum(r["aborted"] for r in rs), "holds": sum(r["holds"] for r in rs),
             "perception_errors": sum(r["perception_errors"] for r in rs),
-            "description": METHODS[m].description,
+            "description": method_of(m).description,
         })
     return out
 
@@ -370,7 +382,7 @@ def write_baselines(result: BaselineResult, out: Path) -> str:
         "from then on); RMS error of the true contact force.", "",
         "## Reference SIP per start", "", _per_start_table(result), "",
         "## Methods", "",
-        *[f"- `{m}`: {METHODS[m].description}" for m in result.methods], "",
+        *[f"- `{m}`: {method_of(m).description}" for m in result.methods], "",
         "The photometric baseline servoes to the subject's own SIP frame (the reference image of the metrics); the "
         "method matches a generic template from the phantom. The image baselines run the perception only for the "
         "supervisor's anatomy watchdog.",

@@ -88,6 +88,8 @@ class ExperimentConfig:
         whose x error is drawn per trial from N(0, plan_error_mm); None: off (the paper's protocol).
     perception_latency_steps: capture-to-features delay [ms = base steps], or ``"measured"`` (each frame's
         perception wall time; the results then depend on the machine and its load).
+    image_law: the in-plane law in IBVS's slot (:mod:`sipnav.servo.laws`: ``"ibvs"``, a baseline, or your own
+        ``"module:Name"`` / ``"file.py:Name"``).
     """
 
     duration_s: float = NAVIGATION_S
@@ -106,6 +108,7 @@ class ExperimentConfig:
     plan_error_mm: float | None = None
     settle_tilt_deg: float | None = IBVSGains().settle_tilt_deg
     perception_latency_steps: int | str = PERCEPTION_LATENCY_STEPS
+    image_law: str = "ibvs"
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.duration_s) and self.duration_s > 0):
@@ -126,6 +129,7 @@ class ExperimentConfig:
             raise ValueError(f"ExperimentConfig: mi_bins={self.mi_bins!r} must be an integer >= 2")
         self.perception_spec()  # checks perception, tie_mm, template_space
         TimingSpec(perception_latency_steps=self.perception_latency_steps)  # checks the latency
+        ControlSpec(image_law=self.image_law)  # checks the in-plane law
         ForceGains(target_n=self.force_n)  # checks force_n
 
     def perception_spec(self, threads: int = 2) -> PerceptionSpec:
@@ -148,7 +152,7 @@ class ExperimentConfig:
             start=replace(self.start, offset_x_mm=self.offset_for(subject) + self.start.offset_x_mm),
             perception=self.perception_spec(),
             control=ControlSpec(force=ForceGains(target_n=self.force_n),
-                                ibvs=IBVSGains(settle_tilt_deg=self.settle_tilt_deg)),
+                                ibvs=IBVSGains(settle_tilt_deg=self.settle_tilt_deg), image_law=self.image_law),
             supervisor=self.limits if self.supervised else None,
             timing=TimingSpec(record_every_steps=33, perception_latency_steps=self.perception_latency_steps),
             keep_frames=True,

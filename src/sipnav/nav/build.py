@@ -20,7 +20,7 @@ from ..defaults import DESIRED_FORCE_N, NAVIGATION_S, TEMPLATE_SPACE, TIE_MM
 from ..perception.afm import AnatomicalFeatureMap
 from ..robot import PandaKinematics, SimulatedRobot
 from ..servo import IBVS, ForceRegulation, NormalPositioning, ServoController, Supervisor, SupervisorLimits
-from ..servo.baselines import ConfidenceServo, InPlaneLaw, PhotometricVS
+from ..servo.baselines import InPlaneLaw
 from ..sim import FaultyWorld, UltrasoundWorld, get_subject
 from ..sim.world import Frame
 from .perception import LUSNetPerception, OraclePerception
@@ -137,18 +137,16 @@ def reference_frame(spec: WorldSpec, world: UltrasoundWorld, T_ref: np.ndarray) 
 
 
 def make_in_plane_law(control: ControlSpec, world: UltrasoundWorld, reference: Frame | None = None) -> InPlaneLaw:
-    """The in-plane law ``control.image_law`` names: IBVS (Eq. 6-8), or an image baseline on ``world``'s frames
-    (:mod:`sipnav.servo.baselines`; ``"photometric"`` needs the ``reference`` frame at the SIP)."""
-    if control.image_law == "ibvs":
-        return IBVS(control.ibvs)
-    fan = world.bmode.converter.fan_mask
-    if control.image_law == "photometric":
-        if reference is None:
-            raise ValueError("make_in_plane_law: image_law='photometric' needs the reference frame at the SIP")
-        return PhotometricVS(reference.image, world.geometry, fan, control.photometric)
-    if control.image_law == "confidence":
-        return ConfidenceServo(world.geometry, world.config.probe, fan, control.confidence)
-    raise ValueError(f"make_in_plane_law: image_law={control.image_law!r}, expected 'ibvs', 'photometric' or 'confidence'")
+    """The in-plane law ``control.image_law`` names (:mod:`sipnav.servo.laws`): IBVS (Eq. 6-8), an image baseline
+    on ``world``'s frames (``"photometric"`` needs the ``reference`` frame at the SIP), or a plug-in law."""
+    from ..servo.laws import LawContext, resolve_law
+
+    ctx = LawContext(control, world.geometry, world.config.probe, world.bmode.converter.fan_mask,
+                     None if reference is None else reference.image)
+    try:
+        return resolve_law(control.image_law)(ctx)
+    except ValueError as exc:
+        raise ValueError(f"make_in_plane_law: {exc}") from exc
 
 
 @dataclass
@@ -218,8 +216,10 @@ def build_navigation(spec: NavigationSpec, resources: Resources | None = None, o
     T_ref = world.sip_pose(spec.force_n, t=0.0)
     T_start = T_ref @ spec.start.T_sip_start()
     robot = SimulatedRobot(res.kin, res.kin.inverse_kinematics(T_start))
+    from ..servo.laws import law_needs_reference
+
     image_law = spec.control.image_law != "ibvs"
-    reference = reference_frame(spec.world, truth, T_ref) if spec.control.image_law == "photometric" else None
+    reference = reference_frame(spec.world, truth, T_ref) if law_needs_reference(spec.control.image_law) else None
     in_plane = make_in_plane_law(spec.control, truth, reference)
     controller = build_controller(res.kin, spec.control, spec.supervisor, in_plane)
     tm = spec.timing

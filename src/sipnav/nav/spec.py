@@ -27,7 +27,7 @@ from ..defaults import (
 )
 from ..frames import make_T, rot_x, rot_y, rot_z
 from ..servo import FusionLimits, IBVSGains, NormalGains, SupervisorLimits
-from ..servo.baselines import IMAGE_LAWS, ConfidenceGains, PhotometricGains
+from ..servo.baselines import ConfidenceGains, PhotometricGains
 from ..servo.force import ForceGains
 from ..sim.faults import FaultSchedule
 from ..sim.subject import Subject
@@ -205,9 +205,10 @@ class ControlSpec:
     Attributes
     ----------
     normal, force, ibvs, fusion: A-SEE (Eq. 1), force (Eq. 9), IBVS (Eq. 6-8), fusion and mapping (Eq. 10-12).
-    image_law: the in-plane law, one of :data:`~sipnav.servo.baselines.IMAGE_LAWS`: ``"ibvs"`` (the method) or
-        an image baseline in its place, ``"photometric"`` (luminance servoing to the reference SIP image, gains
-        ``photometric``) or ``"confidence"`` (confidence-map barycentre rotation, gains ``confidence``).
+    image_law: the in-plane law (:mod:`sipnav.servo.laws`): ``"ibvs"`` (the method) or an image baseline in its
+        place, ``"photometric"`` (luminance servoing to the reference SIP image, gains ``photometric``) or
+        ``"confidence"`` (confidence-map barycentre rotation, gains ``confidence``); or your own law,
+        ``"module:Name"`` / ``"file.py:Name"`` (resolved, and so checked, here).
     asee: A-SEE normal positioning on (False: the law is off, the no-A-SEE baseline).
     """
 
@@ -225,8 +226,12 @@ class ControlSpec:
                           ("photometric", PhotometricGains), ("confidence", ConfidenceGains)):
             if not isinstance(getattr(self, key), kind):
                 raise ValueError(f"ControlSpec: {key}={getattr(self, key)!r} must be a {kind.__name__}")
-        if self.image_law not in IMAGE_LAWS:
-            raise ValueError(f"ControlSpec: image_law={self.image_law!r}, expected one of {IMAGE_LAWS}")
+        from ..servo.laws import resolve_law
+
+        try:
+            resolve_law(self.image_law)
+        except ValueError as exc:
+            raise ValueError(f"ControlSpec: {exc}") from exc
         if not isinstance(self.asee, bool):
             raise ValueError(f"ControlSpec: asee={self.asee!r} must be True or False")
 

@@ -157,7 +157,8 @@ class ServoController:
     def _settling(self, normal: LawOutput, lasers: Stamped | None) -> bool:
         """Whether IBVS waits for A-SEE (``IBVSGains.settle_tilt_deg``, with hysteresis); without valid
         lasers the last decision stands."""
-        gate = self.ibvs.gains.settle_tilt_deg if self.ibvs is not None else None
+        # a law in IBVS's slot waits while its gains say so (a plug-in law without a settle_tilt_deg never does)
+        gate = getattr(getattr(self.ibvs, "gains", None), "settle_tilt_deg", None)
         if gate is None or self.normal is None:
             return False
         if normal.valid and lasers is not None:
