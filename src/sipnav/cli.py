@@ -1528,7 +1528,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("env-score", help="the reference score of sipnav/SipNav-v0: the sipnav controller as the policy")
     p.add_argument("--episodes", type=int, default=10)
-    p.add_argument("--offset-frac", type=float, default=0.25, help="start offset in rib spacings")
+    p.add_argument("--offset-frac", type=float, default=OFFSET_FRAC,
+                   help="start offset in rib spacings (the environment's default: the paper's d_rib/2)")
     p.add_argument("--perception", choices=("lusnet", "oracle"), default="lusnet")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_env_score)

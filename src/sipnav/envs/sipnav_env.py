@@ -530,6 +530,9 @@ class SipNavEnv(gym.Env):
             "supervisor_reason": self._sup.reason,
             "reason": reason,
             "is_success": bool(success),
+            # the two success definitions of every sipnav table: at the static and at the breathing-moved SIP
+            "success": bool(self.targets.reached(err["trans_mm"], err["rot_deg"])),
+            "success_breathing": bool(self.targets.reached(err["trans_mm_breathing"], err["rot_deg_breathing"])),
             "aborted": self._sup.state == State.ABORT or bool(self._robot.stopped),
             "twist_commanded": np.array(self._commanded, dtype=float),
             "twist_executed": np.array(executed, dtype=float),

@@ -158,7 +158,9 @@ def _row(r: TrialResult, cfg: BaselineConfig, subject: Subject, index: int, cell
     s = r.summary
     return {
         "method": cfg.method, "subject": subject.name, "cell": index, "label": cell_label(cell), "trial": r.trial,
-        "perception": r.perception, "outcome": s["outcome"], "success": s["outcome"] == "reference SIP",
+        "perception": r.perception, "outcome": s["outcome"],
+        # the two success definitions, named as in every table (sipnav.eval.experiment): static and breathing-moved
+        "success": bool(s["success"]), "success_breathing": bool(s["success_breathing"]),
         "final_trans_mm": round(s["final_trans_mm_breathing"], 3), "final_rot_deg": round(s["final_rot_deg_breathing"], 3),
         "final_trans_mm_static": round(s["final_trans_mm_static"], 3),
         "final_rot_deg_static": round(s["final_rot_deg_static"], 3),
@@ -226,7 +228,10 @@ def run_baselines(
     if not methods:
         raise ValueError(f"run_baselines: methods is empty, expected names from {', '.join(METHODS)}")
     for m in methods:
-        method_of(m)
+        try:
+            method_of(m)
+        except ValueError as exc:
+            raise ValueError(f"run_baselines: methods: {exc}") from exc
     if not subjects:
         raise ValueError("run_baselines: subjects is empty, expected at least one subject")
     if not cells:
@@ -294,7 +299,7 @@ def summarise_methods(rows: list[dict], methods: list[str]) -> list[dict]:
         rs = [r for r in rows if r["method"] == m]
         if not rs:
             continue
-        ok = [r for r in rs if r["success"]]
+        ok = [r for r in rs if r["success_breathing"]]  # the comparison is judged on the breathing-moved SIP
         out.append({
             "method": m, "perception": rs[0]["perception"], "trials": len(rs), "successes": len(ok), "success_rate": len(ok) / len(rs),
             "neighbouring": sum(r["outcome"] == "neighbouring SIP" for r in rs),
@@ -348,7 +353,7 @@ def _per_start_table(result: BaselineResult) -> str:
         cells = []
         for lab in labels:
             rs = [r for r in result.rows if r["method"] == m and r["label"] == lab]
-            cells.append(f"{sum(r['success'] for r in rs)}/{len(rs)}")
+            cells.append(f"{sum(r['success_breathing'] for r in rs)}/{len(rs)}")
         lines.append(f"| {m} | {' | '.join(cells)} |")
     return "\n".join(lines)
 

@@ -116,6 +116,7 @@ def _row(r: TrialResult, subject: Subject, index: int, cell: dict, start: StartP
     s = r.summary
     return {"subject": subject.name, "cell": index, "trial": r.trial, **{k: cell.get(k, 0.0) for k in AXES},
             "label": cell_label(cell), "start": start.describe(), "outcome": s["outcome"], "success": bool(s["success"]),
+            "success_breathing": bool(s["success_breathing"]),
             "final_trans_mm": round(s["final_trans_mm_static"], 3), "final_rot_deg": round(s["final_rot_deg_static"], 3),
             "final_trans_mm_breathing": round(s["final_trans_mm_breathing"], 3),
             "converge_s": s["converge_s_breathing"], "ended": s["ended"],
