@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from sipnav.cli import main
-from sipnav.lusnet.adapt import AdaptConfig, adapt
+from sipnav.eval.adapt import AdaptConfig, adapt
 from sipnav.lusnet.data import DatasetError, SegmentationDataset, read_manifest, row_scale
 from sipnav.lusnet.importer import import_dataset
 from sipnav.lusnet.infer import Segmenter

@@ -135,15 +135,21 @@ def test_targets_come_from_one_place():
 
 
 @pytest.mark.parametrize("subject", ["human1", "human4"])
-def test_demo_starts_at_the_chosen_subjects_own_half_rib_spacing(tmp_path, capsys, subject):
+def test_demo_starts_at_the_chosen_subjects_own_demo_offset(tmp_path, capsys, subject):
+    from sipnav.defaults import DEMO_OFFSET_FRAC
+
     out = tmp_path / subject
     assert main(["demo", "--subject", subject, "--duration-s", "0.1", "--perception", "oracle", "--no-record",
                  "--out", str(out)]) == 0
-    half = 0.5 * get_subject(subject).rib_spacing_mm
-    assert f"offset {half:.1f} mm (0.50 d_rib)" in capsys.readouterr().out
+    start = DEMO_OFFSET_FRAC * get_subject(subject).rib_spacing_mm
+    assert f"offset {start:.1f} mm ({DEMO_OFFSET_FRAC:.2f} d_rib)" in capsys.readouterr().out
     metrics = json.loads((out / "metrics.json").read_text())
-    # the probe starts d_rib/2 from the SIP, along probe x (metrics record the first pose error)
-    assert metrics["final_trans_mm_static"] == pytest.approx(half, abs=1.5)
+    # the probe starts 0.4 d_rib from the SIP, along probe x (metrics record the first pose error)
+    assert metrics["final_trans_mm_static"] == pytest.approx(start, abs=1.5)
+    # and the paper's d_rib/2 start says it lies on the watershed
+    assert main(["demo", "--subject", subject, "--duration-s", "0.1", "--perception", "oracle", "--no-record",
+                 "--offset-frac", "0.5", "--out", str(out)]) == 0
+    assert "watershed" in capsys.readouterr().out
 
 
 class _SlowPerception:

@@ -104,7 +104,7 @@ def test_help_defaults_are_the_code_defaults():
                                                         and re.fullmatch(r"[a-z][a-z0-9_]*", claimed)):
                 assert claimed == str(action.default), (command, action.option_strings, claimed)
     from sipnav.defaults import DEMO_OFFSET_FRAC, NAVIGATION_S, OFFSET_FRAC, TIE_MM, TRIALS_PER_SUBJECT
-    from sipnav.lusnet.adapt import AdaptConfig
+    from sipnav.eval.adapt import AdaptConfig
     from sipnav.lusnet.sources import SourceStudyConfig
     from sipnav.lusnet.train import TrainConfig
 

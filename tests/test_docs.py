@@ -93,3 +93,10 @@ def test_the_history_check_can_fail(tmp_path):
         assert HISTORY.search(bad) or COMMIT.search(bad), bad
     for fine in ("the recorded session.mcap", "an ONNX Runtime session", "sha256 9fdfcf1ba0550a5d"):
         assert not HISTORY.search(fine), fine
+
+
+def test_the_results_index_names_every_result_file():
+    index = (ROOT / "docs" / "results" / "README.md").read_text()
+    for path in (ROOT / "docs" / "results").rglob("*"):
+        if path.is_file() and path.name not in ("README.md", "MANIFEST.json"):
+            assert path.name in index, f"docs/results/README.md does not index {path.relative_to(ROOT)}"

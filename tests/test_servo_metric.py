@@ -8,7 +8,7 @@ import pytest
 from sipnav.cli import main
 from sipnav.lusnet.data import load_sample, network_grid, read_manifest
 from sipnav.lusnet.infer import Segmentation
-from sipnav.lusnet.servo_metric import oracle_template, servo_features, servo_metric, summarise_servo
+from sipnav.eval.servo_metric import oracle_template, servo_features, servo_metric, summarise_servo
 from sipnav.perception.afm import AnatomicalFeatureMap
 
 

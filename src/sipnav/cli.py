@@ -206,7 +206,7 @@ def cmd_capacity(args: argparse.Namespace) -> int:
 
 
 def cmd_adapt(args: argparse.Namespace) -> int:
-    from .lusnet.adapt import AdaptConfig, adapt
+    from .eval.adapt import AdaptConfig, adapt
     from .lusnet.data import DatasetError
     from .lusnet.importer import import_dataset
     from .perception.fan import FanError
@@ -241,7 +241,7 @@ def cmd_adapt(args: argparse.Namespace) -> int:
                        depth_mm=args.depth_mm, face_radius_mm=args.radius_mm)
     except (DatasetError, FanError, ValueError) as exc:
         raise CliError(str(exc)) from exc
-    from .lusnet.adapt import report_text
+    from .eval.adapt import report_text
 
     print(report_text(report))
     return 0
@@ -363,7 +363,7 @@ def cmd_evaluate_real(args: argparse.Namespace) -> int:
               f"PL line {r['pl_line_mm']:.2f} mm")
     print(f"on {result['frames']} frames of {result['clips']} clips, split {result['split']!r}, geometry {result['geometry']}")
     if args.servo:
-        from .lusnet.servo_metric import servo_metric
+        from .eval.servo_metric import servo_metric
 
         try:
             servo = servo_metric(seg, Path(args.data), split, people, **scale)

@@ -514,6 +514,16 @@ JOBS: tuple[Job, ...] = (
          "--final-people", FINAL_PEOPLE, "--base-epochs", "4", "--max-rotations", "2", "--out", "runs/source_study")),
         {"runs/source_study/sources.md": "docs/results/lusnet_sources.md",
          "runs/source_study/sources.json": "docs/results/lusnet_sources.json"}, long=True),
+    # The one scoring of the final test people (after every choice): each held-out source adapted on two of its
+    # non-final people, scored on its final people; the out-of-the-box networks are lusnet_sources' (resumed).
+    Job("lusnet_sources_final", (
+        _BUILD_SOURCES,
+        _VARIED,
+        ("lab", "source-study", "--data", "results/dataset_varied", "--real", "results/real_sources", "--sources",
+         "neuruppin", "--final-people", FINAL_PEOPLE, "--final", "--ks", "2", "--base-epochs", "4",
+         "--max-rotations", "2", "--out", "runs/source_study")),
+        {"runs/source_study/sources.md": "docs/results/lusnet_sources_final.md",
+         "runs/source_study/sources.json": "docs/results/lusnet_sources_final.json"}, long=True),
     # The accurate network the package ships (lusnet_accurate.safetensors): every source's non-final people.
     Job("lusnet_accurate", (
         _BUILD_SOURCES,

@@ -30,7 +30,7 @@ import numpy as np
 from ..perception.afm import AnatomicalFeatureMap
 from ..perception.fan import covering_grid, resample_to_grid
 from ..perception.instances import centroids_mm, instances_from_mask
-from .data import DatasetError, load_sample, read_manifest
+from ..lusnet.data import DatasetError, load_sample, read_manifest
 
 __all__ = ["MIN_AREA_MM2", "oracle_template", "servo_features", "servo_metric", "summarise_servo"]
 
@@ -65,7 +65,7 @@ def servo_metric(segmenter, data: str | Path, split: str | None = None, subjects
     """Per frame the servo features of the network's masks and of the labels, and :func:`summarise_servo` of
     them, on a labelled real set (``split`` / ``subjects`` choose frames as in
     :func:`~sipnav.lusnet.evaluate_real.evaluate_real`)."""
-    from .evaluate_real import _frame_fans, _split
+    from ..lusnet.evaluate_real import _frame_fans, _split
 
     root = Path(data)
     samples = _split(read_manifest(root), split, root)

@@ -9,7 +9,7 @@ writes one from the usual image / mask folders) it
    (:func:`~sipnav.lusnet.sources.adapt_weights`; a simulated set is generated once where none is given),
 3. scores the network before and after on the held-out people: Dice PL, Dice RS on frames with ribs, the PL
    line distance, the share of rib-free frames painted with shadow (:mod:`~sipnav.lusnet.sources`) and the
-   servo metric (:mod:`~sipnav.lusnet.servo_metric`); Dice on the simulated humans before and after; and one
+   servo metric (:mod:`~sipnav.eval.servo_metric`); Dice on the simulated humans before and after; and one
    short simulated navigation with the adapted network in the loop,
 4. writes ``OUT/model.safetensors`` and its ONNX export ``OUT/model.onnx`` (``--weights`` takes either), and
    ``OUT/report.json`` / ``OUT/report.md``.
@@ -28,7 +28,7 @@ from dataclasses import asdict, dataclass
 from importlib import resources
 from pathlib import Path
 
-from .data import DatasetError, read_manifest
+from ..lusnet.data import DatasetError, read_manifest
 
 __all__ = ["AdaptConfig", "adapt", "default_init"]
 
@@ -47,7 +47,7 @@ def default_init() -> Path:
     accurate = Path(str(resources.files("sipnav") / "data" / "lusnet_accurate.safetensors"))
     if accurate.is_file():
         return accurate
-    from .infer import default_weights_path
+    from ..lusnet.infer import default_weights_path
 
     return default_weights_path()
 
@@ -90,7 +90,7 @@ class AdaptConfig:
 
 def _generate(out: Path, subjects: tuple[str, ...], per_subject: int, seed: int, varied: bool, progress: bool) -> Path:
     from ..sim import get_subject
-    from .generate import PoseSampling, ScannerSampling, generate_dataset
+    from ..lusnet.generate import PoseSampling, ScannerSampling, generate_dataset
 
     if not (out / "manifest.csv").is_file():
         generate_dataset([get_subject(n) for n in subjects], out, per_subject, seed=seed, progress=progress,
@@ -100,10 +100,10 @@ def _generate(out: Path, subjects: tuple[str, ...], per_subject: int, seed: int,
 
 
 def _real_scores(weights: Path, data: Path, people: list[str], threads: int, scale: dict) -> dict:
-    from .evaluate_real import evaluate_real
-    from .infer import Segmenter
+    from ..lusnet.evaluate_real import evaluate_real
+    from ..lusnet.infer import Segmenter
     from .servo_metric import servo_metric
-    from .sources import summarise_rows
+    from ..lusnet.sources import summarise_rows
 
     seg = Segmenter(weights, backend="torch", threads=threads)
     rows = evaluate_real(seg, data, split=None, prior_split=None, subjects=people, **scale)["rows"]
@@ -113,10 +113,10 @@ def _real_scores(weights: Path, data: Path, people: list[str], threads: int, sca
 
 
 def _nav_check(weights: Path, threads: int, seed: int) -> dict:
-    from ..eval.experiment import ExperimentConfig, run_trial
+    from .experiment import ExperimentConfig, run_trial
     from ..nav.perception import LUSNetPerception
     from ..sim import get_subject
-    from .infer import Segmenter
+    from ..lusnet.infer import Segmenter
 
     cfg = ExperimentConfig(offset_frac=0.4)
     try:
@@ -138,10 +138,10 @@ def adapt(data: str | Path, out: str | Path, hold_out: list[str] | None = None, 
     ``depth_mm`` / ``face_radius_mm``: the frames' imaging depth or probe radius where the manifest rows do not
     carry them. Raises :class:`~sipnav.lusnet.data.DatasetError` for a set of fewer than two people, an unknown
     held-out person, or a hold-out of every person."""
-    from .infer import export_onnx
-    from .sources import adapt_weights
-    from .train import evaluate
-    from .weights import load_lusnet
+    from ..lusnet.infer import export_onnx
+    from ..lusnet.sources import adapt_weights
+    from ..lusnet.train import evaluate
+    from ..lusnet.weights import load_lusnet
 
     cfg = config or AdaptConfig()
     data, out = Path(data), Path(out)
