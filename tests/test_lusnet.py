@@ -621,3 +621,25 @@ def test_evaluate_command_prints_and_writes_the_dice(tiny_dataset, tmp_path, cap
     written = json.loads(out.read_text())
     assert written == {"weights": str(weights), **printed} and printed["images"] == 4
     assert printed == evaluate(load(weights)[0], tiny_dataset, ["train3"])
+
+
+def test_the_accurate_network_is_packaged_and_finds_the_simulated_anatomy(world):
+    """The network a GPU runs and `sipnav adapt` starts from: the paper's widths, finite weights, its recipe
+    recorded, and it segments an unseen subject's SIP frame."""
+    from sipnav.lusnet.infer import accurate_weights_path
+
+    path = accurate_weights_path()
+    assert path.is_file() and path.stat().st_size < 20 * 2**20
+    model, meta = load_lusnet(path)
+    assert model.config.features == (16, 32, 64, 128, 256)
+    assert all(torch.isfinite(p).all() for p in model.state_dict().values())
+    assert json.loads(meta["train"])["train_config"]["epochs"] >= 1
+    # its training record (job lusnet_accurate): the final test people are in none of its real frames
+    from sipnav.eval.results import FINAL_PEOPLE
+
+    history = json.loads((Path(__file__).resolve().parents[1] / "docs/results/lusnet_accurate_history.json").read_text())
+    assert history["mix"]["subjects"] and not set(FINAL_PEOPLE.split(",")) & set(history["mix"]["subjects"])
+    frame = world.render(world.sip_pose())
+    seg = Segmenter(path, backend="torch", threads=2).predict(frame.image, crop_fan=False)
+    d = dice(np.stack([seg.pl, seg.rs])[None], np.stack([frame.pl_mask, frame.rs_mask])[None])[0]
+    assert d[0] > 0.6 and d[1] > 0.7, d

@@ -203,8 +203,8 @@ def report_text(r: dict) -> str:
     for label, key, digits in (("Dice PL", "dice_pl", 3), ("Dice RS (frames with ribs)", "dice_rs_ribs", 3),
                                ("PL line [mm]", "pl_line_mm", 2), ("rib-free frames painted", "painted_rib_free", 2)):
         lines.append(f"| {label} | {_v(b, key, digits)} | {_v(a, key, digits)} |")
-    for label, key, digits in (("servo: direction agrees", "direction_agrees", 2), ("servo: |dx| median [mm]", "dx_median_mm", 1),
-                               ("servo: |dx| p90 [mm]", "dx_p90_mm", 1), ("servo: rib-shadow count right", "rs_count_right", 2)):
+    for label, key, digits in (("servo: direction agrees", "direction_agrees", 2), ("servo: x error difference, median [mm]", "dx_median_mm", 1),
+                               ("servo: x error difference, p90 [mm]", "dx_p90_mm", 1), ("servo: rib-shadow count right", "rs_count_right", 2)):
         lines.append(f"| {label} | {_v(b['servo'], key, digits)} | {_v(a['servo'], key, digits)} |")
     if "sim_before" in r:
         for c in ("pl", "rs"):

@@ -179,12 +179,12 @@ def adapt_weights(init: str | Path, real_dir: str | Path, people: list[str], sim
                   seed: int = 0, progress: bool = True) -> Path:
     """Fine-tune ``init`` on the labelled real frames of ``people`` (each drawn ``mix_repeat`` times per epoch,
     resampled through their fans) with the first ``sim_frames`` frames of a simulated set mixed in, so that the
-    network keeps the simulated anatomy the loop navigates on; resumable. Returns the weights' path."""
+    network keeps the simulated anatomy the loop navigates on; resumable (a finished fit is not trained again, and
+    one made with other people or options is refused by :func:`~sipnav.lusnet.train.train`). Returns the weights'
+    path."""
     from .train import TrainConfig, train
 
     out = Path(out)
-    if (out / "model.safetensors").is_file():
-        return out / "model.safetensors"
     sim = _subset_sim(Path(sim_dir), sim_frames, out / "sim_subset")
     cfg = TrainConfig(epochs=epochs, lr=lr, threads=threads, seed=seed)
     train(sim, out, config=cfg, init=Path(init), resume=True, progress=progress,
