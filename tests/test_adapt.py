@@ -117,6 +117,10 @@ def test_adapt_refuses_bad_input(tmp_path, tiny_init, sim, capsys):
         adapt(tmp_path / "two", tmp_path / "x", hold_out=["nobody"], init=tiny_init, sim_dir=sim)
     with pytest.raises(DatasetError, match="every person"):
         adapt(tmp_path / "two", tmp_path / "x", hold_out=["0", "1"], init=tiny_init, sim_dir=sim)
+    with pytest.raises(DatasetError, match="people=.*not in the set"):
+        adapt(tmp_path / "two", tmp_path / "x", people=["0", "9"], init=tiny_init, sim_dir=sim)
+    with pytest.raises(DatasetError, match="at least two"):
+        adapt(tmp_path / "two", tmp_path / "x", people=["0"], init=tiny_init, sim_dir=sim)
     with pytest.raises(ValueError, match="epochs"):
         AdaptConfig(epochs=0)
     jpeg = _user_folders(tmp_path / "j", people=("p1", "p2"), frames=1)

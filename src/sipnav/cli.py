@@ -238,7 +238,8 @@ def cmd_adapt(args: argparse.Namespace) -> int:
                   + (f"; {grey} grey mask pixels decided by --mask-threshold {args.mask_threshold}" if grey else ""))
             data = out / "data"
         report = adapt(data, out, _names(args.hold_out) if args.hold_out else None, args.init, args.sim, cfg,
-                       depth_mm=args.depth_mm, face_radius_mm=args.radius_mm)
+                       depth_mm=args.depth_mm, face_radius_mm=args.radius_mm,
+                       people=_names(args.people) if args.people else None)
     except (DatasetError, FanError, ValueError) as exc:
         raise CliError(str(exc)) from exc
     from .eval.adapt import report_text
@@ -947,7 +948,7 @@ def cmd_label_agreement(args: argparse.Namespace) -> int:
     lines = ["| frame | annotators | Dice PL | Dice RS |", "|---|---|---|---|"]
     lines += [f"| {x['id']} | {' / '.join(x['annotators'])} | {x['dice_pl']:.3f} | {x['dice_rs']:.3f} |" for x in r["rows"]]
     lines.append(f"| mean of {r['frames']} frames | | {r['dice_pl']:.3f} | {r['dice_rs']:.3f} |")
-    lines.append(f"| frames with a rib shadow ({r['frames_with_ribs']}) | | | {r['dice_rs_ribs']:.3f} |")
+    lines.append(f"| frames with a rib shadow ({r['frames_with_ribs']}) | | {r['dice_pl_ribs']:.3f} | {r['dice_rs_ribs']:.3f} |")
     text = "\n".join(lines) + "\n"
     print(text)
     if args.out:
@@ -1354,6 +1355,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--depth-mm", type=float, default=None, help="imaging depth of the frames, if known")
     p.add_argument("--radius-mm", type=float, default=None, help="probe face radius when the depth is not known "
                                                                   "(default: 50 mm)")
+    p.add_argument("--people", default=None, help="use only these people of the set (default: all of them)")
     p.add_argument("--hold-out", default=None, help="people scored and never trained on (default: the last one)")
     p.add_argument("--init", type=Path, default=None, help="weights to start from (default: the accurate network)")
     p.add_argument("--sim-data", dest="sim", type=Path, default=None,

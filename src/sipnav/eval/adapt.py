@@ -131,9 +131,10 @@ def _nav_check(weights: Path, threads: int, seed: int) -> dict:
 
 def adapt(data: str | Path, out: str | Path, hold_out: list[str] | None = None, init: str | Path | None = None,
           sim_dir: str | Path | None = None, config: AdaptConfig | None = None, depth_mm: float | None = None,
-          face_radius_mm: float | None = None, progress: bool = True) -> dict:
+          face_radius_mm: float | None = None, progress: bool = True, people: list[str] | None = None) -> dict:
     """Fine-tune, score before and after, export (module docstring). Returns the report.
 
+    ``people``: use only these people of the set (default: all of them).
     ``hold_out``: the people scored and never trained on (default: the last person in sorted order).
     ``depth_mm`` / ``face_radius_mm``: the frames' imaging depth or probe radius where the manifest rows do not
     carry them. Raises :class:`~sipnav.lusnet.data.DatasetError` for a set of fewer than two people, an unknown
@@ -145,7 +146,12 @@ def adapt(data: str | Path, out: str | Path, hold_out: list[str] | None = None, 
 
     cfg = config or AdaptConfig()
     data, out = Path(data), Path(out)
-    people = sorted({s.subject for s in read_manifest(data)})
+    in_set = sorted({s.subject for s in read_manifest(data)})
+    if people is not None:
+        unknown = [p for p in people if p not in in_set]
+        if unknown:
+            raise DatasetError(f"adapt: people={unknown}: not in the set (its people: {in_set})")
+    people = sorted(people) if people is not None else in_set
     if len(people) < 2:
         raise DatasetError(f"adapt: {str(data)!r} holds {len(people)} person ({people}); it needs at least two, so "
                            "that one can be held out to score the adaptation (name people with --subject-pattern)")

@@ -511,9 +511,15 @@ JOBS: tuple[Job, ...] = (
         _BUILD_SOURCES,
         _VARIED,
         ("lab", "source-study", "--data", "results/dataset_varied", "--real", "results/real_sources", "--sources", "neuruppin",
-         "--final-people", FINAL_PEOPLE, "--base-epochs", "4", "--max-rotations", "2", "--out", "runs/source_study")),
+         "--final-people", FINAL_PEOPLE, "--base-epochs", "4", "--max-rotations", "2", "--out", "runs/source_study"),
+        # sipnav adapt as a user runs it: the network that never saw the source, two of its people, one held out
+        ("adapt", "--data", "results/real_sources", "--people", "neuruppin_pat1,neuruppin_pat2,neuruppin_pat4",
+         "--hold-out", "neuruppin_pat2", "--init", "runs/source_study/neuruppin/base/model.safetensors",
+         "--threads", "1", "--out", "runs/adapt_neuruppin")),
         {"runs/source_study/sources.md": "docs/results/lusnet_sources.md",
-         "runs/source_study/sources.json": "docs/results/lusnet_sources.json"}, long=True),
+         "runs/source_study/sources.json": "docs/results/lusnet_sources.json",
+         "runs/adapt_neuruppin/report.md": "docs/results/adapt_neuruppin.md",
+         "runs/adapt_neuruppin/report.json": "docs/results/adapt_neuruppin.json"}, long=True),
     # The one scoring of the final test people (after every choice): each held-out source adapted on two of its
     # non-final people, scored on its final people; the out-of-the-box networks are lusnet_sources' (resumed).
     Job("lusnet_sources_final", (

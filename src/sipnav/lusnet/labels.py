@@ -328,5 +328,6 @@ def label_agreement(first: str | Path, second: str | Path, clips: str | Path) ->
     return {"frames": len(rows), "rows": rows,
             "dice_pl": float(np.mean([r["dice_pl"] for r in rows])),
             "dice_rs": float(np.mean([r["dice_rs"] for r in rows])),
+            "dice_pl_ribs": float(np.mean([r["dice_pl"] for r in ribs])) if ribs else float("nan"),
             "dice_rs_ribs": float(np.mean([r["dice_rs"] for r in ribs])) if ribs else float("nan"),
             "frames_with_ribs": len(ribs)}
