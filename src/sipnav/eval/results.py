@@ -535,7 +535,7 @@ JOBS: tuple[Job, ...] = (
         _BUILD_SOURCES,
         _VARIED,
         ("train", "--data", "results/dataset_varied", "--mix", "results/real_sources", "--mix-subjects", SOURCE_TRAIN,
-         "--mix-repeat", "6", "--widths", "16,32,64,128,256", "--epochs", "4", "--out", "runs/accurate", "--resume")),
+         "--mix-repeat", "6", "--widths", "16,32,64,128,256", "--epochs", "3", "--out", "runs/accurate", "--resume")),
         {"runs/accurate/history.json": "docs/results/lusnet_accurate_history.json"}, long=True),
 )
 
