@@ -349,10 +349,15 @@ def cmd_evaluate_real(args: argparse.Namespace) -> int:
         return 0
     seg = Segmenter(args.weights, backend="torch" if args.weights else "onnx", threads=args.threads,
                     shadow_rule=_shadow_rule(args))
+    template = None
+    if args.servo:
+        from .eval.servo_metric import oracle_template
+
+        template = oracle_template()
     try:
         result = evaluate_real(seg, Path(args.data), split, args.prior_split or None, args.geometry, subjects=people,
-                               **scale)
-    except (FanError, DatasetError) as exc:
+                               servo_template=template, **scale)
+    except (FanError, DatasetError, ValueError) as exc:
         raise CliError(str(exc)) from exc
     for key in ("net", "prior"):
         if key in result:
@@ -363,22 +368,12 @@ def cmd_evaluate_real(args: argparse.Namespace) -> int:
         print(f"  {name.replace('_', ' '):13s} ({r['frames']} frames) Dice PL {r['dice_pl']:.3f}  RS {r['dice_rs']:.3f}  "
               f"PL line {r['pl_line_mm']:.2f} mm")
     print(f"on {result['frames']} frames of {result['clips']} clips, split {result['split']!r}, geometry {result['geometry']}")
-    if args.servo:
-        from .eval.servo_metric import servo_metric
-
-        try:
-            servo = servo_metric(seg, Path(args.data), split, people, **scale)
-        except (FanError, DatasetError) as exc:
-            raise CliError(str(exc)) from exc
-        result["servo"] = servo
-        print(_servo_line(servo["summary"]))
+    if "servo" in result:
+        print(_servo_line(result["servo"]))
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(result, indent=1))
-    brief = {k: v for k, v in result.items() if k not in ("rows", "servo")}
-    if "servo" in result:
-        brief["servo"] = result["servo"]["summary"]
-    print(json.dumps(brief))
+    print(json.dumps({k: v for k, v in result.items() if k != "rows"}))
     return 0
 
 

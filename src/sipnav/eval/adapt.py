@@ -99,17 +99,16 @@ def _generate(out: Path, subjects: tuple[str, ...], per_subject: int, seed: int,
     return out
 
 
-def _real_scores(weights: Path, data: Path, people: list[str], threads: int, scale: dict) -> dict:
+def _real_scores(weights: Path, data: Path, people: list[str], threads: int, scale: dict, template) -> dict:
+    """Dice, PL line, painted rib-free frames (:func:`~sipnav.lusnet.sources.summarise_rows`) and the servo metric
+    of ``weights`` on ``people``'s frames, from one network pass over them."""
     from ..lusnet.evaluate_real import evaluate_real
     from ..lusnet.infer import Segmenter
-    from .servo_metric import servo_metric
     from ..lusnet.sources import summarise_rows
 
     seg = Segmenter(weights, backend="torch", threads=threads)
-    rows = evaluate_real(seg, data, split=None, prior_split=None, subjects=people, **scale)["rows"]
-    out = summarise_rows(rows)
-    out["servo"] = servo_metric(seg, data, None, people, **scale)["summary"]
-    return out
+    result = evaluate_real(seg, data, split=None, prior_split=None, subjects=people, servo_template=template, **scale)
+    return summarise_rows(result["rows"]) | {"servo": result["servo"]}
 
 
 def _nav_check(weights: Path, threads: int, seed: int) -> dict:
@@ -170,15 +169,18 @@ def adapt(data: str | Path, out: str | Path, hold_out: list[str] | None = None, 
     sim = Path(sim_dir) if sim_dir is not None else _generate(
         out / "sim", SIM_SUBJECTS, math.ceil(cfg.sim_frames / len(SIM_SUBJECTS)), cfg.seed, True, progress)
 
+    from .servo_metric import oracle_template
+
+    template = oracle_template()
     log.info("adapt: scoring %s on the held-out people %s", init.name, held)
-    before = _real_scores(init, data, held, cfg.threads, scale)
+    before = _real_scores(init, data, held, cfg.threads, scale, template)
     trained = adapt_weights(init, data, train_people, sim, out / "train", cfg.epochs, cfg.lr, cfg.mix_repeat,
                             cfg.sim_frames, cfg.threads, cfg.seed, progress)
     weights = out / "model.safetensors"
     shutil.copyfile(trained, weights)
     model, _ = load_lusnet(weights)
     export_onnx(model, weights.with_suffix(".onnx"), tuple(model.config.input_size))
-    after = _real_scores(weights, data, held, cfg.threads, scale)
+    after = _real_scores(weights, data, held, cfg.threads, scale, template)
 
     report = {"data": str(data), "init": str(init), "weights": str(weights), "onnx": str(weights.with_suffix(".onnx")),
               "train_people": train_people, "held_out_people": held, "scale": scale, "config": asdict(cfg),

@@ -22,20 +22,12 @@ so that the metric measures the real frame's masks alone.
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
-import numpy as np
-
+from ..lusnet.servo_error import MIN_AREA_MM2, servo_features, summarise_servo
 from ..perception.afm import AnatomicalFeatureMap
-from ..perception.fan import covering_grid, resample_to_grid
-from ..perception.instances import centroids_mm, instances_from_mask
-from ..lusnet.data import DatasetError, load_sample, read_manifest
 
 __all__ = ["MIN_AREA_MM2", "oracle_template", "servo_features", "servo_metric", "summarise_servo"]
-
-#: Smallest instance the metric keeps [mm^2] (the loop's 30 px at the simulator's grid, about 7 mm^2).
-MIN_AREA_MM2 = 7.0
 
 
 def oracle_template(tie_mm: float | None = None) -> AnatomicalFeatureMap:
@@ -48,64 +40,16 @@ def oracle_template(tie_mm: float | None = None) -> AnatomicalFeatureMap:
     return afm
 
 
-def servo_features(pl: np.ndarray, rs: np.ndarray, geometry, template: AnatomicalFeatureMap) -> dict:
-    """``{"x_error_mm", "n_rs", "n_pl"}`` of grid masks ``pl, rs (H, W)`` on ``geometry`` (probe-frame mm):
-    the mean x error of the matched class features (NaN where no class pairs with the template)."""
-    min_px = max(1, int(round(MIN_AREA_MM2 / (geometry.dx_mm * geometry.dz_mm))))
-    ins = {"pl": instances_from_mask(pl, min_px), "rs": instances_from_mask(rs, min_px)}
-    query = {k: centroids_mm(v, geometry) for k, v in ins.items()}
-    feats = template.features(query)
-    errors = [1000.0 * (p[0] - p_star[0]) for p, p_star in feats.values()]
-    return {"x_error_mm": float(np.mean(errors)) if errors else math.nan, "n_rs": len(ins["rs"]), "n_pl": len(ins["pl"])}
-
-
 def servo_metric(segmenter, data: str | Path, split: str | None = None, subjects: list[str] | None = None,
                  template: AnatomicalFeatureMap | None = None, depth_mm: float | None = None,
                  face_radius_mm: float | None = None) -> dict:
     """Per frame the servo features of the network's masks and of the labels, and :func:`summarise_servo` of
     them, on a labelled real set (``split`` / ``subjects`` choose frames as in
-    :func:`~sipnav.lusnet.evaluate_real.evaluate_real`)."""
-    from ..lusnet.evaluate_real import _frame_fans, _split
+    :func:`~sipnav.lusnet.evaluate_real.evaluate_real`, which computes them; ``template``: default the loop's,
+    :func:`oracle_template`)."""
+    from ..lusnet.evaluate_real import evaluate_real
 
-    root = Path(data)
-    samples = _split(read_manifest(root), split, root)
-    if subjects is not None:
-        samples = [s for s in samples if s.subject in subjects]
-        if not samples:
-            raise DatasetError(f"data set {str(root)!r}: no frames of {subjects} in split {split!r}")
-    template = template or oracle_template()
-    fans = _frame_fans(samples, {s.id for s in samples})
-    base = segmenter.network_geometry()
-    rows = []
-    for s in samples:
-        img, masks = load_sample(s)
-        fan = fans[s.id][0]
-        grid = covering_grid(fan, base, depth_mm, face_radius_mm, multiple=16)
-        seg = segmenter.predict_physical(img, fan=fan, depth_mm=depth_mm, face_radius_mm=face_radius_mm)
-
-        def on_grid(mask):
-            return resample_to_grid(mask.astype(np.uint8) * 255, fan, grid, depth_mm, face_radius_mm)[0] > 127
-
-        label = servo_features(on_grid(masks[0]), on_grid(masks[1]), grid, template)
-        net = servo_features(on_grid(seg.pl), on_grid(seg.rs), grid, template)
-        rows.append({"id": s.id, "subject": s.subject, "label": label, "net": net})
-    return {"frames": len(rows), "rows": rows, "summary": summarise_servo(rows)}
-
-
-def summarise_servo(rows: list[dict], key: str = "net") -> dict:
-    """The shares and distances of the module docstring over ``rows`` (``key``: whose features are judged
-    against the labels')."""
-    judged = [r for r in rows if math.isfinite(r["label"]["x_error_mm"])]
-    agree = [math.isfinite(r[key]["x_error_mm"]) and np.sign(r[key]["x_error_mm"]) == np.sign(r["label"]["x_error_mm"])
-             for r in judged]
-    both = [abs(r[key]["x_error_mm"] - r["label"]["x_error_mm"]) for r in judged if math.isfinite(r[key]["x_error_mm"])]
-    return {
-        "frames": len(rows),
-        "frames_with_label_feature": len(judged),
-        "direction_agrees": float(np.mean(agree)) if agree else math.nan,
-        "holds": sum(1 for r in judged if not math.isfinite(r[key]["x_error_mm"])),
-        "dx_median_mm": float(np.median(both)) if both else math.nan,
-        "dx_p90_mm": float(np.percentile(both, 90)) if both else math.nan,
-        "rs_count_right": float(np.mean([r[key]["n_rs"] == r["label"]["n_rs"] for r in rows])) if rows else math.nan,
-        "label_x_error_median_mm": float(np.median([abs(r["label"]["x_error_mm"]) for r in judged])) if judged else math.nan,
-    }
+    r = evaluate_real(segmenter, data, split, prior_split=None, subjects=subjects, depth_mm=depth_mm,
+                      face_radius_mm=face_radius_mm, servo_template=template or oracle_template())
+    rows = [{"id": row["id"], "subject": row["subject"]} | row["servo"] for row in r["rows"]]
+    return {"frames": len(rows), "rows": rows, "summary": r["servo"]}

@@ -23,6 +23,7 @@ import numpy as np
 from ..perception.fan import Fan, FanError, detect_fan, mm_per_px, resample_to_grid
 from .data import DatasetError, _read_grey, load_sample, read_manifest
 from .metrics import dice, line_distance_mm
+from .servo_error import frame_servo, summarise_servo
 
 __all__ = ["evaluate_real", "location_prior"]
 
@@ -178,7 +179,7 @@ def _frame_fans(samples, need: set[str]) -> dict[str, tuple[Fan, str]]:
 def evaluate_real(segmenter, data: str | Path, split: str | None = "test", prior_split: str | None = "validation",
                   geometry: str = "physical", clips_dir: str | Path | None = "../shared/data/lus-real-cc-by/clips",
                   subjects: list[str] | None = None, depth_mm: float | None = None,
-                  face_radius_mm: float | None = None) -> dict:
+                  face_radius_mm: float | None = None, servo_template=None) -> dict:
     """Scores of ``segmenter`` (a :class:`~sipnav.lusnet.infer.Segmenter`) and of the location prior on
     the ``split`` frames (None: all; ``subjects``: only these people's) of a labelled real data set: per
     frame and mean (Dice per class at the frames' resolution; the PL line distance in mm over frames where
@@ -188,9 +189,15 @@ def evaluate_real(segmenter, data: str | Path, split: str | None = "test", prior
 
     Each frame is resampled through the fan found in it; where none is found (a dark or cut frame), through
     its manifest row's fan or its clip's or person's (:func:`_frame_fans`), and the row says which
-    (``fan_from``)."""
+    (``fan_from``).
+
+    ``servo_template``: an :class:`~sipnav.perception.afm.AnatomicalFeatureMap`; each row then also holds the
+    servo features of its labels and of the network's masks (:func:`~sipnav.lusnet.servo_error.frame_servo`, the
+    same network pass), and the result their summary (``"servo"``, :func:`~sipnav.lusnet.servo_error.summarise_servo`)."""
     if geometry not in ("physical", "bbox"):
         raise ValueError(f"geometry={geometry!r}: expected 'physical' or 'bbox'")
+    if servo_template is not None and geometry != "physical":
+        raise ValueError("servo_template: the servo features need the frames' millimetres, geometry='physical'")
     root = Path(data)
     samples = read_manifest(root)
     test = _split(samples, split, root)
@@ -216,6 +223,8 @@ def evaluate_real(segmenter, data: str | Path, split: str | None = "test", prior
                "mm_per_px": s_mm, "mm_per_px_from": scale_from, "net": _scores(seg.pl, seg.rs, masks, s_mm)}
         if fan_from is not None:
             row["fan_from"] = fan_from
+        if servo_template is not None:
+            row["servo"] = frame_servo(masks, seg.pl, seg.rs, own_fan, grid, servo_template, depth_mm, face_radius_mm)
         if prior is not None:
             fan = _fan_of(s, img, clips_dir)
             _, mapping = resample_to_grid(img, fan, grid, depth_mm, face_radius_mm)
@@ -227,6 +236,8 @@ def evaluate_real(segmenter, data: str | Path, split: str | None = "test", prior
     by_view = {name: [r for r in rows if r["label_rs"] == has] for name, has in (("with_ribs", True), ("without_ribs", False))}
     if all(by_view.values()):  # frames with a labelled rib shadow apart from those without (transverse views)
         out["net_by_view"] = {name: _summary(part, "net") | {"frames": len(part)} for name, part in by_view.items()}
+    if servo_template is not None:
+        out["servo"] = summarise_servo([r["servo"] for r in rows])
     if prior is not None:
         out["prior"] = _summary(rows, "prior")
         out["prior_from"] = prior_split

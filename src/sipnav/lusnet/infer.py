@@ -170,9 +170,13 @@ def perception_segmenter(device: str = "auto", threads: int = 2, weights: str | 
     log = logging.getLogger(__name__)
     if device not in ("auto", *DEVICES):
         raise ValueError(f"device={device!r}, expected 'auto' or one of {DEVICES}")
-    asked = device
+    why = ""  # why "auto" chose the CPU
     if device == "auto":  # the GPU runs the accurate network: with no GPU, or no accurate network, the CPU default
-        device = "cuda" if cuda_available("torch") and (weights is not None or accurate_weights_path().is_file()) else "cpu"
+        if not cuda_available("torch"):
+            why = "; no CUDA GPU found"
+        elif weights is None and not accurate_weights_path().is_file():
+            why = "; no accurate network in the package"
+        device = "cpu" if why else "cuda"
     if device == "cuda":
         path = Path(weights) if weights is not None else accurate_weights_path()
         seg = Segmenter(path, backend="torch", threads=threads, device="cuda")
@@ -180,8 +184,7 @@ def perception_segmenter(device: str = "auto", threads: int = 2, weights: str | 
         return seg
     seg = Segmenter(weights, backend="onnx", threads=threads) if weights is not None else Segmenter(threads=threads)
     log.info("perception: LUS-Net %s (%s) on the CPU (ONNX Runtime, %d threads)%s", seg.weights.name,
-             seg.model.config.features, threads, "" if asked == "cpu" else
-             "; no CUDA GPU found" if not cuda_available("torch") else "; no accurate network in the package")
+             seg.model.config.features, threads, why)
     return seg
 
 
